@@ -1,0 +1,38 @@
+# DualTwin: `make demo` runs the system with no hardware, `make test` runs the test suite.
+# Both create .venv and install what is needed the first time.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test lint bench snapshot doctor clean
+
+$(BIN)/dualtwin: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(BIN)/dualtwin
+
+demo: $(BIN)/dualtwin
+	$(BIN)/dualtwin demo
+
+test: $(BIN)/dualtwin
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/python -m pytest -q
+
+lint: $(BIN)/dualtwin
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+
+bench: $(BIN)/dualtwin
+	$(BIN)/python benchmarks/rmpflow.py
+	$(BIN)/python benchmarks/twin.py
+
+snapshot: $(BIN)/dualtwin
+	$(BIN)/dualtwin snapshot --out snapshot.png
+
+doctor: $(BIN)/dualtwin
+	$(BIN)/dualtwin doctor
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Motion: RMPflow, motion mapping, safety."""

@@ -1,0 +1,1 @@
+"""Robot drivers: the RobotDriver protocol and its backends."""

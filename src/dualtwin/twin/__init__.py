@@ -1,0 +1,1 @@
+"""The MuJoCo world of a twin: scene building, the DigitalTwin, rendering."""

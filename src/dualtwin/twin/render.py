@@ -1,0 +1,173 @@
+"""Offscreen RGB-D and segmentation rendering of a MuJoCo world from any of its cameras.
+
+The backend comes from MUJOCO_GL (egl by default, osmesa as fallback), chosen before mujoco creates a
+context, with a DeviceError that says what to install when none loads. RGB and depth come from one
+render pass; depth is metric (distance along the optical axis, metres).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dualtwin.errors import DeviceError
+
+BACKENDS = ("egl", "osmesa")
+
+
+def select_gl_backend() -> str:
+    """Return the rendering backend in use, setting MUJOCO_GL to egl when the user has not chosen one."""
+    return os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels for an image of width × height."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def matrix(self) -> np.ndarray:
+        """Return the 3×3 camera matrix K."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: str | int, width: int, height: int) -> CameraIntrinsics:
+    """Return the intrinsics MuJoCo renders with for a camera at width × height (square pixels)."""
+    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    fovy = np.radians(model.cam_fovy[cam_id])
+    f = 0.5 * height / np.tan(fovy / 2)
+    return CameraIntrinsics(width, height, f, f, width / 2.0, height / 2.0)
+
+
+@dataclass
+class RenderedFrame:
+    """One render: rgb H×W×3 uint8, depth H×W float32 metres (0 where nothing), optional segmentation."""
+
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    segmentation: np.ndarray | None  # H×W int32 geom id, −1 for background
+    intrinsics: CameraIntrinsics
+
+
+class SceneRenderer:
+    """Renders one model offscreen at a fixed size; reuse it across frames (creating it is slow)."""
+
+    def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 480, max_geom: int = 2000):
+        backend = select_gl_backend()
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(
+                f"render size {width}×{height} exceeds the model's offscreen buffer "
+                f"{model.vis.global_.offwidth}×{model.vis.global_.offheight}"
+            )
+        self.model = model
+        self.width, self.height = width, height
+        try:
+            from mujoco import gl_context
+
+            self._gl = gl_context.GLContext(width, height)
+            self._gl.make_current()
+        except Exception as exc:  # the GL libraries raise many kinds of errors
+            raise DeviceError(
+                f"no OpenGL context for MUJOCO_GL={backend}: {exc}. Install Mesa's EGL "
+                "(apt-get install libegl1 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6 and "
+                "MUJOCO_GL=osmesa); `dualtwin doctor` checks both."
+            ) from exc
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rgb = np.empty((height, width, 3), np.uint8)
+        self._depth = np.empty((height, width), np.float32)
+        self._seg_rgb = np.empty((height, width, 3), np.uint8)
+
+    @property
+    def option(self) -> mujoco.MjvOption:
+        """The visualisation options (e.g. `option.sitegroup[4] = 1` shows the collision spheres)."""
+        return self._option
+
+    def _update(self, data: mujoco.MjData, camera: str | int) -> None:
+        cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(
+            self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam_id < 0 or cam_id >= self.model.ncam:
+            names = [self.model.camera(i).name for i in range(self.model.ncam)]
+            raise ValueError(f"unknown camera {camera!r}; this model has {names}")
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = cam_id
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+
+    def _metric_depth(self, raw: np.ndarray) -> np.ndarray:
+        # Reverse-Z perspective projection (as mujoco.Renderer undoes it), in float64 for precision.
+        extent = self.model.stat.extent
+        near = np.float32(self.model.vis.map.znear * extent)
+        far = np.float32(self.model.vis.map.zfar * extent)
+        c = -(far + near) / (far - near)
+        d = -(np.float32(2) * far * near) / (far - near)
+        c = np.float32(-0.5) * c - np.float32(0.5)
+        d = np.float32(-0.5) * d
+        depth = d / (raw.astype(np.float64) + c)
+        depth[raw <= 0] = 0.0  # nothing hit: report 0, like a depth camera's invalid pixel
+        return depth.astype(np.float32)
+
+    def render(self, data: mujoco.MjData, camera: str | int, *, rgb: bool = True, depth: bool = True,
+               segmentation: bool = False) -> RenderedFrame:
+        """Return the view of `camera` for the state in `data` (new arrays, safe to keep)."""
+        self._gl.make_current()
+        self._update(data, camera)
+        rgb_out = depth_out = seg_out = None
+        if rgb or depth:
+            mujoco.mjr_render(self._rect, self._scene, self._context)
+            mujoco.mjr_readPixels(self._rgb if rgb else None, self._depth if depth else None,
+                                  self._rect, self._context)
+            if rgb:
+                rgb_out = np.flipud(self._rgb).copy()
+            if depth:
+                depth_out = np.flipud(self._metric_depth(self._depth)).copy()
+        if segmentation:
+            seg_out = self._segmentation()
+        return RenderedFrame(rgb_out, depth_out, seg_out,
+                             camera_intrinsics(self.model, self._camera.fixedcamid, self.width, self.height))
+
+    def _segmentation(self) -> np.ndarray:
+        flags = self._scene.flags
+        saved = flags.copy()
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(self._rect, self._scene, self._context)
+            mujoco.mjr_readPixels(self._seg_rgb, None, self._rect, self._context)
+        finally:
+            np.copyto(flags, saved)
+        ids = (self._seg_rgb[..., 0].astype(np.int32) | (self._seg_rgb[..., 1].astype(np.int32) << 8)
+               | (self._seg_rgb[..., 2].astype(np.int32) << 16))
+        lookup = np.full(self._scene.ngeom + 1, -1, np.int32)
+        for i in range(self._scene.ngeom):
+            g = self._scene.geoms[i]
+            if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lookup[g.segid + 1] = g.objid
+        ids = np.clip(ids, 0, self._scene.ngeom)
+        return np.flipud(lookup[ids]).copy()
+
+    def close(self) -> None:
+        """Free the GL context."""
+        if getattr(self, "_gl", None) is not None:
+            self._context.free()
+            self._gl.free()
+            self._gl = None
+
+    def __enter__(self) -> SceneRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,130 @@
+"""What the default world is made of: table, sheet and spiral, robot mount, cameras, object slots.
+
+All positions are in the table frame, which is also MuJoCo's world frame: origin at the centre of the
+table top, z up, x pointing away from the robot base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from dualtwin.twin.spiral import SpiralConfig
+
+
+def _check_positive(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}.{name} must be positive, got {value}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TableConfig:
+    """The table: a top of size_m (x, y) and thickness, standing height_m above the floor."""
+
+    size_m: tuple[float, float] = (0.9, 0.7)
+    thickness_m: float = 0.03
+    height_m: float = 0.75
+
+    def __post_init__(self) -> None:
+        _check_positive("table", x=self.size_m[0], y=self.size_m[1], thickness_m=self.thickness_m,
+                        height_m=self.height_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SheetConfig:
+    """The paper sheet with the printed spiral, lying on the table; the spiral is centred on it."""
+
+    size_m: tuple[float, float] = (0.297, 0.21)  # A4, landscape
+    centre_m: tuple[float, float] = (0.0, 0.0)
+    yaw_deg: float = 0.0
+    spiral: SpiralConfig = field(default_factory=SpiralConfig)
+    pixels_per_m: float = 3500.0
+
+    def __post_init__(self) -> None:
+        _check_positive("sheet", x=self.size_m[0], y=self.size_m[1], pixels_per_m=self.pixels_per_m)
+        if 2 * self.spiral.outer_radius_m + self.spiral.path_width_m > min(self.size_m):
+            raise ValueError(
+                f"the spiral (outer radius {self.spiral.outer_radius_m:.3f} m) does not fit on a sheet of "
+                f"{self.size_m[0]} × {self.size_m[1]} m: use fewer turns, a smaller pitch or a larger sheet"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotMountConfig:
+    """Where the UR3 base stands on the table, and which way it faces."""
+
+    base_pos_m: tuple[float, float, float] = (-0.30, 0.0, 0.0)
+    base_yaw_deg: float = 180.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraConfig:
+    """A pinhole camera placed at pos_m looking at look_at_m; fovy_deg is the vertical field of view."""
+
+    name: str
+    pos_m: tuple[float, float, float]
+    look_at_m: tuple[float, float, float]
+    fovy_deg: float
+    width_px: int = 640
+    height_px: int = 480
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.fovy_deg <= 170:
+            raise ValueError(f"camera {self.name!r}: fovy_deg must be in [1, 170], got {self.fovy_deg}")
+        if self.width_px < 8 or self.height_px < 8 or self.width_px > 4096 or self.height_px > 4096:
+            raise ValueError(f"camera {self.name!r}: size must be 8–4096 px, got {self.width_px}×{self.height_px}")
+        if tuple(self.pos_m) == tuple(self.look_at_m):
+            raise ValueError(f"camera {self.name!r}: pos_m and look_at_m are the same point")
+
+
+# D415 at VGA: 640×480 with square pixels and a 40° vertical field of view (about 52° horizontal),
+# the VGA depth FOV in hardware-facts.md; fx = fy = 240 / tan(20°) ≈ 659 px.
+D415_VGA_FOVY_DEG = 40.0
+
+
+def default_d415() -> CameraConfig:
+    """Return the D415 on its mount: at the far corner of the table, looking down at the sheet at ~45°."""
+    return CameraConfig(name="d415", pos_m=(0.50, 0.28, 0.58), look_at_m=(-0.04, 0.0, 0.0),
+                        fovy_deg=D415_VGA_FOVY_DEG)
+
+
+def default_overview() -> CameraConfig:
+    """Return a wide camera that shows the whole cell, for snapshots."""
+    return CameraConfig(name="overview", pos_m=(0.75, -0.85, 0.75), look_at_m=(-0.12, 0.0, 0.12), fovy_deg=45.0,
+                        width_px=800, height_px=600)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObjectSlotsConfig:
+    """How many objects of each shape can be added while running (pre-allocated, so no recompile)."""
+
+    spheres: int = 64
+    boxes: int = 8
+    cylinders: int = 8
+    capsules: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("spheres", "boxes", "cylinders", "capsules"):
+            if not 0 <= getattr(self, name) <= 4096:
+                raise ValueError(f"object_slots.{name} must be in [0, 4096], got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneConfig:
+    """The whole world of a twin (and, with differences, of the simulated physical robot)."""
+
+    timestep_s: float = 0.001
+    table: TableConfig = field(default_factory=TableConfig)
+    sheet: SheetConfig = field(default_factory=SheetConfig)
+    robot: RobotMountConfig = field(default_factory=RobotMountConfig)
+    cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (default_d415(), default_overview()))
+    object_slots: ObjectSlotsConfig = field(default_factory=ObjectSlotsConfig)
+    # Home: pen tip 10 cm above the sheet centre, pointing straight down.
+    home_joints_rad: tuple[float, float, float, float, float, float] = (-0.3839, -1.6454, 1.7912, -1.7165, -1.5708, -0.3838)
+
+    def __post_init__(self) -> None:
+        if not 1e-4 <= self.timestep_s <= 0.01:
+            raise ValueError(f"timestep_s must be in [0.0001, 0.01] s, got {self.timestep_s}")
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
