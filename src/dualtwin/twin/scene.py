@@ -20,6 +20,9 @@ from dualtwin.twin.ur3 import UR3_DH_D_M, Ur3Params, add_ur3, add_ur3_actuators
 WORLD_CONTYPE = 1
 WORLD_CONAFFINITY = 2
 SHEET_THICKNESS_M = 0.0002
+# The sheet's box reaches this far down into the table top, so a pen pressed a few mm deep still meets
+# the sheet from above (a 0.2 mm box would let the tip pass through and flip the contact normal).
+SHEET_EMBED_M = 0.01
 HIDDEN_Z_M = -20.0  # where unused object slots wait, far below the floor and out of every view
 SLOT_SHAPES = {
     "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
@@ -69,6 +72,8 @@ def _add_table(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     top.pos = [0, 0, -t.thickness_m / 2]
     top.rgba = [0.55, 0.42, 0.30, 1]
     top.contype, top.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
+    top.priority = 2
+    top.solref = [0.004, 1.0]
     leg_len = t.height_m - t.thickness_m
     for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
         leg = world.add_geom()
@@ -104,13 +109,14 @@ def _add_sheet(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     sheet = spec.worldbody.add_geom()
     sheet.name = "sheet"
     sheet.type = mujoco.mjtGeom.mjGEOM_BOX
-    sheet.size = [s.size_m[0] / 2, s.size_m[1] / 2, SHEET_THICKNESS_M / 2]
-    sheet.pos = [s.centre_m[0], s.centre_m[1], SHEET_THICKNESS_M / 2]
+    sheet.size = [s.size_m[0] / 2, s.size_m[1] / 2, (SHEET_THICKNESS_M + SHEET_EMBED_M) / 2]
+    sheet.pos = [s.centre_m[0], s.centre_m[1], (SHEET_THICKNESS_M - SHEET_EMBED_M) / 2]
     sheet.quat = quat_from_axis_angle([0, 0, 1], np.radians(s.yaw_deg))
     sheet.material = "spiral_sheet"
     sheet.contype, sheet.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
     sheet.priority = 2
     sheet.friction = [0.3, 0.005, 0.0001]
+    sheet.solref = [0.004, 1.0]  # paper on a wooden table: stiffer than MuJoCo's default contact
 
 
 def _add_object_slots(spec: mujoco.MjSpec, config: SceneConfig) -> None:
@@ -178,6 +184,7 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant = WorldVariant()
     """Return the MjSpec of the world described by config (compile it with `.compile()`)."""
     spec = mujoco.MjSpec()
     spec.modelname = "dualtwin_cell"
+    spec.compiler.degree = False  # every angle in this code is in radians (MJCF's default is degrees)
     spec.option.timestep = config.timestep_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC

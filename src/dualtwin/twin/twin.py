@@ -1,0 +1,239 @@
+"""DigitalTwin: one MuJoCo world of the UR3 cell that can be stepped, commanded, sensed and rendered.
+
+DT1 (operator side) steps physics so its pen can touch things and push back; DT2 (remote side) mirrors
+the measured robot with `sync_joints()`. Both add, move and remove objects while running.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dualtwin.spatial import Pose, matrix_to_quat
+from dualtwin.twin.gripper import GRIPPER_COMMAND_MAX
+from dualtwin.twin.objects import ObjectHandle, ObjectSlots
+from dualtwin.twin.render import RenderedFrame, SceneRenderer
+from dualtwin.twin.scene import WorldVariant, build_scene
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.ur3 import JOINT_NAMES
+
+N_ARM_JOINTS = 6
+
+
+@dataclass(frozen=True)
+class TipContact:
+    """The contact at the pen tip: total force on the pen (world frame, N) and the surface normal."""
+
+    force_vector_n: np.ndarray
+    normal: np.ndarray  # unit vector from the touched surface towards the pen; zero when free
+    in_contact: bool
+
+    @property
+    def force_n(self) -> float:
+        """Magnitude of the contact force on the pen tip, in newtons."""
+        return float(np.linalg.norm(self.force_vector_n))
+
+    @property
+    def normal_force_n(self) -> float:
+        """Component of the force along the normal (the push of the surface), in newtons."""
+        return float(self.force_vector_n @ self.normal)
+
+
+def _check_joints(q, what: str) -> np.ndarray:
+    q = np.asarray(q, dtype=float).reshape(-1)
+    if q.shape != (N_ARM_JOINTS,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"{what} must be {N_ARM_JOINTS} finite numbers in the order {JOINT_NAMES}, got {q!r}")
+    return q
+
+
+class DigitalTwin:
+    """A UR3 cell in MuJoCo: physics at the scene's timestep, position-servoed joints, a pen-tip sensor."""
+
+    def __init__(self, config: SceneConfig | None = None, *, variant: WorldVariant = WorldVariant(),
+                 name: str = "twin"):
+        self.config = config or SceneConfig()
+        self.name = name
+        self.model = build_scene(self.config, variant)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._arm_qpos = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        self._arm_dof = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
+        self._jnt_range = m.jnt_range[[m.joint(n).id for n in JOINT_NAMES]].copy()
+        self._jaw_qpos = [m.jnt_qposadr[m.joint(f"{s}_finger_closure").id] for s in ("left", "right")]
+        self._jaw_max = m.jnt_range[m.joint("left_finger_closure").id, 1]
+        self._gripper_act = m.actuator("gripper").id
+        self._gripper_gear = m.actuator_gear[self._gripper_act, 0]
+        self._tip_site = m.site("pen_tip").id
+        self._tip_geom = m.geom("pen_tip_geom").id
+        self._pen_body = m.body("pen").id
+        self._contact_force = np.zeros(6)
+        self.objects = ObjectSlots(m, self.data)
+        self._obstacle_spheres: list[ObjectHandle] = []
+        self._renderers: dict[tuple[int, int], SceneRenderer] = {}
+        robot_root = m.body("base_link").id
+        self.robot_geom_ids = np.array(
+            [g for g in range(m.ngeom) if self._is_descendant(m.geom_bodyid[g], robot_root)], dtype=int)
+        self.reset()
+
+    def _is_descendant(self, body: int, root: int) -> bool:
+        while body > 0:
+            if body == root:
+                return True
+            body = self.model.body_parentid[body]
+        return False
+
+    # --- state and commands ---------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the last reset."""
+        return float(self.data.time)
+
+    @property
+    def timestep_s(self) -> float:
+        """Physics step."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def joint_limits_rad(self) -> np.ndarray:
+        """6×2 lower/upper joint limits."""
+        return self._jnt_range.copy()
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Return to the home keyframe (or to joints q), at rest, time zero."""
+        mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
+        if q is not None:
+            q = _check_joints(q, "reset joints")
+            self.data.qpos[self._arm_qpos] = q
+            self.data.ctrl[:N_ARM_JOINTS] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def step(self, n: int = 1) -> None:
+        """Advance physics by n timesteps."""
+        for _ in range(n):
+            mujoco.mj_step(self.model, self.data)
+
+    def command_joints(self, q_target_rad: np.ndarray) -> None:
+        """Set the joint servo targets (radians, clipped to the joint limits)."""
+        q = _check_joints(q_target_rad, "joint targets")
+        self.data.ctrl[:N_ARM_JOINTS] = np.clip(q, self._jnt_range[:, 0], self._jnt_range[:, 1])
+
+    def command_gripper(self, value: float) -> None:
+        """Command the gripper like the Robotiq register: 0 open … 255 closed."""
+        if not np.isfinite(value) or not 0 <= value <= GRIPPER_COMMAND_MAX:
+            raise ValueError(f"gripper command must be in 0…{GRIPPER_COMMAND_MAX}, got {value!r}")
+        self.data.ctrl[self._gripper_act] = value
+
+    def joint_positions(self) -> np.ndarray:
+        """The six arm joint angles, radians."""
+        return self.data.qpos[self._arm_qpos].copy()
+
+    def joint_velocities(self) -> np.ndarray:
+        """The six arm joint velocities, rad/s."""
+        return self.data.qvel[self._arm_dof].copy()
+
+    def gripper_position(self) -> float:
+        """The jaw position on the command scale, 0 open … 255 closed."""
+        return float(self.data.qpos[self._jaw_qpos[0]] * self._gripper_gear)
+
+    def sync_joints(self, q_rad: np.ndarray, qd_rad_s: np.ndarray | None = None,
+                    gripper: float | None = None) -> None:
+        """Mirror a measured robot: set joints (and velocities, jaws) directly and recompute the world."""
+        q = _check_joints(q_rad, "synced joints")
+        self.data.qpos[self._arm_qpos] = q
+        self.data.ctrl[:N_ARM_JOINTS] = q
+        self.data.qvel[self._arm_dof] = 0.0 if qd_rad_s is None else _check_joints(qd_rad_s, "synced velocities")
+        if gripper is not None:
+            self.command_gripper(gripper)
+            jaw = min(gripper / self._gripper_gear, self._jaw_max)
+            self.data.qpos[self._jaw_qpos] = jaw
+        mujoco.mj_forward(self.model, self.data)
+
+    # --- sensing --------------------------------------------------------------------------------------
+
+    def tool_tip_pose(self) -> Pose:
+        """Pose of the pen tip in the world (table) frame; its z axis points out of the pen."""
+        return Pose(self.data.site_xpos[self._tip_site].copy(),
+                    matrix_to_quat(self.data.site_xmat[self._tip_site].reshape(3, 3)))
+
+    def tool_tip_contact(self) -> TipContact:
+        """Sum the contacts on the pen tip from the last step: force on the pen and the mean normal."""
+        total = np.zeros(3)
+        normal = np.zeros(3)
+        for i in range(self.data.ncon):
+            contact = self.data.contact[i]
+            if contact.geom1 == self._tip_geom:
+                sign = -1.0  # MuJoCo's normal points from geom1 to geom2: the pen is geom1
+            elif contact.geom2 == self._tip_geom:
+                sign = 1.0
+            else:
+                continue
+            mujoco.mj_contactForce(self.model, self.data, i, self._contact_force)
+            frame = contact.frame.reshape(3, 3)  # rows: normal, tangent 1, tangent 2
+            # The contact force acts on geom2 along +normal: flip it when the pen is geom1.
+            total += sign * (frame.T @ self._contact_force[:3])
+            normal += sign * frame[0] * max(self._contact_force[0], 0.0)
+        n = np.linalg.norm(normal)
+        if n < 1e-12:
+            return TipContact(total, np.zeros(3), bool(np.linalg.norm(total) > 0))
+        return TipContact(total, normal / n, True)
+
+    # --- objects --------------------------------------------------------------------------------------
+
+    def add_object(self, shape: str, size_m, pos_m, quat=None, rgba=None, collide: bool = True) -> ObjectHandle:
+        """Place a box, sphere, cylinder or capsule (full dimensions, see geom_size_from_dimensions)."""
+        handle = self.objects.add(shape, size_m, pos_m, quat, rgba, collide)
+        mujoco.mj_forward(self.model, self.data)
+        return handle
+
+    def move_object(self, handle: ObjectHandle, pos_m, quat=None) -> None:
+        """Move a placed object."""
+        self.objects.move(handle, pos_m, quat)
+        mujoco.mj_forward(self.model, self.data)
+
+    def remove_object(self, handle: ObjectHandle) -> None:
+        """Remove a placed object."""
+        self.objects.remove(handle)
+        if handle in self._obstacle_spheres:
+            self._obstacle_spheres.remove(handle)
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_obstacle_spheres(self, centres_m: np.ndarray, radii_m: np.ndarray,
+                             rgba=(0.85, 0.35, 0.2, 0.8)) -> list[ObjectHandle]:
+        """Replace the obstacle spheres (e.g. from a point cloud) with these; returns their handles."""
+        centres = np.asarray(centres_m, dtype=float).reshape(-1, 3)
+        radii = np.broadcast_to(np.asarray(radii_m, dtype=float), (len(centres),))
+        for handle in self._obstacle_spheres:
+            self.objects.remove(handle)
+        self._obstacle_spheres = [
+            self.objects.add("sphere", [2 * r], c, rgba=rgba) for c, r in zip(centres, radii, strict=True)
+        ]
+        mujoco.mj_forward(self.model, self.data)
+        return list(self._obstacle_spheres)
+
+    # --- rendering ------------------------------------------------------------------------------------
+
+    def render(self, camera: str = "d415", *, width: int | None = None, height: int | None = None,
+               rgb: bool = True, depth: bool = True, segmentation: bool = False) -> RenderedFrame:
+        """Render a camera of this world (size from the scene's camera config unless given)."""
+        cam = next((c for c in self.config.cameras if c.name == camera), None)
+        width = width or (cam.width_px if cam else 640)
+        height = height or (cam.height_px if cam else 480)
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = SceneRenderer(self.model, width, height)
+        return self._renderers[key].render(self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation)
+
+    def close(self) -> None:
+        """Free the renderers."""
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+    def __enter__(self) -> DigitalTwin:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

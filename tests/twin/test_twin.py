@@ -1,0 +1,144 @@
+"""DigitalTwin: commands, sensing at the pen tip, objects while running, sync, rendering."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from dualtwin.twin.twin import DigitalTwin
+
+
+@pytest.fixture
+def twin():
+    with DigitalTwin() as t:
+        yield t
+
+
+def solve_pen_down_ik(twin: DigitalTwin, target: np.ndarray) -> np.ndarray:
+    """Damped least squares on position and pen axis: an independent reference, not RMPflow."""
+    m = twin.model
+    data = mujoco.MjData(m)
+    data.qpos[:] = twin.data.qpos
+    site = m.site("pen_tip").id
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for _ in range(200):
+        mujoco.mj_kinematics(m, data)
+        mujoco.mj_comPos(m, data)
+        mujoco.mj_jacSite(m, data, jp, jr, site)
+        axis = data.site_xmat[site].reshape(3, 3)[:, 2]
+        err = np.concatenate([target - data.site_xpos[site], np.cross(axis, [0, 0, -1])])
+        jac = np.vstack([jp[:, :6], jr[:, :6]])
+        data.qpos[:6] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+    return data.qpos[:6].copy()
+
+
+def test_commanded_joints_are_reached(twin):
+    q = twin.joint_positions() + np.array([0.1, -0.1, 0.1, 0.05, -0.05, 0.2])
+    twin.command_joints(q)
+    twin.step(1500)
+    np.testing.assert_allclose(twin.joint_positions(), q, atol=2e-3)
+    assert np.all(np.abs(twin.joint_velocities()) < 1e-2)
+
+
+def test_contact_sensor_reads_zero_in_free_space(twin):
+    twin.command_joints(solve_pen_down_ik(twin, np.array([0.03, 0.02, 0.05])))
+    twin.step(1000)
+    contact = twin.tool_tip_contact()
+    assert not contact.in_contact
+    assert contact.force_n == 0.0
+
+
+def test_contact_sensor_reads_a_force_along_the_table_normal_when_the_pen_presses(twin):
+    forces = []
+    for depth in (0.001, 0.004):
+        twin.command_joints(solve_pen_down_ik(twin, np.array([0.03, 0.02, -depth])))
+        twin.step(1500)
+        contact = twin.tool_tip_contact()
+        assert contact.in_contact
+        np.testing.assert_allclose(contact.normal, [0, 0, 1], atol=1e-6)
+        # Mostly along +z: the table pushes the pen up; friction adds a little sideways.
+        assert contact.force_vector_n[2] > 0.9 * contact.force_n
+        forces.append(contact.normal_force_n)
+        # MuJoCo's own touch sensor at the tip agrees with the summed contacts.
+        assert np.isclose(twin.data.sensor("pen_tip_touch").data[0], contact.normal_force_n, rtol=0.02)
+    assert forces[1] > forces[0] > 0.5
+
+
+def test_objects_are_added_moved_and_removed_without_recompiling(twin):
+    model_before = twin.model
+    twin.command_joints(solve_pen_down_ik(twin, np.array([0.05, 0.0, 0.02])))
+    twin.step(800)
+    box = twin.add_object("box", [0.04, 0.04, 0.04], [0.05, 0.0, 0.005])
+    twin.step(50)
+    # The box sits where the pen is: the tip now touches it and is pushed.
+    assert twin.tool_tip_contact().in_contact
+    twin.move_object(box, [0.3, 0.2, 0.02])
+    twin.step(300)
+    assert not twin.tool_tip_contact().in_contact
+    twin.remove_object(box)
+    assert twin.objects.placed == []
+    assert twin.model is model_before
+    handles = twin.set_obstacle_spheres(np.array([[0.1, 0.1, 0.05], [0.12, 0.1, 0.05]]), 0.01)
+    assert len(handles) == 2 and len(twin.objects.placed) == 2
+    twin.set_obstacle_spheres(np.zeros((0, 3)), 0.01)
+    assert twin.objects.placed == []
+
+
+def test_object_slots_run_out_with_a_clear_error(twin):
+    for _ in range(twin.objects.capacity("capsule")):
+        twin.add_object("capsule", [0.02, 0.05], [0.3, 0.0, 0.05])
+    with pytest.raises(ValueError, match="no free capsule slot"):
+        twin.add_object("capsule", [0.02, 0.05], [0.3, 0.0, 0.05])
+    with pytest.raises(ValueError, match="diameter"):
+        twin.add_object("sphere", [0.02, 0.05], [0.3, 0.0, 0.05])
+
+
+def test_sync_joints_mirrors_a_measured_robot(twin):
+    q = np.array([0.3, -1.2, 1.1, -1.4, -1.6, 0.5])
+    twin.sync_joints(q, gripper=120)
+    np.testing.assert_allclose(twin.joint_positions(), q)
+    assert abs(twin.gripper_position() - 120) < 1e-6
+    twin.step(200)  # the servos hold the mirrored pose
+    np.testing.assert_allclose(twin.joint_positions(), q, atol=2e-3)
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        twin.sync_joints(np.array([0.0, np.nan, 0, 0, 0, 0]))
+
+
+def test_render_sizes_and_segmentation(twin):
+    frame = twin.render("d415", segmentation=True)
+    assert frame.rgb.shape == (480, 640, 3) and frame.rgb.dtype == np.uint8
+    assert frame.depth.shape == (480, 640) and frame.depth.dtype == np.float32
+    assert frame.segmentation.shape == (480, 640)
+    assert np.isclose(frame.intrinsics.fx, 240 / np.tan(np.radians(20)))
+    seen = set(np.unique(frame.segmentation))
+    assert twin.model.geom("sheet").id in seen
+    assert seen & set(twin.robot_geom_ids.tolist())
+    overview = twin.render("overview", depth=False)
+    assert overview.rgb.shape == (600, 800, 3) and overview.depth is None
+    with pytest.raises(ValueError, match="unknown camera"):
+        twin.render("nope")
+
+
+def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
+    frame = twin.render("d415")
+    k = frame.intrinsics
+    cam = twin.model.camera("d415").id
+    origin = twin.data.cam_xpos[cam]
+    rot = twin.data.cam_xmat[cam].reshape(3, 3)
+    rng = np.random.default_rng(1)
+    geom_id = np.zeros(1, np.int32)
+    checked = 0
+    for u, v in zip(rng.integers(0, 640, 300), rng.integers(0, 480, 300), strict=True):
+        # MuJoCo cameras look along −z with y up; image rows grow downwards.
+        ray_cam = np.array([(u + 0.5 - k.cx) / k.fx, -(v + 0.5 - k.cy) / k.fy, -1.0])
+        direction = rot @ (ray_cam / np.linalg.norm(ray_cam))
+        dist = mujoco.mj_ray(twin.model, twin.data, origin, direction, None, 1, -1, geom_id)
+        if dist < 0:
+            continue
+        z_expected = dist / np.linalg.norm(ray_cam)
+        # Skip pixels on depth edges, where a sub-pixel shift changes the depth by more than 1 mm.
+        patch = frame.depth[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+        if patch.max() - patch.min() > 0.004:
+            continue
+        assert abs(frame.depth[v, u] - z_expected) < 1e-3, (u, v, frame.depth[v, u], z_expected)
+        checked += 1
+    assert checked > 200
