@@ -91,12 +91,7 @@ class SceneRenderer:
         self._depth = np.empty((height, width), np.float32)
         self._seg_rgb = np.empty((height, width, 3), np.uint8)
 
-    @property
-    def option(self) -> mujoco.MjvOption:
-        """The visualisation options (e.g. `option.sitegroup[4] = 1` shows the collision spheres)."""
-        return self._option
-
-    def _update(self, data: mujoco.MjData, camera: str | int) -> None:
+    def _update(self, data: mujoco.MjData, camera: str | int, option: mujoco.MjvOption | None) -> None:
         cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(
             self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam_id < 0 or cam_id >= self.model.ncam:
@@ -104,7 +99,7 @@ class SceneRenderer:
             raise ValueError(f"unknown camera {camera!r}; this model has {names}")
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = cam_id
-        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
+        mujoco.mjv_updateScene(self.model, data, option or self._option, None, self._camera,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)
 
     def _metric_depth(self, raw: np.ndarray) -> np.ndarray:
@@ -121,10 +116,13 @@ class SceneRenderer:
         return depth.astype(np.float32)
 
     def render(self, data: mujoco.MjData, camera: str | int, *, rgb: bool = True, depth: bool = True,
-               segmentation: bool = False) -> RenderedFrame:
-        """Return the view of `camera` for the state in `data` (new arrays, safe to keep)."""
+               segmentation: bool = False, option: mujoco.MjvOption | None = None) -> RenderedFrame:
+        """Return the view of `camera` for the state in `data` (new arrays, safe to keep).
+
+        `option` picks what is drawn (e.g. `option.sitegroup[4] = 1` shows RMPflow's collision spheres).
+        """
         self._gl.make_current()
-        self._update(data, camera)
+        self._update(data, camera, option)
         rgb_out = depth_out = seg_out = None
         if rgb or depth:
             mujoco.mjr_render(self._rect, self._scene, self._context)

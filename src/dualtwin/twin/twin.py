@@ -72,6 +72,7 @@ class DigitalTwin:
         self.objects = ObjectSlots(m, self.data)
         self._obstacle_spheres: list[ObjectHandle] = []
         self._renderers: dict[tuple[int, int], SceneRenderer] = {}
+        self.render_option = mujoco.MjvOption()  # what renders show; sitegroup[4] = RMPflow's spheres
         robot_root = m.body("base_link").id
         self.robot_geom_ids = np.array(
             [g for g in range(m.ngeom) if self._is_descendant(m.geom_bodyid[g], robot_root)], dtype=int)
@@ -224,7 +225,8 @@ class DigitalTwin:
         key = (width, height)
         if key not in self._renderers:
             self._renderers[key] = SceneRenderer(self.model, width, height)
-        return self._renderers[key].render(self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation)
+        return self._renderers[key].render(self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation,
+                                           option=self.render_option)
 
     def close(self) -> None:
         """Free the renderers."""

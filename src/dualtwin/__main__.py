@@ -1,0 +1,5 @@
+"""`python -m dualtwin` runs the CLI."""
+
+from dualtwin.cli import main
+
+main()
