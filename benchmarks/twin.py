@@ -15,7 +15,6 @@ sys.path.insert(0, os.path.dirname(__file__))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from _common import print_table, write_results  # noqa: E402
-
 from dualtwin.twin.twin import DigitalTwin  # noqa: E402
 
 
@@ -65,12 +64,15 @@ def main() -> None:
         "segmentation_ms_640x480_mean": round(seg_ms, 2),
         "timestep_s": 0.001,
     }
-    print_table("DigitalTwin benchmark (UR3 + 2F-85 + pen, table, sheet, 84 object slots)", [
-        ("physics real-time factor at 1 kHz", f"{rtf:.1f}×", "≥ 5×"),
-        ("physics step", f"{step_us:.0f} µs", "< 200 µs"),
-        ("RGB + depth 640×480", f"{fps:.0f} fps", "≥ 30 fps"),
-        ("segmentation 640×480", f"{seg_ms:.1f} ms", ""),
-    ])
+    print_table(
+        "DigitalTwin benchmark (UR3 + 2F-85 + pen, table, sheet, 84 object slots)",
+        [
+            ("physics real-time factor at 1 kHz", f"{rtf:.1f}×", "≥ 5×"),
+            ("physics step", f"{step_us:.0f} µs", "< 200 µs"),
+            ("RGB + depth 640×480", f"{fps:.0f} fps", "≥ 30 fps"),
+            ("segmentation 640×480", f"{seg_ms:.1f} ms", ""),
+        ],
+    )
     print(f"wrote {write_results('twin', results)}")
 
 

@@ -7,10 +7,22 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dualtwin.errors import (  # noqa: E402
-    ConfigError, DeviceError, DualTwinError, LinkError, SafetyViolation,
+    ConfigError,
+    DeviceError,
+    DualTwinError,
+    LinkError,
+    SafetyViolation,
 )
 from dualtwin.spatial import Pose  # noqa: E402
 
 __version__ = "0.1.0"
 
-__all__ = ["ConfigError", "DeviceError", "DualTwinError", "LinkError", "Pose", "SafetyViolation", "__version__"]
+__all__ = [
+    "ConfigError",
+    "DeviceError",
+    "DualTwinError",
+    "LinkError",
+    "Pose",
+    "SafetyViolation",
+    "__version__",
+]

@@ -20,8 +20,12 @@ app = typer.Typer(
 
 SceneOption = Annotated[
     Path | None,
-    typer.Option("--scene", help="A TOML file overriding the default scene (table, sheet, spiral, cameras).",
-                 exists=True, dir_okay=False),
+    typer.Option(
+        "--scene",
+        help="A TOML file overriding the default scene (table, sheet, spiral, cameras).",
+        exists=True,
+        dir_okay=False,
+    ),
 ]
 
 
@@ -68,8 +72,12 @@ def snapshot(
 def demo(
     scene: SceneOption = None,
     speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 40.0,
-    duration_s: Annotated[float | None, typer.Option("--duration", help="Stop after this many simulated "
-                                                                         "seconds (default: the whole spiral).")] = None,
+    duration_s: Annotated[
+        float | None,
+        typer.Option(
+            "--duration", help="Stop after this many simulated seconds (default: the whole spiral)."
+        ),
+    ] = None,
 ) -> None:
     """Draw the printed spiral: DT1 runs RMPflow at 1 kHz and the simulated physical UR3 follows at 500 Hz.
 
@@ -82,7 +90,9 @@ def demo(
         trace = TraceConfig(speed_m_s=speed_mm_s / 1000, max_duration_s=duration_s)
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
-    typer.echo("DualTwin demo: DT1 (the operator's twin) draws the spiral; the physical UR3 follows its joints.")
+    typer.echo(
+        "DualTwin demo: DT1 (the operator's twin) draws the spiral; the physical UR3 follows its joints."
+    )
     summary = run_spiral_trace(scene_config, trace, report=typer.echo)
     typer.echo("")
     rows = summary.rows()

@@ -41,8 +41,9 @@ def check_gl_backend(backend: str) -> Check:
         return Check(f"rendering ({backend})", False, f"lib{library} not found", _gl_fix(backend))
     env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
     try:
-        out = subprocess.run([sys.executable, "-c", _PROBE_GL], env=env, capture_output=True, text=True,
-                             timeout=60)
+        out = subprocess.run(
+            [sys.executable, "-c", _PROBE_GL], env=env, capture_output=True, text=True, timeout=60
+        )
     except subprocess.TimeoutExpired:
         return Check(f"rendering ({backend})", False, "timed out creating a context", _gl_fix(backend))
     if out.returncode == 0:
@@ -73,12 +74,20 @@ def check_openhaptics() -> Check:
     except OSError:
         found = False
     if not found:
-        return Check("OpenHaptics SDK (Geomagic Touch)", False, "libHD.so not found",
-                     "install the OpenHaptics SDK for Linux from 3D Systems, or use a virtual stylus")
+        return Check(
+            "OpenHaptics SDK (Geomagic Touch)",
+            False,
+            "libHD.so not found",
+            "install the OpenHaptics SDK for Linux from 3D Systems, or use a virtual stylus",
+        )
     module, err = _import("pyOpenHaptics.hd")
     if module is None:
-        return Check("OpenHaptics SDK (Geomagic Touch)", False, f"libHD.so found; pyOpenHaptics: {err}",
-                     "pip install 'dualtwin[touch]'")
+        return Check(
+            "OpenHaptics SDK (Geomagic Touch)",
+            False,
+            f"libHD.so found; pyOpenHaptics: {err}",
+            "pip install 'dualtwin[touch]'",
+        )
     return Check("OpenHaptics SDK (Geomagic Touch)", True, f"libHD.so at {path or 'libHD.so'}")
 
 
@@ -90,10 +99,16 @@ def check_realsense() -> Check:
     try:
         devices = [d.get_info(rs.camera_info.name) for d in rs.context().query_devices()]
     except Exception as exc:  # librealsense raises its own error type
-        return Check("RealSense (pyrealsense2)", False, f"cannot query devices: {exc}"[:120],
-                     "check the USB 3 connection and udev rules (librealsense's setup_udev_rules.sh)")
+        return Check(
+            "RealSense (pyrealsense2)",
+            False,
+            f"cannot query devices: {exc}"[:120],
+            "check the USB 3 connection and udev rules (librealsense's setup_udev_rules.sh)",
+        )
     if not devices:
-        return Check("RealSense (pyrealsense2)", True, "library present, no device connected (recordings still play)")
+        return Check(
+            "RealSense (pyrealsense2)", True, "library present, no device connected (recordings still play)"
+        )
     return Check("RealSense (pyrealsense2)", True, ", ".join(devices))
 
 
@@ -110,8 +125,11 @@ def check_onnxruntime() -> Check:
     ort, err = _import("onnxruntime")
     if ort is None:
         return Check("onnxruntime (known-object detector)", False, err, "pip install onnxruntime")
-    return Check("onnxruntime (known-object detector)", True,
-                 f"version {ort.__version__}, providers {', '.join(ort.get_available_providers())}")
+    return Check(
+        "onnxruntime (known-object detector)",
+        True,
+        f"version {ort.__version__}, providers {', '.join(ort.get_available_providers())}",
+    )
 
 
 def run_checks() -> list[Check]:
@@ -138,6 +156,9 @@ def format_report(checks: list[Check]) -> str:
         if not c.ok and c.fix:
             lines.append(f"  {'':3} {'':<{width}}  → {c.fix}")
     render_ok = any(c.ok for c in checks if c.name.startswith("rendering"))
-    lines += ["", "Without hardware, `dualtwin demo` needs only rendering "
-              + ("(available)." if render_ok else "(missing: see above).")]
+    lines += [
+        "",
+        "Without hardware, `dualtwin demo` needs only rendering "
+        + ("(available)." if render_ok else "(missing: see above)."),
+    ]
     return "\n".join(lines)

@@ -139,7 +139,9 @@ class Pose:
 
     def compose(self, other: Pose) -> Pose:
         """Return self ∘ other: other expressed in self's parent frame."""
-        return Pose(self.position + self.rotation @ other.position, quat_multiply(self.quaternion, other.quaternion))
+        return Pose(
+            self.position + self.rotation @ other.position, quat_multiply(self.quaternion, other.quaternion)
+        )
 
     def inverse(self) -> Pose:
         """Return the inverse transform."""

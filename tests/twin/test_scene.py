@@ -38,7 +38,9 @@ def test_printed_path_has_the_configured_width():
 
 
 def test_scene_config_from_dict_overrides_nested_fields_and_rejects_typos():
-    config = from_dict(SceneConfig, {"sheet": {"spiral": {"path_width_m": 0.008}}, "table": {"height_m": 0.8}})
+    config = from_dict(
+        SceneConfig, {"sheet": {"spiral": {"path_width_m": 0.008}}, "table": {"height_m": 0.8}}
+    )
     assert config.sheet.spiral.path_width_m == 0.008
     assert config.table.height_m == 0.8
     with pytest.raises(ConfigError, match="unknown key.*path_widht_m"):

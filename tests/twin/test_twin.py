@@ -136,7 +136,7 @@ def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
             continue
         z_expected = dist / np.linalg.norm(ray_cam)
         # Skip pixels on depth edges, where a sub-pixel shift changes the depth by more than 1 mm.
-        patch = frame.depth[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+        patch = frame.depth[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
         if patch.max() - patch.min() > 0.004:
             continue
         assert abs(frame.depth[v, u] - z_expected) < 1e-3, (u, v, frame.depth[v, u], z_expected)

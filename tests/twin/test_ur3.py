@@ -39,7 +39,9 @@ def test_mujoco_flange_pose_equals_dh_forward_kinematics(model):
 def test_zero_pose_reach_is_the_sum_of_the_link_lengths(model):
     t = dh_forward_kinematics(np.zeros(6))
     # a2 + a3 along −x, d4 across, d1 − d5 up (UR3 DH).
-    np.testing.assert_allclose(t[:3, 3], [-0.24365 - 0.21325, -(0.11235 + 0.0819), 0.1519 - 0.08535], atol=1e-12)
+    np.testing.assert_allclose(
+        t[:3, 3], [-0.24365 - 0.21325, -(0.11235 + 0.0819), 0.1519 - 0.08535], atol=1e-12
+    )
 
 
 def test_joint_limits_are_ur_limits_in_radians(model):

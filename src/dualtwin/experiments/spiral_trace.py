@@ -38,8 +38,10 @@ class TraceConfig:
         if not 0.001 <= self.speed_m_s <= 0.25:
             raise ValueError(f"speed_m_s must be in [0.001, 0.25] m/s, got {self.speed_m_s}")
         if self.control_rate_hz % self.servo_rate_hz:
-            raise ValueError(f"control_rate_hz ({self.control_rate_hz}) must be a multiple of servo_rate_hz "
-                             f"({self.servo_rate_hz})")
+            raise ValueError(
+                f"control_rate_hz ({self.control_rate_hz}) must be a multiple of servo_rate_hz "
+                f"({self.servo_rate_hz})"
+            )
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,15 @@ class TraceSummary:
     def rows(self) -> list[tuple[str, str]]:
         """Return (label, value) pairs for a table."""
         return [
-            ("simulated time", f"{self.simulated_s:.1f} s (wall {self.wall_s:.1f} s, "
-                               f"{self.simulated_s / max(self.wall_s, 1e-9):.1f}× real time)"),
-            ("DT1 tip vs target on paper (RMS / max)", f"{self.dt1_tracking_rms_mm:.2f} / {self.dt1_tracking_max_mm:.2f} mm"),
+            (
+                "simulated time",
+                f"{self.simulated_s:.1f} s (wall {self.wall_s:.1f} s, "
+                f"{self.simulated_s / max(self.wall_s, 1e-9):.1f}× real time)",
+            ),
+            (
+                "DT1 tip vs target on paper (RMS / max)",
+                f"{self.dt1_tracking_rms_mm:.2f} / {self.dt1_tracking_max_mm:.2f} mm",
+            ),
             ("physical tip vs DT1 tip (RMS)", f"{self.robot_vs_dt1_rms_mm:.2f} mm"),
             ("ink dots on the paper", f"{self.ink_points}"),
             ("ink off the centre line (RMS)", f"{self.ink_off_centre_rms_mm:.2f} mm"),
@@ -82,8 +90,11 @@ def spiral_target_path(scene: SceneConfig, speed_m_s: float, dt_s: float) -> np.
     return np.column_stack([xy, np.full(len(xy), -PRESS_DEPTH_M)])
 
 
-def run_spiral_trace(scene: SceneConfig | None = None, trace: TraceConfig | None = None,
-                     report: Callable[[str], None] | None = None) -> TraceSummary:
+def run_spiral_trace(
+    scene: SceneConfig | None = None,
+    trace: TraceConfig | None = None,
+    report: Callable[[str], None] | None = None,
+) -> TraceSummary:
     """Draw the spiral with DT1 and the physical robot; report progress lines through `report`."""
     scene = scene or SceneConfig()
     trace = trace or TraceConfig()
@@ -101,10 +112,12 @@ def run_spiral_trace(scene: SceneConfig | None = None, trace: TraceConfig | None
     n_approach = int(trace.approach_s / dt)
     above = start + [0, 0, LIFT_HEIGHT_M + PRESS_DEPTH_M]
     # Approach: glide above the spiral's start, then lower the pen onto the paper; then draw.
-    approach = np.concatenate([
-        home_tip + (above - home_tip) * _smoothstep(np.linspace(0, 1, n_approach))[:, None],
-        above + (start - above) * _smoothstep(np.linspace(0, 1, n_approach // 2))[:, None],
-    ])
+    approach = np.concatenate(
+        [
+            home_tip + (above - home_tip) * _smoothstep(np.linspace(0, 1, n_approach))[:, None],
+            above + (start - above) * _smoothstep(np.linspace(0, 1, n_approach // 2))[:, None],
+        ]
+    )
     targets = np.concatenate([approach, path])
     drawing_from = len(approach)
     if trace.max_duration_s is not None:
@@ -131,10 +144,14 @@ def run_spiral_trace(scene: SceneConfig | None = None, trace: TraceConfig | None
             gaps.append(np.linalg.norm(robot.ground_truth.tool_tip_pose().position - tip))
         sim_t = (k + 1) * dt
         if report is not None and sim_t >= next_report:
-            phase = "approach" if k < drawing_from else f"drawing {100 * (k - drawing_from) / len(path):3.0f} %"
+            phase = (
+                "approach" if k < drawing_from else f"drawing {100 * (k - drawing_from) / len(path):3.0f} %"
+            )
             err = f"{1000 * errors[-1]:5.2f} mm" if errors else "   —    "
-            report(f"t={sim_t:5.1f} s  {phase:<14} tip=({tip[0]:+.3f}, {tip[1]:+.3f}, {tip[2]:+.4f}) m  "
-                   f"error {err}  pen force {twin.tool_tip_contact().force_n:4.2f} N")
+            report(
+                f"t={sim_t:5.1f} s  {phase:<14} tip=({tip[0]:+.3f}, {tip[1]:+.3f}, {tip[2]:+.4f}) m  "
+                f"error {err}  pen force {twin.tool_tip_contact().force_n:4.2f} N"
+            )
             next_report += trace.report_every_s
     wall = time.perf_counter() - wall0
     marks = robot.ground_truth.marks_xy()

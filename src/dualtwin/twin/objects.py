@@ -31,12 +31,13 @@ def geom_size_from_dimensions(shape: str, size_m: tuple[float, ...] | np.ndarray
     capsule [diameter, length] (the capsule's length without its caps)."""
     size = np.asarray(size_m, dtype=float).reshape(-1)
     expected = {"sphere": 1, "box": 3, "cylinder": 2, "capsule": 2}
+    layout = {"sphere": "[diameter]", "box": "[x, y, z]"}.get(shape, "[diameter, length]")
     if shape not in expected:
         raise ValueError(f"unknown shape {shape!r}; use one of {sorted(expected)}")
     if size.shape != (expected[shape],) or not np.all(np.isfinite(size)) or np.any(size <= 0):
         raise ValueError(
             f"{shape} size must be {expected[shape]} positive number(s) in metres "
-            f"({'[diameter]' if shape == 'sphere' else '[x, y, z]' if shape == 'box' else '[diameter, length]'}), "
+            f"{layout}, "
             f"got {size_m!r}"
         )
     if shape == "sphere":

@@ -41,7 +41,9 @@ class CameraIntrinsics:
 
 def camera_intrinsics(model: mujoco.MjModel, camera: str | int, width: int, height: int) -> CameraIntrinsics:
     """Return the intrinsics MuJoCo renders with for a camera at width × height (square pixels)."""
-    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    cam_id = (
+        camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    )
     fovy = np.radians(model.cam_fovy[cam_id])
     f = 0.5 * height / np.tan(fovy / 2)
     return CameraIntrinsics(width, height, f, f, width / 2.0, height / 2.0)
@@ -92,15 +94,25 @@ class SceneRenderer:
         self._seg_rgb = np.empty((height, width, 3), np.uint8)
 
     def _update(self, data: mujoco.MjData, camera: str | int, option: mujoco.MjvOption | None) -> None:
-        cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(
-            self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        cam_id = (
+            camera
+            if isinstance(camera, int)
+            else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        )
         if cam_id < 0 or cam_id >= self.model.ncam:
             names = [self.model.camera(i).name for i in range(self.model.ncam)]
             raise ValueError(f"unknown camera {camera!r}; this model has {names}")
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = cam_id
-        mujoco.mjv_updateScene(self.model, data, option or self._option, None, self._camera,
-                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        mujoco.mjv_updateScene(
+            self.model,
+            data,
+            option or self._option,
+            None,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
 
     def _metric_depth(self, raw: np.ndarray) -> np.ndarray:
         # Reverse-Z perspective projection (as mujoco.Renderer undoes it), in float64 for precision.
@@ -115,8 +127,16 @@ class SceneRenderer:
         depth[raw <= 0] = 0.0  # nothing hit: report 0, like a depth camera's invalid pixel
         return depth.astype(np.float32)
 
-    def render(self, data: mujoco.MjData, camera: str | int, *, rgb: bool = True, depth: bool = True,
-               segmentation: bool = False, option: mujoco.MjvOption | None = None) -> RenderedFrame:
+    def render(
+        self,
+        data: mujoco.MjData,
+        camera: str | int,
+        *,
+        rgb: bool = True,
+        depth: bool = True,
+        segmentation: bool = False,
+        option: mujoco.MjvOption | None = None,
+    ) -> RenderedFrame:
         """Return the view of `camera` for the state in `data` (new arrays, safe to keep).
 
         `option` picks what is drawn (e.g. `option.sitegroup[4] = 1` shows RMPflow's collision spheres).
@@ -126,16 +146,21 @@ class SceneRenderer:
         rgb_out = depth_out = seg_out = None
         if rgb or depth:
             mujoco.mjr_render(self._rect, self._scene, self._context)
-            mujoco.mjr_readPixels(self._rgb if rgb else None, self._depth if depth else None,
-                                  self._rect, self._context)
+            mujoco.mjr_readPixels(
+                self._rgb if rgb else None, self._depth if depth else None, self._rect, self._context
+            )
             if rgb:
                 rgb_out = np.flipud(self._rgb).copy()
             if depth:
                 depth_out = np.flipud(self._metric_depth(self._depth)).copy()
         if segmentation:
             seg_out = self._segmentation()
-        return RenderedFrame(rgb_out, depth_out, seg_out,
-                             camera_intrinsics(self.model, self._camera.fixedcamid, self.width, self.height))
+        return RenderedFrame(
+            rgb_out,
+            depth_out,
+            seg_out,
+            camera_intrinsics(self.model, self._camera.fixedcamid, self.width, self.height),
+        )
 
     def _segmentation(self) -> np.ndarray:
         flags = self._scene.flags
@@ -147,8 +172,11 @@ class SceneRenderer:
             mujoco.mjr_readPixels(self._seg_rgb, None, self._rect, self._context)
         finally:
             np.copyto(flags, saved)
-        ids = (self._seg_rgb[..., 0].astype(np.int32) | (self._seg_rgb[..., 1].astype(np.int32) << 8)
-               | (self._seg_rgb[..., 2].astype(np.int32) << 16))
+        ids = (
+            self._seg_rgb[..., 0].astype(np.int32)
+            | (self._seg_rgb[..., 1].astype(np.int32) << 8)
+            | (self._seg_rgb[..., 2].astype(np.int32) << 16)
+        )
         lookup = np.full(self._scene.ngeom + 1, -1, np.int32)
         for i in range(self._scene.ngeom):
             g = self._scene.geoms[i]

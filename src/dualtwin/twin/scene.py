@@ -180,8 +180,9 @@ def _add_lights_and_look(spec: mujoco.MjSpec) -> None:
     sky.rgb2 = [0.16, 0.18, 0.21]
 
 
-def build_scene_spec(config: SceneConfig, variant: WorldVariant = WorldVariant()) -> mujoco.MjSpec:
+def build_scene_spec(config: SceneConfig, variant: WorldVariant | None = None) -> mujoco.MjSpec:
     """Return the MjSpec of the world described by config (compile it with `.compile()`)."""
+    variant = variant or WorldVariant()
     spec = mujoco.MjSpec()
     spec.modelname = "dualtwin_cell"
     spec.compiler.degree = False  # every angle in this code is in radians (MJCF's default is degrees)
@@ -196,8 +197,10 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant = WorldVariant()
 
     mount = spec.worldbody.add_body()
     mount.name = "robot_mount"
-    base_pose = Pose(np.array(config.robot.base_pos_m),
-                     quat_from_axis_angle([0, 0, 1], np.radians(config.robot.base_yaw_deg)))
+    base_pose = Pose(
+        np.array(config.robot.base_pos_m),
+        quat_from_axis_angle([0, 0, 1], np.radians(config.robot.base_yaw_deg)),
+    )
     if variant.base_offset is not None:
         base_pose = variant.base_offset.compose(base_pose)
     mount.pos = base_pose.position
@@ -220,7 +223,6 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant = WorldVariant()
     return spec
 
 
-def build_scene(config: SceneConfig | None = None, variant: WorldVariant = WorldVariant()) -> mujoco.MjModel:
+def build_scene(config: SceneConfig | None = None, variant: WorldVariant | None = None) -> mujoco.MjModel:
     """Return the compiled MjModel of the world described by config."""
     return build_scene_spec(config or SceneConfig(), variant).compile()
-

@@ -26,8 +26,9 @@ class TableConfig:
     height_m: float = 0.75
 
     def __post_init__(self) -> None:
-        _check_positive("table", x=self.size_m[0], y=self.size_m[1], thickness_m=self.thickness_m,
-                        height_m=self.height_m)
+        _check_positive(
+            "table", x=self.size_m[0], y=self.size_m[1], thickness_m=self.thickness_m, height_m=self.height_m
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,7 +73,9 @@ class CameraConfig:
         if not 1 <= self.fovy_deg <= 170:
             raise ValueError(f"camera {self.name!r}: fovy_deg must be in [1, 170], got {self.fovy_deg}")
         if self.width_px < 8 or self.height_px < 8 or self.width_px > 4096 or self.height_px > 4096:
-            raise ValueError(f"camera {self.name!r}: size must be 8–4096 px, got {self.width_px}×{self.height_px}")
+            raise ValueError(
+                f"camera {self.name!r}: size must be 8–4096 px, got {self.width_px}×{self.height_px}"
+            )
         if tuple(self.pos_m) == tuple(self.look_at_m):
             raise ValueError(f"camera {self.name!r}: pos_m and look_at_m are the same point")
 
@@ -84,14 +87,21 @@ D415_VGA_FOVY_DEG = 40.0
 
 def default_d415() -> CameraConfig:
     """Return the D415 on its mount: at the far corner of the table, looking down at the sheet at ~45°."""
-    return CameraConfig(name="d415", pos_m=(0.50, 0.28, 0.58), look_at_m=(-0.04, 0.0, 0.0),
-                        fovy_deg=D415_VGA_FOVY_DEG)
+    return CameraConfig(
+        name="d415", pos_m=(0.50, 0.28, 0.58), look_at_m=(-0.04, 0.0, 0.0), fovy_deg=D415_VGA_FOVY_DEG
+    )
 
 
 def default_overview() -> CameraConfig:
     """Return a wide camera that shows the whole cell, for snapshots."""
-    return CameraConfig(name="overview", pos_m=(0.75, -0.85, 0.75), look_at_m=(-0.12, 0.0, 0.12), fovy_deg=45.0,
-                        width_px=800, height_px=600)
+    return CameraConfig(
+        name="overview",
+        pos_m=(0.75, -0.85, 0.75),
+        look_at_m=(-0.12, 0.0, 0.12),
+        fovy_deg=45.0,
+        width_px=800,
+        height_px=600,
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -120,7 +130,14 @@ class SceneConfig:
     cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (default_d415(), default_overview()))
     object_slots: ObjectSlotsConfig = field(default_factory=ObjectSlotsConfig)
     # Home: pen tip 10 cm above the sheet centre, pointing straight down.
-    home_joints_rad: tuple[float, float, float, float, float, float] = (-0.3839, -1.6454, 1.7912, -1.7165, -1.5708, -0.3838)
+    home_joints_rad: tuple[float, float, float, float, float, float] = (
+        -0.3839,
+        -1.6454,
+        1.7912,
+        -1.7165,
+        -1.5708,
+        -0.3838,
+    )
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.timestep_s <= 0.01:

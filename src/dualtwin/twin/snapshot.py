@@ -37,8 +37,13 @@ def _caption(image: np.ndarray, text: str) -> Image.Image:
     return picture
 
 
-def render_snapshot(out_path: str | Path, config: SceneConfig | None = None, *, show_spheres: bool = False,
-                    joints_rad: np.ndarray | None = None) -> Path:
+def render_snapshot(
+    out_path: str | Path,
+    config: SceneConfig | None = None,
+    *,
+    show_spheres: bool = False,
+    joints_rad: np.ndarray | None = None,
+) -> Path:
     """Render the D415 colour and depth views and the overview at home (or joints_rad); return the path."""
     out_path = Path(out_path)
     if out_path.suffix.lower() != ".png":
@@ -52,8 +57,10 @@ def render_snapshot(out_path: str | Path, config: SceneConfig | None = None, *, 
     k = d415.intrinsics
     panels = [
         _caption(d415.rgb, f"D415 colour {k.width}x{k.height}, fx={k.fx:.0f} px"),
-        _caption(colorize_depth(d415.depth), f"D415 depth {d415.depth[d415.depth > 0].min():.2f}-"
-                                             f"{d415.depth.max():.2f} m"),
+        _caption(
+            colorize_depth(d415.depth),
+            f"D415 depth {d415.depth[d415.depth > 0].min():.2f}-{d415.depth.max():.2f} m",
+        ),
         _caption(overview.rgb, "overview"),
     ]
     height = max(p.height for p in panels)

@@ -25,7 +25,8 @@ class SpiralConfig:
             raise ValueError(f"spiral.start_radius_m must be ≥ 0, got {self.start_radius_m}")
         if not 0 < self.path_width_m < self.pitch_m:
             raise ValueError(
-                f"spiral.path_width_m must be positive and below pitch_m ({self.pitch_m}), got {self.path_width_m}"
+                f"spiral.path_width_m must be positive and below pitch_m ({self.pitch_m}), "
+                f"got {self.path_width_m}"
             )
 
     @property
@@ -49,7 +50,7 @@ def spiral_points(spiral: SpiralConfig, spacing_m: float = 0.001) -> np.ndarray:
 
 
 def distance_to_spiral(spiral: SpiralConfig, xy: np.ndarray) -> np.ndarray:
-    """Return the distance of each point (…×2, spiral frame) to the centre line, ≈ exact for pitch ≪ radius."""
+    """Return each point's (…×2, spiral frame) distance to the centre line; ≈ exact for pitch ≪ radius."""
     xy = np.asarray(xy, dtype=float)
     r = np.hypot(xy[..., 0], xy[..., 1])
     phi = np.mod(np.arctan2(xy[..., 1], xy[..., 0]), 2 * np.pi)

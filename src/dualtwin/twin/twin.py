@@ -44,18 +44,21 @@ class TipContact:
 def _check_joints(q, what: str) -> np.ndarray:
     q = np.asarray(q, dtype=float).reshape(-1)
     if q.shape != (N_ARM_JOINTS,) or not np.all(np.isfinite(q)):
-        raise ValueError(f"{what} must be {N_ARM_JOINTS} finite numbers in the order {JOINT_NAMES}, got {q!r}")
+        raise ValueError(
+            f"{what} must be {N_ARM_JOINTS} finite numbers in the order {JOINT_NAMES}, got {q!r}"
+        )
     return q
 
 
 class DigitalTwin:
     """A UR3 cell in MuJoCo: physics at the scene's timestep, position-servoed joints, a pen-tip sensor."""
 
-    def __init__(self, config: SceneConfig | None = None, *, variant: WorldVariant = WorldVariant(),
-                 name: str = "twin"):
+    def __init__(
+        self, config: SceneConfig | None = None, *, variant: WorldVariant | None = None, name: str = "twin"
+    ):
         self.config = config or SceneConfig()
         self.name = name
-        self.model = build_scene(self.config, variant)
+        self.model = build_scene(self.config, variant or WorldVariant())
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._arm_qpos = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
@@ -75,7 +78,8 @@ class DigitalTwin:
         self.render_option = mujoco.MjvOption()  # what renders show; sitegroup[4] = RMPflow's spheres
         robot_root = m.body("base_link").id
         self.robot_geom_ids = np.array(
-            [g for g in range(m.ngeom) if self._is_descendant(m.geom_bodyid[g], robot_root)], dtype=int)
+            [g for g in range(m.ngeom) if self._is_descendant(m.geom_bodyid[g], robot_root)], dtype=int
+        )
         self.reset()
 
     def _is_descendant(self, body: int, root: int) -> bool:
@@ -139,13 +143,16 @@ class DigitalTwin:
         """The jaw position on the command scale, 0 open … 255 closed."""
         return float(self.data.qpos[self._jaw_qpos[0]] * self._gripper_gear)
 
-    def sync_joints(self, q_rad: np.ndarray, qd_rad_s: np.ndarray | None = None,
-                    gripper: float | None = None) -> None:
+    def sync_joints(
+        self, q_rad: np.ndarray, qd_rad_s: np.ndarray | None = None, gripper: float | None = None
+    ) -> None:
         """Mirror a measured robot: set joints (and velocities, jaws) directly and recompute the world."""
         q = _check_joints(q_rad, "synced joints")
         self.data.qpos[self._arm_qpos] = q
         self.data.ctrl[:N_ARM_JOINTS] = q
-        self.data.qvel[self._arm_dof] = 0.0 if qd_rad_s is None else _check_joints(qd_rad_s, "synced velocities")
+        self.data.qvel[self._arm_dof] = (
+            0.0 if qd_rad_s is None else _check_joints(qd_rad_s, "synced velocities")
+        )
         if gripper is not None:
             self.command_gripper(gripper)
             jaw = min(gripper / self._gripper_gear, self._jaw_max)
@@ -156,8 +163,10 @@ class DigitalTwin:
 
     def tool_tip_pose(self) -> Pose:
         """Pose of the pen tip in the world (table) frame; its z axis points out of the pen."""
-        return Pose(self.data.site_xpos[self._tip_site].copy(),
-                    matrix_to_quat(self.data.site_xmat[self._tip_site].reshape(3, 3)))
+        return Pose(
+            self.data.site_xpos[self._tip_site].copy(),
+            matrix_to_quat(self.data.site_xmat[self._tip_site].reshape(3, 3)),
+        )
 
     def tool_tip_contact(self) -> TipContact:
         """Sum the contacts on the pen tip from the last step: force on the pen and the mean normal."""
@@ -183,7 +192,9 @@ class DigitalTwin:
 
     # --- objects --------------------------------------------------------------------------------------
 
-    def add_object(self, shape: str, size_m, pos_m, quat=None, rgba=None, collide: bool = True) -> ObjectHandle:
+    def add_object(
+        self, shape: str, size_m, pos_m, quat=None, rgba=None, collide: bool = True
+    ) -> ObjectHandle:
         """Place a box, sphere, cylinder or capsule (full dimensions, see geom_size_from_dimensions)."""
         handle = self.objects.add(shape, size_m, pos_m, quat, rgba, collide)
         mujoco.mj_forward(self.model, self.data)
@@ -201,8 +212,9 @@ class DigitalTwin:
             self._obstacle_spheres.remove(handle)
         mujoco.mj_forward(self.model, self.data)
 
-    def set_obstacle_spheres(self, centres_m: np.ndarray, radii_m: np.ndarray,
-                             rgba=(0.85, 0.35, 0.2, 0.8)) -> list[ObjectHandle]:
+    def set_obstacle_spheres(
+        self, centres_m: np.ndarray, radii_m: np.ndarray, rgba=(0.85, 0.35, 0.2, 0.8)
+    ) -> list[ObjectHandle]:
         """Replace the obstacle spheres (e.g. from a point cloud) with these; returns their handles."""
         centres = np.asarray(centres_m, dtype=float).reshape(-1, 3)
         radii = np.broadcast_to(np.asarray(radii_m, dtype=float), (len(centres),))
@@ -216,8 +228,16 @@ class DigitalTwin:
 
     # --- rendering ------------------------------------------------------------------------------------
 
-    def render(self, camera: str = "d415", *, width: int | None = None, height: int | None = None,
-               rgb: bool = True, depth: bool = True, segmentation: bool = False) -> RenderedFrame:
+    def render(
+        self,
+        camera: str = "d415",
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        rgb: bool = True,
+        depth: bool = True,
+        segmentation: bool = False,
+    ) -> RenderedFrame:
         """Render a camera of this world (size from the scene's camera config unless given)."""
         cam = next((c for c in self.config.cameras if c.name == camera), None)
         width = width or (cam.width_px if cam else 640)
@@ -225,8 +245,9 @@ class DigitalTwin:
         key = (width, height)
         if key not in self._renderers:
             self._renderers[key] = SceneRenderer(self.model, width, height)
-        return self._renderers[key].render(self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation,
-                                           option=self.render_option)
+        return self._renderers[key].render(
+            self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation, option=self.render_option
+        )
 
     def close(self) -> None:
         """Free the renderers."""

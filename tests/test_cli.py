@@ -1,0 +1,61 @@
+"""The `dualtwin` command as a user runs it: help, doctor, snapshot, bad scene files."""
+
+import subprocess
+import sys
+
+import numpy as np
+from PIL import Image
+from typer.testing import CliRunner
+
+from dualtwin.cli import app
+
+runner = CliRunner()
+
+
+def test_help_lists_the_commands():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("demo", "snapshot", "doctor"):
+        assert command in result.output
+
+
+def test_doctor_finds_egl_rendering_and_says_what_to_do_about_missing_extras():
+    result = subprocess.run(
+        [sys.executable, "-m", "dualtwin", "doctor"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert "ok  rendering (egl)" in result.stdout
+    for name in ("OpenHaptics", "RealSense", "ur_rtde", "zenoh", "onnxruntime"):
+        assert name in result.stdout
+    # Every missing piece comes with an instruction.
+    lines = result.stdout.splitlines()
+    for i, line in enumerate(lines):
+        if line.strip().startswith("--"):
+            assert "→" in lines[i + 1]
+
+
+def test_snapshot_writes_the_d415_colour_depth_and_overview_panels(tmp_path):
+    out = tmp_path / "shot.png"
+    result = runner.invoke(app, ["snapshot", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    image = np.asarray(Image.open(out))
+    assert image.shape == (600, 640 + 640 + 800, 3)
+    # The panels are not blank: the scene has structure in each.
+    for x0, x1 in ((0, 640), (640, 1280), (1280, 2080)):
+        assert image[:, x0:x1].std() > 20
+
+
+def test_snapshot_rejects_a_scene_file_with_a_typo_naming_the_key(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text("[sheet.spiral]\npath_widht_m = 0.004\n")
+    result = runner.invoke(app, ["snapshot", "--scene", str(scene), "--out", str(tmp_path / "x.png")])
+    assert result.exit_code == 2
+    assert "path_widht_m" in result.output and "valid keys" in result.output
+
+
+def test_snapshot_rejects_a_malformed_toml_with_its_line(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text("[table]\nheight_m = = 0.8\n")
+    result = runner.invoke(app, ["snapshot", "--scene", str(scene), "--out", str(tmp_path / "x.png")])
+    assert result.exit_code == 2
+    assert "line 2" in result.output
