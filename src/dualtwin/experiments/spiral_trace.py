@@ -14,12 +14,14 @@ import numpy as np
 
 from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
+from dualtwin.twin.scene import SHEET_THICKNESS_M
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.spiral import distance_to_spiral, spiral_points
 from dualtwin.twin.twin import DigitalTwin
 
-# Commanding the tip this far below the paper keeps the pen on it with a light force.
-PRESS_DEPTH_M = 0.0008
+# Commanding the tip this far into the paper keeps the pen on it with a light force (the twin's arm
+# is stiff: about 20 N per millimetre at the tip).
+PRESS_DEPTH_M = 0.0002
 LIFT_HEIGHT_M = 0.02
 
 
@@ -87,7 +89,7 @@ def spiral_target_path(scene: SceneConfig, speed_m_s: float, dt_s: float) -> np.
     yaw = np.radians(sheet.yaw_deg)
     rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     xy = local @ rot.T + np.array(sheet.centre_m)
-    return np.column_stack([xy, np.full(len(xy), -PRESS_DEPTH_M)])
+    return np.column_stack([xy, np.full(len(xy), SHEET_THICKNESS_M - PRESS_DEPTH_M)])
 
 
 def run_spiral_trace(
@@ -154,7 +156,7 @@ def run_spiral_trace(
             )
             next_report += trace.report_every_s
     wall = time.perf_counter() - wall0
-    marks = robot.ground_truth.marks_xy()
+    marks = robot.ground_truth.marks().position_m[:, :2]
     robot.close()
     twin.close()
     return _summarise(scene, targets, dt, wall, errors, gaps, forces, step_us, marks)

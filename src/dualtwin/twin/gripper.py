@@ -101,12 +101,34 @@ def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -
     pen.name = "pen"
     pen.gravcomp = 1.0
     r = PEN_DIAMETER_M / 2
-    _geom(pen, cyl, [r], None, _PEN_BODY, 0.8 * PEN_MASS_KG, name="pen_body",
-          fromto=[0, 0, 0.07, 0, 0, PEN_TIP_M - 0.014])
-    _geom(pen, cyl, [0.003], None, _PEN_TIP, 0.15 * PEN_MASS_KG,
-          fromto=[0, 0, PEN_TIP_M - 0.0145, 0, 0, PEN_TIP_M - PEN_TIP_RADIUS_M])
-    tip = _geom(pen, sph, [PEN_TIP_RADIUS_M], [0, 0, PEN_TIP_M - PEN_TIP_RADIUS_M], _PEN_TIP,
-                0.05 * PEN_MASS_KG, name="pen_tip_geom")
+    _geom(
+        pen,
+        cyl,
+        [r],
+        None,
+        _PEN_BODY,
+        0.8 * PEN_MASS_KG,
+        name="pen_body",
+        fromto=[0, 0, 0.07, 0, 0, PEN_TIP_M - 0.014],
+    )
+    _geom(
+        pen,
+        cyl,
+        [0.003],
+        None,
+        _PEN_TIP,
+        0.15 * PEN_MASS_KG,
+        fromto=[0, 0, PEN_TIP_M - 0.0145, 0, 0, PEN_TIP_M - PEN_TIP_RADIUS_M],
+    )
+    tip = _geom(
+        pen,
+        sph,
+        [PEN_TIP_RADIUS_M],
+        [0, 0, PEN_TIP_M - PEN_TIP_RADIUS_M],
+        _PEN_TIP,
+        0.05 * PEN_MASS_KG,
+        name="pen_tip_geom",
+    )
     tip.condim = 3
     tip.priority = 1
     tip.friction = [0.3, 0.005, 0.0001]  # felt tip on paper: it slides

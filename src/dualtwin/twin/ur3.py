@@ -20,7 +20,14 @@ UR3_DH_A_M = (0.0, -0.24365, -0.21325, 0.0, 0.0, 0.0)
 UR3_DH_ALPHA_RAD = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
 
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-LINK_NAMES = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")
+LINK_NAMES = (
+    "shoulder_link",
+    "upper_arm_link",
+    "forearm_link",
+    "wrist_1_link",
+    "wrist_2_link",
+    "wrist_3_link",
+)
 
 # Joint limits and speeds: UR ROS 2 description, config/ur3/joint_limits.yaml (hardware-facts.md):
 # ±360° on every joint, the elbow limited to ±180°; 180°/s base/shoulder/elbow, 360°/s wrists.
@@ -57,7 +64,13 @@ class Ur3Params:
     servo_dampratio: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("link_mass_kg", "joint_friction_nm", "joint_damping_nms", "armature_kgm2", "servo_kp_nm_per_rad"):
+        for name in (
+            "link_mass_kg",
+            "joint_friction_nm",
+            "joint_damping_nms",
+            "armature_kgm2",
+            "servo_kp_nm_per_rad",
+        ):
             value = getattr(self, name)
             if len(value) != 6 or any(v < 0 for v in value):
                 raise ValueError(f"Ur3Params.{name} must be 6 non-negative numbers, got {value!r}")
@@ -91,7 +104,9 @@ def _child_frame(i: int) -> tuple[list[float], np.ndarray]:
     return pos, quat
 
 
-def _cylinder(body: mujoco.MjsBody, a, b, radius: float, rgba, mass: float | None = None, name: str = "") -> None:
+def _cylinder(
+    body: mujoco.MjsBody, a, b, radius: float, rgba, mass: float | None = None, name: str = ""
+) -> None:
     geom = body.add_geom()
     if name:
         geom.name = name
@@ -125,24 +140,31 @@ def add_ur3(parent: mujoco.MjsBody, params: Ur3Params = Ur3Params()) -> mujoco.M
     _cylinder(base, (0, 0, 0.045), (0, 0, 0.055), 0.066, UR_DARK, 0.05)
 
     shapes = {
-        0: [((0, 0, 0.055), (0, 0, d1), 0.045, UR_BLUE, 0.8 * m[0]),
-            ((0, 0.03, d1), (0, -0.06, d1), 0.045, UR_BLUE, 0.2 * m[0])],
-        1: [((0, 0, -0.02), (0, 0, _UPPER_ARM_OFFSET_M + 0.03), 0.045, UR_BLUE, 0.3 * m[1]),
+        0: [
+            ((0, 0, 0.055), (0, 0, d1), 0.045, UR_BLUE, 0.8 * m[0]),
+            ((0, 0.03, d1), (0, -0.06, d1), 0.045, UR_BLUE, 0.2 * m[0]),
+        ],
+        1: [
+            ((0, 0, -0.02), (0, 0, _UPPER_ARM_OFFSET_M + 0.03), 0.045, UR_BLUE, 0.3 * m[1]),
             ((0, 0, _UPPER_ARM_OFFSET_M), (a2, 0, _UPPER_ARM_OFFSET_M), 0.037, UR_GREY, 0.45 * m[1]),
-            ((a2, 0, _FOREARM_OFFSET_M), (a2, 0, _UPPER_ARM_OFFSET_M + 0.035), 0.041, UR_BLUE, 0.25 * m[1])],
-        2: [((0, 0, _FOREARM_OFFSET_M), (a3, 0, _FOREARM_OFFSET_M), 0.03, UR_GREY, 0.65 * m[2]),
-            ((a3, 0, _FOREARM_OFFSET_M - 0.03), (a3, 0, d4 - 0.035), 0.032, UR_BLUE, 0.35 * m[2])],
+            ((a2, 0, _FOREARM_OFFSET_M), (a2, 0, _UPPER_ARM_OFFSET_M + 0.035), 0.041, UR_BLUE, 0.25 * m[1]),
+        ],
+        2: [
+            ((0, 0, _FOREARM_OFFSET_M), (a3, 0, _FOREARM_OFFSET_M), 0.03, UR_GREY, 0.65 * m[2]),
+            ((a3, 0, _FOREARM_OFFSET_M - 0.03), (a3, 0, d4 - 0.035), 0.032, UR_BLUE, 0.35 * m[2]),
+        ],
         3: [((0, 0, d4 - 0.035), (0, 0, d4 + 0.032), 0.032, UR_BLUE, m[3])],
         4: [((0, 0, -0.032), (0, 0, d5 - 0.035), 0.032, UR_BLUE, m[4])],
-        5: [((0, 0, -0.032), (0, 0, d6 - 0.008), 0.032, UR_BLUE, 0.85 * m[5]),
-            ((0, 0, d6 - 0.008), (0, 0, d6), 0.031, UR_DARK, 0.15 * m[5])],
+        5: [
+            ((0, 0, -0.032), (0, 0, d6 - 0.008), 0.032, UR_BLUE, 0.85 * m[5]),
+            ((0, 0, d6 - 0.008), (0, 0, d6), 0.031, UR_DARK, 0.15 * m[5]),
+        ],
     }
     # RMPflow collision spheres (centre in the link body frame, radius), spaced ≤ one radius apart.
     spheres = {
         0: [((0, 0, 0.09), 0.06), ((0, -0.02, d1), 0.06)],
         1: [((a2 * f, 0, _UPPER_ARM_OFFSET_M), 0.055) for f in np.linspace(0, 1, 6)],
-        2: [((a3 * f, 0, _FOREARM_OFFSET_M), 0.045) for f in np.linspace(0, 1, 6)]
-        + [((a3, 0, 0.07), 0.045)],
+        2: [((a3 * f, 0, _FOREARM_OFFSET_M), 0.045) for f in np.linspace(0, 1, 6)] + [((a3, 0, 0.07), 0.045)],
         3: [((0, 0, d4), 0.045)],
         4: [((0, 0, d5), 0.045)],
         5: [],
