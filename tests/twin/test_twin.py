@@ -4,6 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from dualtwin.twin.gripper import PEN_STIFFNESS_N_PER_M
+from dualtwin.twin.scene import SHEET_THICKNESS_M
 from dualtwin.twin.twin import DigitalTwin
 
 
@@ -17,7 +19,7 @@ def solve_pen_down_ik(twin: DigitalTwin, target: np.ndarray) -> np.ndarray:
     """Damped least squares on position and pen axis: an independent reference, not RMPflow."""
     m = twin.model
     data = mujoco.MjData(m)
-    data.qpos[:] = twin.data.qpos
+    data.qpos[:6] = twin.joint_positions()  # the jaws and the pen's spring at rest
     site = m.site("pen_tip").id
     jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     for _ in range(200):
@@ -48,8 +50,7 @@ def test_contact_sensor_reads_zero_in_free_space(twin):
 
 
 def test_contact_sensor_reads_a_force_along_the_table_normal_when_the_pen_presses(twin):
-    forces = []
-    for depth in (0.001, 0.004):
+    for depth in (0.002, 0.005):
         twin.command_joints(solve_pen_down_ik(twin, np.array([0.03, 0.02, -depth])))
         twin.step(1500)
         contact = twin.tool_tip_contact()
@@ -57,10 +58,11 @@ def test_contact_sensor_reads_a_force_along_the_table_normal_when_the_pen_presse
         np.testing.assert_allclose(contact.normal, [0, 0, 1], atol=1e-6)
         # Mostly along +z: the table pushes the pen up; friction adds a little sideways.
         assert contact.force_vector_n[2] > 0.9 * contact.force_n
-        forces.append(contact.normal_force_n)
+        # The held pen gives along its axis: the force is its spring's, for the depth below the paper.
+        compression = depth + SHEET_THICKNESS_M
+        assert contact.normal_force_n == pytest.approx(PEN_STIFFNESS_N_PER_M * compression, rel=0.15)
         # MuJoCo's own touch sensor at the tip agrees with the summed contacts.
         assert np.isclose(twin.data.sensor("pen_tip_touch").data[0], contact.normal_force_n, rtol=0.02)
-    assert forces[1] > forces[0] > 0.5
 
 
 def test_objects_are_added_moved_and_removed_without_recompiling(twin):

@@ -19,9 +19,9 @@ from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.spiral import distance_to_spiral, spiral_points
 from dualtwin.twin.twin import DigitalTwin
 
-# Commanding the tip this far into the paper keeps the pen on it with a light force (the twin's arm
-# is stiff: about 20 N per millimetre at the tip).
-PRESS_DEPTH_M = 0.0002
+# Commanding the tip this far into the paper keeps the pen on it with about 1 N (the held pen gives
+# along its axis, PEN_STIFFNESS_N_PER_M), so small tracking errors never lift it.
+PRESS_DEPTH_M = 0.0025
 LIFT_HEIGHT_M = 0.02
 
 
@@ -134,7 +134,7 @@ def run_spiral_trace(
         velocity = (targets[min(k + 1, len(targets) - 1)] - target) / dt
         rmp.set_target(target, velocity_m_s=velocity)
         q_target = rmp.step(dt)
-        twin.command_joints(q_target)
+        twin.command_joints(q_target, rmp.qd)
         twin.step()
         step_us.append((time.perf_counter() - t0) * 1e6)
         if k % servo_every == servo_every - 1:

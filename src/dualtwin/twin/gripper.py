@@ -27,6 +27,10 @@ FINGERTIP_M = HOUSING_END_M + FINGER_LENGTH_M
 # The pen sticks out 25 mm past the fingertips; its tip is this far from the flange.
 PEN_TIP_M = FINGERTIP_M + 0.025
 PEN_TIP_RADIUS_M = 0.0015
+# Axial compliance of the held pen: 1 N per 2.5 mm, up to 6 mm (then the pen meets the jaws' stop).
+PEN_STIFFNESS_N_PER_M = 400.0
+PEN_DAMPING_NS_PER_M = 4.0
+PEN_TRAVEL_M = 0.006
 
 _BLACK = (0.08, 0.08, 0.09, 1.0)
 _DARK = (0.22, 0.22, 0.24, 1.0)
@@ -100,6 +104,17 @@ def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -
     pen = gripper.add_body()
     pen.name = "pen"
     pen.gravcomp = 1.0
+    # The pen gives along its axis (felt nib, soft finger pads, a little slip in the grip): without this a
+    # position-controlled arm presses either not at all or with tens of newtons.
+    spring = pen.add_joint()
+    spring.name = "pen_spring"
+    spring.type = mujoco.mjtJoint.mjJNT_SLIDE
+    spring.axis = [0, 0, -1]  # pushed back towards the flange
+    spring.range = [0.0, PEN_TRAVEL_M]
+    spring.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+    spring.stiffness = [PEN_STIFFNESS_N_PER_M, 0.0, 0.0]
+    spring.damping = [PEN_DAMPING_NS_PER_M, 0.0, 0.0]
+    spring.armature = 0.002
     r = PEN_DIAMETER_M / 2
     _geom(
         pen,
@@ -130,8 +145,12 @@ def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -
         name="pen_tip_geom",
     )
     tip.condim = 3
-    tip.priority = 1
-    tip.friction = [0.3, 0.005, 0.0001]  # felt tip on paper: it slides
+    # The nib's friction rules every contact it makes (highest priority). A felt nib glides; and MuJoCo's
+    # soft contact makes a compliant nib sliding at μ ≥ 0.1 chatter at ~100 Hz, losing contact 5–10 % of
+    # the time (measured at 40 mm/s); μ = 0.05 keeps it steadily on the paper.
+    tip.priority = 3
+    tip.friction = [0.05, 0.005, 0.0001]
+    tip.solref = [0.004, 1.0]  # a stiff contact: the give is in the pen's spring, not in the contact
     site = pen.add_site()
     site.name = "pen_tip"
     site.pos = [0, 0, PEN_TIP_M]

@@ -115,7 +115,6 @@ def _add_sheet(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     sheet.material = "spiral_sheet"
     sheet.contype, sheet.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
     sheet.priority = 2
-    sheet.friction = [0.3, 0.005, 0.0001]
     sheet.solref = [0.004, 1.0]  # paper on a wooden table: stiffer than MuJoCo's default contact
 
 
@@ -216,7 +215,7 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant | None = None) -
 
     key = spec.add_key()
     key.name = "home"
-    qpos_home = np.zeros(8)
+    qpos_home = np.zeros(len(spec.joints))  # arm, two jaws, pen spring: one coordinate each
     qpos_home[:6] = config.home_joints_rad
     key.qpos = qpos_home
     key.ctrl = np.concatenate([config.home_joints_rad, [0.0]])

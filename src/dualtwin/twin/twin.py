@@ -66,6 +66,9 @@ class DigitalTwin:
         self._jnt_range = m.jnt_range[[m.joint(n).id for n in JOINT_NAMES]].copy()
         self._jaw_qpos = [m.jnt_qposadr[m.joint(f"{s}_finger_closure").id] for s in ("left", "right")]
         self._jaw_max = m.jnt_range[m.joint("left_finger_closure").id, 1]
+        arm_actuators = [m.actuator(f"{n}_servo").id for n in JOINT_NAMES]
+        # Position servo: gain kp, bias [0, −kp, −kv].
+        self._kv_over_kp = -m.actuator_biasprm[arm_actuators, 2] / m.actuator_gainprm[arm_actuators, 0]
         self._gripper_act = m.actuator("gripper").id
         self._gripper_gear = m.actuator_gear[self._gripper_act, 0]
         self._tip_site = m.site("pen_tip").id
@@ -120,10 +123,18 @@ class DigitalTwin:
         for _ in range(n):
             mujoco.mj_step(self.model, self.data)
 
-    def command_joints(self, q_target_rad: np.ndarray) -> None:
-        """Set the joint servo targets (radians, clipped to the joint limits)."""
+    def command_joints(self, q_target_rad: np.ndarray, qd_target_rad_s: np.ndarray | None = None) -> None:
+        """Set the joint servo targets (radians, clipped to the joint limits), with an optional velocity.
+
+        The servos are PD (force = kp·(ctrl − q) − kv·q̇): without the velocity they lag a moving target by
+        kv/kp (≈ 25 ms on the shoulder). With it, the setpoint is offset by kv/kp·q̇_target so the damping
+        acts on the velocity error and the twin follows at once.
+        """
         q = _check_joints(q_target_rad, "joint targets")
-        self.data.ctrl[:N_ARM_JOINTS] = np.clip(q, self._jnt_range[:, 0], self._jnt_range[:, 1])
+        ctrl = np.clip(q, self._jnt_range[:, 0], self._jnt_range[:, 1])
+        if qd_target_rad_s is not None:
+            ctrl += self._kv_over_kp * _check_joints(qd_target_rad_s, "joint velocity targets")
+        self.data.ctrl[:N_ARM_JOINTS] = ctrl
 
     def command_gripper(self, value: float) -> None:
         """Command the gripper like the Robotiq register: 0 open … 255 closed."""
