@@ -9,7 +9,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from dualtwin.twin.ur3 import ROBOT_CONAFFINITY, ROBOT_CONTYPE
+from dualtwin.twin.ur3 import ROBOT_CONAFFINITY, ROBOT_CONTYPE, add_collision_sphere
 
 # Robotiq 2F-85: 85 mm stroke, position register 0 (open) – 255 (closed) (hardware-facts.md).
 STROKE_M = 0.085
@@ -56,15 +56,6 @@ def _geom(body, gtype, size, pos, rgba, mass, name="", fromto=None):
     return geom
 
 
-def _sphere_site(body, name, pos, radius):
-    site = body.add_site()
-    site.name = name
-    site.pos = list(pos)
-    site.size = [radius, 0, 0]
-    site.group = 4
-    site.rgba = [1.0, 0.3, 0.2, 0.25]
-
-
 def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -> None:
     """Add the 2F-85 and its pen to `flange_body`, with the gripper's base at `flange_pos`."""
     cyl, box, sph = mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE
@@ -78,10 +69,10 @@ def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -
     _geom(gripper, box, [0.046, 0.029, 0.029], [0, 0, 0.091], _DARK, 0.6 * m, name="gripper_housing")
 
     # Collision spheres for RMPflow (the table is not checked against these: it is the drawing surface).
-    _sphere_site(gripper, "collision_sphere_tool_0", [0, 0, 0.05], 0.045)
-    _sphere_site(gripper, "collision_sphere_tool_1", [0, 0, 0.095], 0.052)
-    _sphere_site(gripper, "collision_sphere_tool_2", [0.03, 0, 0.14], 0.02)
-    _sphere_site(gripper, "collision_sphere_tool_3", [-0.03, 0, 0.14], 0.02)
+    add_collision_sphere(gripper, "collision_sphere_tool_0", [0, 0, 0.05], 0.045)
+    add_collision_sphere(gripper, "collision_sphere_tool_1", [0, 0, 0.095], 0.052)
+    add_collision_sphere(gripper, "collision_sphere_tool_2", [0.03, 0, 0.14], 0.02)
+    add_collision_sphere(gripper, "collision_sphere_tool_3", [-0.03, 0, 0.14], 0.02)
 
     # Jaws: slide joints whose coordinate is the closure of each jaw, 0 (open) to where it meets the pen.
     closure_max = JAW_TRAVEL_M - PEN_DIAMETER_M / 2
@@ -161,8 +152,8 @@ def add_gripper_with_pen(flange_body: mujoco.MjsBody, flange_pos: list[float]) -
     touch.pos = [0, 0, PEN_TIP_M - PEN_TIP_RADIUS_M]
     touch.size = [PEN_TIP_RADIUS_M * 2.5, 0, 0]
     touch.group = 5
-    _sphere_site(pen, "collision_sphere_pen_0", [0, 0, PEN_TIP_M - 0.02], 0.01)
-    _sphere_site(pen, "collision_sphere_pen_1", [0, 0, PEN_TIP_M - 0.006], 0.006)
+    add_collision_sphere(pen, "collision_sphere_pen_0", [0, 0, PEN_TIP_M - 0.02], 0.01)
+    add_collision_sphere(pen, "collision_sphere_pen_1", [0, 0, PEN_TIP_M - 0.006], 0.006)
 
 
 def add_gripper_actuator(spec: mujoco.MjSpec) -> None:

@@ -120,7 +120,8 @@ def _cylinder(
         geom.mass = mass
 
 
-def _sphere_site(body: mujoco.MjsBody, name: str, pos, radius: float) -> None:
+def add_collision_sphere(body: mujoco.MjsBody, name: str, pos, radius: float) -> None:
+    """Add one of RMPflow's collision spheres: a hidden site (group 4) whose size is the radius."""
     site = body.add_site()
     site.name = name
     site.pos = list(pos)
@@ -189,7 +190,7 @@ def add_ur3(parent: mujoco.MjsBody, params: Ur3Params = Ur3Params()) -> mujoco.M
         for k, (a, b, r, rgba, mass) in enumerate(shapes[i]):
             _cylinder(child, a, b, r, rgba, mass, name=f"{LINK_NAMES[i]}_shape{k}")
         for k, (centre, radius) in enumerate(spheres[i]):
-            _sphere_site(child, f"collision_sphere_{LINK_NAMES[i]}_{k}", centre, radius)
+            add_collision_sphere(child, f"collision_sphere_{LINK_NAMES[i]}_{k}", centre, radius)
         body = child
 
     flange = body.add_site()
