@@ -14,7 +14,7 @@ $(BIN)/dualtwin: pyproject.toml
 	touch $(BIN)/dualtwin
 
 demo: $(BIN)/dualtwin
-	$(BIN)/dualtwin demo
+	$(BIN)/dualtwin demo --drawing demo-drawing.png
 
 test: $(BIN)/dualtwin
 	$(BIN)/ruff check src tests benchmarks

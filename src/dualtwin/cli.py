@@ -72,6 +72,9 @@ def snapshot(
 def demo(
     scene: SceneOption = None,
     speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 40.0,
+    drawing: Annotated[
+        Path | None, typer.Option("--drawing", help="Write a PNG of the sheet with the physical pen's ink.")
+    ] = None,
     duration_s: Annotated[
         float | None,
         typer.Option(
@@ -83,7 +86,7 @@ def demo(
 
     No hardware needed. The network between the two sides comes with the next release of the demo.
     """
-    from dualtwin.experiments.spiral_trace import TraceConfig, run_spiral_trace
+    from dualtwin.experiments.spiral_trace import TraceConfig, draw_ink_on_sheet, run_spiral_trace
 
     try:
         scene_config = _load_scene(scene)
@@ -100,6 +103,9 @@ def demo(
     typer.echo("Summary")
     for label, value in rows:
         typer.echo(f"  {label:<{width}}  {value}")
+    if drawing is not None:
+        path = draw_ink_on_sheet(scene_config, summary.ink_xy_m, drawing)
+        typer.echo(f"\nwrote {path}: the printed spiral with the physical pen's ink in red")
 
 
 def main() -> None:

@@ -9,14 +9,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
 from dualtwin.twin.scene import SHEET_THICKNESS_M
 from dualtwin.twin.scene_config import SceneConfig
-from dualtwin.twin.spiral import distance_to_spiral, spiral_points
+from dualtwin.twin.spiral import distance_to_spiral, printed_sheet_image, spiral_points
 from dualtwin.twin.twin import DigitalTwin
 
 # Commanding the tip this far into the paper keeps the pen on it with about 1 N (the held pen gives
@@ -60,6 +62,7 @@ class TraceSummary:
     ink_inside_path_ratio: float
     dt1_contact_force_mean_n: float
     control_step_us_median: float
+    ink_xy_m: np.ndarray  # where the physical pen touched the paper (N×2, world frame)
 
     def rows(self) -> list[tuple[str, str]]:
         """Return (label, value) pairs for a table."""
@@ -185,7 +188,28 @@ def _summarise(scene, targets, dt, wall, errors, gaps, forces, step_us, marks) -
         ink_inside_path_ratio=inside,
         dt1_contact_force_mean_n=float(drawing.mean()) if len(drawing) else 0.0,
         control_step_us_median=float(np.median(step_us)),
+        ink_xy_m=np.asarray(marks).reshape(-1, 2),
     )
+
+
+def draw_ink_on_sheet(scene: SceneConfig, ink_xy_m: np.ndarray, out_path: str | Path) -> Path:
+    """Write a PNG of the printed sheet with the physical pen's ink drawn over it in red."""
+    out_path = Path(out_path)
+    sheet = scene.sheet
+    image = printed_sheet_image(sheet.spiral, sheet.size_m, sheet.pixels_per_m).copy()
+    if len(ink_xy_m):
+        yaw = np.radians(sheet.yaw_deg)
+        rot = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
+        local = (np.asarray(ink_xy_m) - np.array(sheet.centre_m)) @ rot.T
+        cols = np.round((local[:, 0] + sheet.size_m[0] / 2) * sheet.pixels_per_m).astype(int)
+        rows = np.round((sheet.size_m[1] / 2 - local[:, 1]) * sheet.pixels_per_m).astype(int)
+        inside = (rows >= 1) & (rows < image.shape[0] - 1) & (cols >= 1) & (cols < image.shape[1] - 1)
+        for dr in (-1, 0, 1):  # a 3-pixel (≈ 0.9 mm) line, about a fine marker's width
+            for dc in (-1, 0, 1):
+                image[rows[inside] + dr, cols[inside] + dc] = (220, 30, 30)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(out_path)
+    return out_path
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
