@@ -1,0 +1,411 @@
+"""The shared-memory haptic channel between the device process and DT1 (the loop: device_loop.py).
+
+As in the paper, the device process writes stylus samples to shared memory and DT1 reads the newest;
+DT1 writes the force command and the device loop renders it. Each direction is newest-wins: a sample
+that nobody read is simply overwritten.
+
+Layout (little-endian, fixed; `LAYOUT_VERSION` changes with it)::
+
+    offset  size  record      fields
+         0    16  header      magic u4 ("DTHC"), version u4, size u4, pad u4
+        64    80  state       seq u8, timestamp_s f8, position_m 3×f8, orientation 4×f8 (w,x,y,z),
+                              buttons u4, pad u4                 writer: device loop; reader: DT1
+       192    40  force       seq u8, timestamp_s f8, force_n 3×f8    writer: DT1; reader: device loop
+       256    88  loop stats  seq u8, ticks u8, missed_deadlines u8, stale_force_ticks u8,
+                              clamped_ticks u8, max_lateness_s f8, rate_hz f8, applied_force_n 3×f8,
+                              running u4, failed u4                  writer: device loop; reader: anyone
+    384           end
+
+Each record sits on its own 64-byte cache lines, so the two directions do not false-share.
+
+Seqlock protocol, per record (one writer each; any number of readers):
+
+- writer: seq ← seq | 1 (odd: writing); store the fields; seq ← seq + 1 (even: stable).
+  So seq // 2 is the number of completed writes, and seq == 0 means "never written".
+- reader: s1 ← seq; if s1 is odd, retry; copy the whole record; s2 ← seq; if s2 ≠ s1, retry.
+  After `max_retries` failed tries (a writer stalled mid-write, or died there) it gives up and returns
+  the previous good sample, counting a stale read, instead of spinning forever.
+
+The seq word is an aligned 8-byte value, which numpy loads and stores in one instruction. The protocol
+relies on stores becoming visible in program order, and loads not passing loads, which x86-64 (TSO)
+guarantees; Python offers no memory fences, so on weakly ordered CPUs (ARM) a torn read is unlikely
+but not excluded.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing import resource_tracker
+from multiprocessing.shared_memory import SharedMemory
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from dualtwin.errors import ConfigError, DeviceError, DualTwinError
+from dualtwin.haptics.device import HapticState
+
+MAGIC = 0x43485444  # b"DTHC" read as a little-endian u4
+LAYOUT_VERSION = 1
+
+_HEADER_DTYPE = np.dtype([("magic", "<u4"), ("version", "<u4"), ("size", "<u4"), ("pad", "<u4")])
+_STATE_DTYPE = np.dtype(
+    [
+        ("seq", "<u8"),
+        ("timestamp_s", "<f8"),
+        ("position_m", "<f8", (3,)),
+        ("orientation", "<f8", (4,)),
+        ("buttons", "<u4"),
+        ("pad", "<u4"),
+    ]
+)
+_FORCE_DTYPE = np.dtype([("seq", "<u8"), ("timestamp_s", "<f8"), ("force_n", "<f8", (3,))])
+_LOOP_DTYPE = np.dtype(
+    [
+        ("seq", "<u8"),
+        ("ticks", "<u8"),
+        ("missed_deadlines", "<u8"),
+        ("stale_force_ticks", "<u8"),
+        ("clamped_ticks", "<u8"),
+        ("max_lateness_s", "<f8"),
+        ("rate_hz", "<f8"),
+        ("applied_force_n", "<f8", (3,)),
+        ("running", "<u4"),
+        ("failed", "<u4"),
+    ]
+)
+HEADER_OFFSET, STATE_OFFSET, FORCE_OFFSET, LOOP_OFFSET, CHANNEL_SIZE = 0, 64, 192, 256, 384
+assert _HEADER_DTYPE.itemsize <= STATE_OFFSET - HEADER_OFFSET
+assert _STATE_DTYPE.itemsize <= FORCE_OFFSET - STATE_OFFSET
+assert _FORCE_DTYPE.itemsize <= LOOP_OFFSET - FORCE_OFFSET
+assert _LOOP_DTYPE.itemsize <= CHANNEL_SIZE - LOOP_OFFSET
+
+DEFAULT_MAX_RETRIES = 32  # ~1 µs a try: a 1 kHz reader gives up after tens of µs, not a tick
+
+_tracker_lock = threading.Lock()
+
+
+def _attach_untracked(name: str) -> SharedMemory:
+    """Return the existing segment `name`, without registering it with this process's resource tracker."""
+    if sys.version_info >= (3, 13):
+        return SharedMemory(name=name, track=False)
+    # Before 3.13, attaching registers the segment with the resource tracker, which then unlinks it when
+    # the attaching process exits (CPython gh-82300): the creator's segment would vanish under it.
+    with _tracker_lock:
+        register = resource_tracker.register
+        resource_tracker.register = lambda *args, **kwargs: None
+        try:
+            return SharedMemory(name=name)
+        finally:
+            resource_tracker.register = register
+
+
+class _SeqlockRecord:
+    """One seqlocked record of the buffer: field views for the writer, a private scratch copy for readers."""
+
+    def __init__(self, buffer: memoryview, offset: int, dtype: np.dtype, max_retries: int):
+        self.view = np.ndarray((), dtype=dtype, buffer=buffer, offset=offset)
+        self.fields = {name: self.view[name] for name in dtype.names}  # views made once, not per tick
+        self.scratch = np.zeros((), dtype=dtype)
+        self._seq = self.fields["seq"]
+        self._max_retries = max_retries
+        self._writer_seq: int | None = None
+        self.retries = 0  # tries beyond the first, over this handle's life
+        self.stale_reads = 0  # reads that gave up and kept the previous sample
+
+    def seq(self) -> int:
+        """Return the record's sequence word as it is now."""
+        return int(self._seq)
+
+    def begin_write(self) -> None:
+        """Mark the record as being written (seq odd)."""
+        if self._writer_seq is None:
+            self._writer_seq = int(self._seq)  # a restarted writer continues the sequence
+        self._writer_seq |= 1  # already odd if a writer died mid-write: keep it odd, don't pass even
+        self._seq[...] = self._writer_seq
+
+    def end_write(self) -> None:
+        """Mark the record as stable again (seq even, one more than at begin_write)."""
+        self._writer_seq += 1
+        self._seq[...] = self._writer_seq
+
+    def read(self) -> int:
+        """Copy a consistent snapshot into scratch and return its seq, or −1 if the retries ran out."""
+        for attempt in range(self._max_retries + 1):
+            before = int(self._seq)
+            if not before & 1:
+                self.scratch[...] = self.view
+                if int(self._seq) == before:
+                    self.retries += attempt
+                    return before
+        self.retries += self._max_retries
+        self.stale_reads += 1
+        return -1
+
+    def release(self) -> None:
+        """Drop every view into the shared buffer, so that it can be closed."""
+        self.fields.clear()
+        self._seq = None
+        self.view = None
+
+
+@dataclass(frozen=True)
+class ChannelCounters:
+    """Counters of a channel: writes are shared by every handle; retries and stale reads are this handle's."""
+
+    samples_written: int  # stylus samples completed by the device loop
+    forces_written: int  # force commands completed by DT1
+    torn_retries: int  # read attempts repeated because a write overlapped them
+    stale_reads: int  # reads that ran out of retries and returned the previous sample
+
+
+@dataclass(frozen=True)
+class DeviceLoopStats:
+    """The device loop's published counters (a consistent snapshot)."""
+
+    ticks: int
+    missed_deadlines: int  # scheduled ticks skipped because the loop ran more than a period late
+    stale_force_ticks: int  # ticks that rendered zero because no new force command came in time
+    clamped_ticks: int  # ticks whose command exceeded the device's peak force and was clamped
+    max_lateness_s: float  # worst start of a tick after its deadline (within one period)
+    rate_hz: float
+    applied_force_n: np.ndarray  # what the device rendered on the last tick, stylus frame
+    running: bool
+    failed: bool
+
+
+class HapticChannel:
+    """A handle on the shared-memory haptic channel (layout and seqlock protocol in the module docstring).
+
+    The creator (`create`) owns the segment and alone may `unlink()` it; `attach` handles only `close()`.
+    Each record has one writer: the state and loop records the device loop's, the force record DT1's.
+    """
+
+    def __init__(self, shm: SharedMemory, owner: bool, max_retries: int = DEFAULT_MAX_RETRIES):
+        if max_retries < 0:
+            raise ConfigError(f"HapticChannel max_retries must be ≥ 0, got {max_retries}")
+        self._shm = shm
+        self._owner = owner
+        buffer = shm.buf
+        self._header = np.ndarray((), dtype=_HEADER_DTYPE, buffer=buffer, offset=HEADER_OFFSET)
+        self._state = _SeqlockRecord(buffer, STATE_OFFSET, _STATE_DTYPE, max_retries)
+        self._force = _SeqlockRecord(buffer, FORCE_OFFSET, _FORCE_DTYPE, max_retries)
+        self._loop = _SeqlockRecord(buffer, LOOP_OFFSET, _LOOP_DTYPE, max_retries)
+        self._last_state: HapticState | None = None
+        self._last_state_seq = 0
+        self._last_force_n = np.zeros(3)
+        self._last_force_time_s = -math.inf
+        self._last_force_seq = 0
+        self._closed = False
+
+    @classmethod
+    def create(cls, name: str | None = None, max_retries: int = DEFAULT_MAX_RETRIES) -> HapticChannel:
+        """Create a new zeroed channel segment (a random name if None) and return its owning handle."""
+        shm = SharedMemory(name=name, create=True, size=CHANNEL_SIZE)
+        shm.buf[:CHANNEL_SIZE] = bytes(CHANNEL_SIZE)
+        header = np.ndarray((), dtype=_HEADER_DTYPE, buffer=shm.buf, offset=HEADER_OFFSET)
+        header["version"], header["size"] = LAYOUT_VERSION, CHANNEL_SIZE
+        header["magic"] = MAGIC  # last: an attacher that sees the magic sees a complete header
+        del header
+        return cls(shm, owner=True, max_retries=max_retries)
+
+    @classmethod
+    def attach(cls, name: str, max_retries: int = DEFAULT_MAX_RETRIES) -> HapticChannel:
+        """Return a non-owning handle on the existing channel `name`; DeviceError if it is not one."""
+        try:
+            shm = _attach_untracked(name)
+        except FileNotFoundError:
+            raise DeviceError(
+                f"no haptic channel {name!r} in shared memory: start the side that creates it first"
+            ) from None
+        header = (
+            np.ndarray((), dtype=_HEADER_DTYPE, buffer=shm.buf, offset=HEADER_OFFSET)
+            if shm.size >= 16
+            else None
+        )
+        found = (
+            (int(header["magic"]), int(header["version"]), int(header["size"]))
+            if header is not None
+            else None
+        )
+        del header
+        if found != (MAGIC, LAYOUT_VERSION, CHANNEL_SIZE) or shm.size < CHANNEL_SIZE:
+            shm.close()
+            raise DeviceError(
+                f"shared memory {name!r} is not a DualTwin haptic channel of layout {LAYOUT_VERSION} "
+                f"(magic, version, size = {found}): check the name, or update both sides"
+            )
+        return cls(shm, owner=False, max_retries=max_retries)
+
+    @property
+    def name(self) -> str:
+        """Return the segment's name, to hand to `attach` in another process."""
+        return self._shm.name
+
+    @property
+    def owner(self) -> bool:
+        """Return whether this handle created the segment (and so unlinks it)."""
+        return self._owner
+
+    # --- stylus samples: device loop → DT1 ---------------------------------------------------------
+
+    def write_state(self, state: HapticState) -> None:
+        """Publish a stylus sample (device-loop side)."""
+        self.write_state_values(state.position_m, state.orientation, state.buttons, state.timestamp_s)
+
+    def write_state_values(
+        self, position_m: np.ndarray, orientation: np.ndarray, buttons: int, timestamp_s: float
+    ) -> None:
+        """Publish a stylus sample from its fields, unchecked: the caller passes a valid HapticState's."""
+        fields = self._state.fields
+        self._state.begin_write()
+        fields["timestamp_s"][...] = timestamp_s
+        fields["position_m"][...] = position_m
+        fields["orientation"][...] = orientation
+        fields["buttons"][...] = buttons
+        self._state.end_write()
+
+    def read_state(self) -> HapticState | None:
+        """Return the newest stylus sample (DT1 side); None until the first one is written."""
+        seq = self._state.read()
+        if seq < 0 or seq == self._last_state_seq:
+            return self._last_state  # retries ran out, or nothing new: the previous sample
+        if seq == 0:
+            return None
+        s = self._state.scratch
+        self._last_state = HapticState(
+            position_m=s["position_m"],
+            orientation=s["orientation"],
+            buttons=int(s["buttons"]),
+            timestamp_s=float(s["timestamp_s"]),
+        )
+        self._last_state_seq = seq
+        return self._last_state
+
+    # --- force commands: DT1 → device loop ---------------------------------------------------------
+
+    def write_force(self, force_n: np.ndarray, timestamp_s: float | None = None) -> None:
+        """Publish the force command (DT1 side): newtons in the stylus frame; timestamp defaults to now."""
+        force = np.asarray(force_n, dtype=float)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise ValueError(f"force_n must be 3 finite numbers in newtons, got {force_n!r}")
+        fields = self._force.fields
+        self._force.begin_write()
+        fields["timestamp_s"][...] = time.monotonic() if timestamp_s is None else timestamp_s
+        fields["force_n"][...] = force
+        self._force.end_write()
+
+    def read_force(self) -> tuple[np.ndarray, float]:
+        """Return (force_n copy, timestamp_s) of the newest command; (zeros, −inf) before the first one."""
+        self._refresh_force()
+        return self._last_force_n.copy(), self._last_force_time_s
+
+    def read_force_into(self, out: np.ndarray) -> int:
+        """Copy the newest command into out (3,) and return how many commands were written so far.
+
+        The allocation-free read of the device loop: a count that stops growing means DT1 went quiet.
+        """
+        self._refresh_force()
+        out[...] = self._last_force_n
+        return self._last_force_seq // 2
+
+    def _refresh_force(self) -> None:
+        seq = self._force.read()
+        if seq > 0 and seq != self._last_force_seq:
+            s = self._force.scratch
+            self._last_force_n[...] = s["force_n"]
+            self._last_force_time_s = float(s["timestamp_s"])
+            self._last_force_seq = seq
+
+    # --- loop stats: device loop → anyone ----------------------------------------------------------
+
+    def _publish_loop(
+        self,
+        *,
+        ticks: int,
+        missed: int,
+        stale: int,
+        clamped: int,
+        lateness_s: float,
+        rate_hz: float,
+        applied_force_n: np.ndarray,
+        running: bool,
+        failed: bool,
+    ) -> None:
+        fields = self._loop.fields
+        self._loop.begin_write()
+        fields["ticks"][...] = ticks
+        fields["missed_deadlines"][...] = missed
+        fields["stale_force_ticks"][...] = stale
+        fields["clamped_ticks"][...] = clamped
+        fields["max_lateness_s"][...] = lateness_s
+        fields["rate_hz"][...] = rate_hz
+        fields["applied_force_n"][...] = applied_force_n
+        fields["running"][...] = running
+        fields["failed"][...] = failed
+        self._loop.end_write()
+
+    def read_loop_stats(self) -> DeviceLoopStats | None:
+        """Return the device loop's counters; None if no loop has published yet (or the read went stale)."""
+        if self._loop.read() <= 0:
+            return None
+        s = self._loop.scratch
+        return DeviceLoopStats(
+            ticks=int(s["ticks"]),
+            missed_deadlines=int(s["missed_deadlines"]),
+            stale_force_ticks=int(s["stale_force_ticks"]),
+            clamped_ticks=int(s["clamped_ticks"]),
+            max_lateness_s=float(s["max_lateness_s"]),
+            rate_hz=float(s["rate_hz"]),
+            applied_force_n=np.array(s["applied_force_n"]),
+            running=bool(s["running"]),
+            failed=bool(s["failed"]),
+        )
+
+    def counters(self) -> ChannelCounters:
+        """Return the channel's write counts and this handle's read retries and stale reads."""
+        return ChannelCounters(
+            samples_written=self._state.seq() // 2,
+            forces_written=self._force.seq() // 2,
+            torn_retries=self._state.retries + self._force.retries + self._loop.retries,
+            stale_reads=self._state.stale_reads + self._force.stale_reads + self._loop.stale_reads,
+        )
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Release this handle's mapping (the segment lives on until its owner unlinks it); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for record in (self._state, self._force, self._loop):
+            record.release()
+        self._header = None
+        self._shm.close()
+
+    def unlink(self) -> None:
+        """Remove the segment from the system (owner only); handles still attached keep their mapping."""
+        if not self._owner:
+            raise DualTwinError(
+                f"haptic channel {self.name!r}: only the handle that created it may unlink it"
+            )
+        self._shm.unlink()
+
+    def __enter__(self) -> Self:
+        """Return the handle."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        """Close the handle, and unlink the segment if this handle owns it."""
+        self.close()
+        if self._owner:
+            self.unlink()

@@ -1,0 +1,176 @@
+"""Splitting large payloads (point clouds, video frames) into datagram-sized chunks, and reassembling them.
+
+Reassembly is bounded in memory: a few items in progress, each with a bounded number of chunks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dualtwin.errors import LinkError
+from dualtwin.link.messages import (
+    MAX_POINTS_PER_CHUNK,
+    MAX_VIDEO_CHUNK_BYTES,
+    U32_MASK,
+    PointCloudChunk,
+    VideoChunk,
+    VideoCodec,
+    f32_tuple,
+)
+
+
+def split_point_cloud(
+    points_m: np.ndarray,
+    *,
+    cloud_id: int,
+    step_m: float = 0.001,
+    first_seq: int = 0,
+    send_time_us: int = 0,
+) -> list[PointCloudChunk]:
+    """Return the chunks that carry an (N, 3) cloud; an empty cloud is one empty chunk.
+
+    Each chunk's origin is the centre of its points' box, so a chunk spans at most 65534·step_m per
+    axis (65 m at 1 mm); points that are close in the array make chunks that quantise well.
+    """
+    points = np.asarray(points_m, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_m must be (N, 3), got shape {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points_m must be finite")
+    (step,) = f32_tuple((step_m,), 1, "step_m")
+    if not step > 0:
+        raise ValueError(f"step_m must be positive, got {step_m!r}")
+    count = max(1, -(-len(points) // MAX_POINTS_PER_CHUNK))
+    if count > 0xFFFF:
+        raise ValueError(f"a cloud of {len(points)} points needs {count} chunks, more than 65535")
+    chunks = []
+    for index in range(count):
+        part = points[index * MAX_POINTS_PER_CHUNK : (index + 1) * MAX_POINTS_PER_CHUNK]
+        centre = (part.min(axis=0) + part.max(axis=0)) / 2 if len(part) else np.zeros(3)
+        origin = np.asarray(f32_tuple(centre, 3, "origin_m"))
+        offsets = np.rint((part - origin) / step)
+        if offsets.size and np.abs(offsets).max() > 32767:
+            raise ValueError(
+                f"chunk {index} spans more than 65534 steps of {step_m} m: "
+                "use a larger step_m or sort the points"
+            )
+        chunks.append(
+            PointCloudChunk(
+                seq=(first_seq + index) & U32_MASK,
+                send_time_us=send_time_us,
+                cloud_id=cloud_id,
+                chunk_index=index,
+                chunk_count=count,
+                origin_m=tuple(origin),
+                step_m=step,
+                offsets=offsets.astype(np.int16),
+            )
+        )
+    return chunks
+
+
+def split_video_frame(
+    data: bytes, *, frame_id: int, codec: VideoCodec, first_seq: int = 0, send_time_us: int = 0
+) -> list[VideoChunk]:
+    """Return the chunks that carry one encoded video frame."""
+    count = max(1, -(-len(data) // MAX_VIDEO_CHUNK_BYTES))
+    if count > 0xFFFF:
+        raise ValueError(f"a frame of {len(data)} bytes needs {count} chunks, more than 65535")
+    return [
+        VideoChunk(
+            seq=(first_seq + i) & U32_MASK,
+            send_time_us=send_time_us,
+            frame_id=frame_id,
+            chunk_index=i,
+            chunk_count=count,
+            codec=codec,
+            data=data[i * MAX_VIDEO_CHUNK_BYTES : (i + 1) * MAX_VIDEO_CHUNK_BYTES],
+        )
+        for i in range(count)
+    ]
+
+
+class _ChunkAssembler:
+    """Collects chunks per item id; memory is bounded by max_pending × max_chunks chunks."""
+
+    def __init__(self, *, max_chunks: int, max_pending: int) -> None:
+        if max_chunks < 1 or max_pending < 1:
+            raise ValueError(f"max_chunks ({max_chunks}) and max_pending ({max_pending}) must be ≥ 1")
+        self._max_chunks = max_chunks
+        self._max_pending = max_pending
+        self._pending: dict[int, tuple[int, dict[int, object]]] = {}  # insertion order = age
+        self._done: dict[int, None] = {}  # recently completed ids, to ignore their late duplicates
+        self.items_completed = 0
+        self.items_evicted = 0
+        """Incomplete items dropped to make room for newer ones (their missing chunks were lost)."""
+        self.chunks_ignored = 0
+        """Duplicates, and chunks of items already completed."""
+
+    def _add(self, item_id: int, index: int, count: int, chunk: object) -> list | None:
+        if count > self._max_chunks:
+            raise LinkError(
+                f"item {item_id} has {count} chunks, this receiver takes at most {self._max_chunks}"
+            )
+        if item_id in self._done:
+            self.chunks_ignored += 1
+            return None
+        entry = self._pending.get(item_id)
+        if entry is None:
+            while len(self._pending) >= self._max_pending:
+                del self._pending[next(iter(self._pending))]
+                self.items_evicted += 1
+            entry = self._pending[item_id] = (count, {})
+        elif entry[0] != count:
+            del self._pending[item_id]
+            raise LinkError(f"item {item_id} said {entry[0]} chunks, now says {count}: dropped it")
+        parts = entry[1]
+        if index in parts:
+            self.chunks_ignored += 1
+            return None
+        parts[index] = chunk
+        if len(parts) < count:
+            return None
+        del self._pending[item_id]
+        self._done[item_id] = None
+        if len(self._done) > 4 * self._max_pending:
+            del self._done[next(iter(self._done))]
+        self.items_completed += 1
+        return [parts[i] for i in range(count)]
+
+    @property
+    def pending(self) -> int:
+        """Number of items with some but not all chunks received."""
+        return len(self._pending)
+
+
+class PointCloudAssembler(_ChunkAssembler):
+    """Rebuilds point clouds from chunks arriving in any order, with duplicates and losses.
+
+    A cloud that never completes is evicted when max_pending_clouds newer ones have started.
+    """
+
+    def __init__(self, *, max_points: int = 200_000, max_pending_clouds: int = 4) -> None:
+        super().__init__(max_chunks=-(-max_points // MAX_POINTS_PER_CHUNK), max_pending=max_pending_clouds)
+
+    def add(self, chunk: PointCloudChunk) -> np.ndarray | None:
+        """Return the whole cloud (M, 3) in metres when chunk completes it, else None."""
+        parts = self._add(chunk.cloud_id, chunk.chunk_index, chunk.chunk_count, chunk)
+        if parts is None:
+            return None
+        return np.concatenate([c.points_m() for c in parts])  # type: ignore[attr-defined]
+
+
+class VideoFrameAssembler(_ChunkAssembler):
+    """Rebuilds encoded video frames from chunks; the bounds work as in `PointCloudAssembler`."""
+
+    def __init__(self, *, max_frame_bytes: int = 4_000_000, max_pending_frames: int = 3) -> None:
+        super().__init__(
+            max_chunks=-(-max_frame_bytes // MAX_VIDEO_CHUNK_BYTES), max_pending=max_pending_frames
+        )
+
+    def add(self, chunk: VideoChunk) -> bytes | None:
+        """Return the frame's bytes when chunk completes it, else None."""
+        parts = self._add(chunk.frame_id, chunk.chunk_index, chunk.chunk_count, chunk)
+        if parts is None:
+            return None
+        return b"".join(c.data for c in parts)  # type: ignore[attr-defined]

@@ -1,0 +1,583 @@
+"""Every message that crosses the link, as frozen typed dataclasses with fixed little-endian layouts.
+
+Each datagram holds one message: a 14-byte header, then the body of its type.
+
+    header  <BBIQ  version (u8, WIRE_VERSION), type (u8, MessageType), seq (u32), send_time_us (u64)
+
+`send_time_us` is the sender's `time.time_ns() // 1000`: microseconds of the wall clock since the Unix
+epoch. A one-way delay computed from it (receive time minus send time) is right only when both ends read
+the same clock: one host (the tests, the default demo) or two hosts synchronised by PTP or NTP. For a
+round trip use `Heartbeat.echo_send_time_us`, which needs no synchronisation.
+
+Compact fields (their precision is what the round-trip tests check):
+
+- orientation: unit quaternion (w, x, y, z) as "smallest three": the largest component is dropped (its
+  index in 2 flag bits, its sign made positive, since q and -q are one rotation) and the other three,
+  each within ±1/√2, are int16 with step 1/(32767·√2) ≈ 2.2e-5. Rotation error ≤ 1e-4 rad (0.006°).
+- confidence: u8, value·255 rounded (step 1/255).
+- point cloud points: int16 ×3 times a per-chunk step (default 1 mm) from a float32 origin: error ≤ step/2.
+
+Float32 fields are stored in the dataclass already rounded to float32, so they round-trip exactly.
+`decode` treats its input as untrusted: it raises only `LinkError` and allocates at most one datagram's
+worth of memory. Constructors validate and raise `ValueError` naming the bad field.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from dualtwin.errors import LinkError
+
+WIRE_VERSION = 1
+MAX_DATAGRAM_BYTES = 1200
+"""Largest datagram any message may need, safely below a 1280-byte IPv6 minimum MTU."""
+AUTH_TAG_BYTES = 12
+"""Room kept free in every bounded message for the authentication tag that a later layer appends."""
+
+_HEADER = struct.Struct("<BBIQ")
+HEADER_BYTES = _HEADER.size
+
+U32_MASK = 0xFFFF_FFFF
+_F32_MAX = float(np.finfo(np.float32).max)
+_Q_SCALE = 32767.0 * math.sqrt(2.0)  # maps a non-largest component, within ±1/√2, onto int16
+
+
+def now_us() -> int:
+    """Return the send timestamp clock: wall-clock microseconds since the Unix epoch."""
+    return time.time_ns() // 1000
+
+
+class MessageType(enum.IntEnum):
+    """The type byte of the header."""
+
+    POSE_FRAME = 1
+    ROBOT_STATE = 2
+    OBJECT_UPDATE = 3
+    POINT_CLOUD_CHUNK = 4
+    VIDEO_CHUNK = 5
+    HEARTBEAT = 6
+
+
+class Role(enum.IntEnum):
+    """Which side sent a heartbeat."""
+
+    OPERATOR = 1
+    REMOTE = 2
+    OBSERVER = 3
+
+
+class VideoCodec(enum.IntEnum):
+    """How the bytes of a video frame are encoded."""
+
+    JPEG = 1
+    PNG = 2
+    H264 = 3
+
+
+# --- validation helpers (they raise ValueError; decode turns that into LinkError) -------------------
+
+
+def _check_uint(value: int, bits: int, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value < (1 << bits):
+        raise ValueError(f"{name} must be an integer in 0..{(1 << bits) - 1}, got {value!r}")
+
+
+def f32_tuple(value: object, n: int, name: str) -> tuple[float, ...]:
+    """Return n finite numbers rounded to float32, or raise ValueError naming the field."""
+    values = tuple(float(v) for v in value)  # type: ignore[attr-defined]
+    if len(values) != n:
+        raise ValueError(f"{name} must have {n} values, got {len(values)}: {value!r}")
+    for v in values:
+        if not math.isfinite(v) or abs(v) > _F32_MAX:
+            raise ValueError(f"{name} must be finite float32 values, got {value!r}")
+    return struct.unpack(f"<{n}f", struct.pack(f"<{n}f", *values))
+
+
+def _unit_quat(value: object, name: str) -> tuple[float, float, float, float]:
+    q = tuple(float(v) for v in value)  # type: ignore[attr-defined]
+    if len(q) != 4 or not all(math.isfinite(v) for v in q):
+        raise ValueError(f"{name} must be 4 finite numbers (w, x, y, z), got {value!r}")
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(f"{name} must be a unit quaternion, got {value!r} with norm {norm:.6g}")
+    return q  # type: ignore[return-value]
+
+
+def _pack_quat(q: tuple[float, ...]) -> tuple[int, int, int, int]:
+    """Return (a, b, c, dropped_index): q in "smallest three" form."""
+    norm = math.sqrt(sum(v * v for v in q))
+    largest = max(range(4), key=lambda i: abs(q[i]))
+    sign = -1.0 if q[largest] < 0 else 1.0
+    small = [max(-32767, min(32767, round(sign * q[i] / norm * _Q_SCALE))) for i in range(4) if i != largest]
+    return small[0], small[1], small[2], largest
+
+
+def _unpack_quat(a: int, b: int, c: int, largest: int) -> tuple[float, float, float, float]:
+    small = [a / _Q_SCALE, b / _Q_SCALE, c / _Q_SCALE]
+    rest = sum(v * v for v in small)
+    if rest > 1.0:
+        raise LinkError(f"quaternion components {a, b, c} do not form a unit quaternion")
+    small.insert(largest, math.sqrt(1.0 - rest))
+    return tuple(small)  # type: ignore[return-value]
+
+
+def _check_reserved(flags: int, used_mask: int, name: str) -> None:
+    if flags & ~used_mask:
+        raise LinkError(f"{name} has reserved flag bits set: {flags:#04x}")
+
+
+# --- messages ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Message:
+    """The header fields every message carries."""
+
+    TYPE: ClassVar[MessageType]
+    seq: int = 0
+    """Sender's sequence number, u32, wrapping; one counter per sender and stream."""
+    send_time_us: int = 0
+    """Sender's clock at sending, see `now_us`."""
+
+    def __post_init__(self) -> None:
+        _check_uint(self.seq, 32, "seq")
+        _check_uint(self.send_time_us, 64, "send_time_us")
+
+    def _encode_body(self) -> bytes:
+        raise NotImplementedError
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> _Message:
+        raise NotImplementedError
+
+
+_POSE = struct.Struct("<3f3hBB")
+_POSE_HOME = 1 << 2
+_POSE_CLUTCH = 1 << 3
+_POSE_SCALING_SHIFT = 4
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseFrame(_Message):
+    """The operator's tool pose for the remote twin: the message of loop 2, sent at 100 Hz to 1 kHz.
+
+    Body: position float32×3 (m), orientation int16×3 (smallest three), gripper u8, flags u8
+    (bits 0-1 dropped quaternion index, bit 2 home request, bit 3 clutch engaged, bits 4-5 scaling preset).
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.POSE_FRAME
+    position_m: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    """Unit quaternion (w, x, y, z) of the tool in the robot base frame."""
+    gripper: int = 0
+    """Gripper command, 0 fully open to 255 fully closed."""
+    clutch_engaged: bool = False
+    scaling_preset: int = 0
+    """Index 0-3 of the motion-scaling preset the operator chose."""
+    home_requested: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "position_m", f32_tuple(self.position_m, 3, "position_m"))
+        object.__setattr__(self, "orientation", _unit_quat(self.orientation, "orientation"))
+        _check_uint(self.gripper, 8, "gripper")
+        _check_uint(self.scaling_preset, 2, "scaling_preset")
+
+    def _encode_body(self) -> bytes:
+        a, b, c, largest = _pack_quat(self.orientation)
+        flags = (
+            largest
+            | (_POSE_HOME if self.home_requested else 0)
+            | (_POSE_CLUTCH if self.clutch_engaged else 0)
+            | (self.scaling_preset << _POSE_SCALING_SHIFT)
+        )
+        return _POSE.pack(*self.position_m, a, b, c, self.gripper, flags)
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> PoseFrame:
+        x, y, z, a, b, c, gripper, flags = _POSE.unpack(body)
+        _check_reserved(flags, 0x3F, "PoseFrame")
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            position_m=(x, y, z),
+            orientation=_unpack_quat(a, b, c, flags & 3),
+            gripper=gripper,
+            clutch_engaged=bool(flags & _POSE_CLUTCH),
+            scaling_preset=(flags >> _POSE_SCALING_SHIFT) & 3,
+            home_requested=bool(flags & _POSE_HOME),
+        )
+
+
+POSE_FRAME_BYTES = HEADER_BYTES + _POSE.size
+"""34: a 12-byte tag still fits the paper's 46-byte pose datagram."""
+
+_ROBOT = struct.Struct("<6f6fB3fB")
+_ROBOT_BITS = ("in_contact", "watchdog_holding", "fault", "safety_limited")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotState(_Message):
+    """What the remote robot measured, sent back to the operator's twin.
+
+    Body: joints float32×6 (rad), joint velocities float32×6 (rad/s), gripper u8, tool-tip force
+    float32×3 (N, base frame), status u8 (bit 0 in contact, 1 watchdog holding, 2 fault, 3 safety limited).
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.ROBOT_STATE
+    joint_positions_rad: tuple[float, float, float, float, float, float]
+    joint_velocities_rad_s: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    gripper: int = 0
+    """Measured gripper closure, 0 fully open to 255 fully closed."""
+    tool_tip_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    in_contact: bool = False
+    watchdog_holding: bool = False
+    """The remote stopped following because pose frames stopped arriving."""
+    fault: bool = False
+    safety_limited: bool = False
+    """The safety filter clipped or refused the last command."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(
+            self, "joint_positions_rad", f32_tuple(self.joint_positions_rad, 6, "joint_positions_rad")
+        )
+        object.__setattr__(
+            self,
+            "joint_velocities_rad_s",
+            f32_tuple(self.joint_velocities_rad_s, 6, "joint_velocities_rad_s"),
+        )
+        _check_uint(self.gripper, 8, "gripper")
+        object.__setattr__(self, "tool_tip_force_n", f32_tuple(self.tool_tip_force_n, 3, "tool_tip_force_n"))
+
+    def _encode_body(self) -> bytes:
+        status = sum(1 << i for i, name in enumerate(_ROBOT_BITS) if getattr(self, name))
+        return _ROBOT.pack(
+            *self.joint_positions_rad,
+            *self.joint_velocities_rad_s,
+            self.gripper,
+            *self.tool_tip_force_n,
+            status,
+        )
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> RobotState:
+        values = _ROBOT.unpack(body)
+        status = values[16]
+        _check_reserved(status, (1 << len(_ROBOT_BITS)) - 1, "RobotState")
+        bits = {name: bool(status & (1 << i)) for i, name in enumerate(_ROBOT_BITS)}
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            joint_positions_rad=values[0:6],
+            joint_velocities_rad_s=values[6:12],
+            gripper=values[12],
+            tool_tip_force_n=values[13:16],
+            **bits,
+        )
+
+
+ROBOT_STATE_BYTES = HEADER_BYTES + _ROBOT.size
+
+_OBJECT = struct.Struct("<HHB3f3h3fB")
+_OBJECT_VISIBLE = 1 << 2
+_OBJECT_REMOVED = 1 << 3
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObjectUpdate(_Message):
+    """A known object the remote side detected, sent as coordinates instead of pixels.
+
+    Body: object id u16, class id u16, confidence u8 (·255), position float32×3 (m), orientation
+    int16×3 (smallest three), size float32×3 (m), flags u8 (bits 0-1 dropped quaternion index,
+    bit 2 visible, bit 3 removed).
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.OBJECT_UPDATE
+    object_id: int
+    class_id: int
+    confidence: float
+    """Detector confidence in 0..1, sent with a step of 1/255."""
+    position_m: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    size_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Extent of the object's box along its own axes."""
+    visible: bool = True
+    removed: bool = False
+    """The object left the scene: the twin deletes it."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_uint(self.object_id, 16, "object_id")
+        _check_uint(self.class_id, 16, "class_id")
+        confidence = float(self.confidence)
+        if not 0.0 <= confidence <= 1.0:
+            raise ValueError(f"confidence must be in 0..1, got {self.confidence!r}")
+        object.__setattr__(self, "confidence", confidence)
+        object.__setattr__(self, "position_m", f32_tuple(self.position_m, 3, "position_m"))
+        object.__setattr__(self, "orientation", _unit_quat(self.orientation, "orientation"))
+        size = f32_tuple(self.size_m, 3, "size_m")
+        if min(size) < 0:
+            raise ValueError(f"size_m must not be negative, got {self.size_m!r}")
+        object.__setattr__(self, "size_m", size)
+
+    def _encode_body(self) -> bytes:
+        a, b, c, largest = _pack_quat(self.orientation)
+        flags = largest | (_OBJECT_VISIBLE if self.visible else 0) | (_OBJECT_REMOVED if self.removed else 0)
+        confidence = round(self.confidence * 255)
+        return _OBJECT.pack(
+            self.object_id, self.class_id, confidence, *self.position_m, a, b, c, *self.size_m, flags
+        )
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> ObjectUpdate:
+        v = _OBJECT.unpack(body)
+        flags = v[12]
+        _check_reserved(flags, 0x0F, "ObjectUpdate")
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            object_id=v[0],
+            class_id=v[1],
+            confidence=v[2] / 255,
+            position_m=v[3:6],
+            orientation=_unpack_quat(v[6], v[7], v[8], flags & 3),
+            size_m=v[9:12],
+            visible=bool(flags & _OBJECT_VISIBLE),
+            removed=bool(flags & _OBJECT_REMOVED),
+        )
+
+
+OBJECT_UPDATE_BYTES = HEADER_BYTES + _OBJECT.size
+
+_CLOUD = struct.Struct("<IHH3ffH")
+POINT_CLOUD_CHUNK_HEADER_BYTES = HEADER_BYTES + _CLOUD.size
+MAX_POINTS_PER_CHUNK = (MAX_DATAGRAM_BYTES - AUTH_TAG_BYTES - POINT_CLOUD_CHUNK_HEADER_BYTES) // 6
+"""191 points: a full chunk plus an authentication tag fits one 1200-byte datagram."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PointCloudChunk(_Message):
+    """One datagram of a point cloud (foreign objects), points quantised relative to an origin.
+
+    Body: cloud id u32, chunk index u16, chunk count u16, origin float32×3 (m), step float32 (m),
+    point count u16, then int16×3 per point. A point is origin + offset·step. Use `split_point_cloud`
+    and `PointCloudAssembler` rather than building chunks by hand.
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.POINT_CLOUD_CHUNK
+    cloud_id: int
+    chunk_index: int
+    chunk_count: int
+    origin_m: tuple[float, float, float]
+    step_m: float
+    offsets: np.ndarray
+    """Read-only int16 array (N, 3), N ≤ MAX_POINTS_PER_CHUNK."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_uint(self.cloud_id, 32, "cloud_id")
+        _check_uint(self.chunk_count, 16, "chunk_count")
+        _check_uint(self.chunk_index, 16, "chunk_index")
+        if not self.chunk_index < self.chunk_count:
+            raise ValueError(f"chunk_index {self.chunk_index} must be below chunk_count {self.chunk_count}")
+        object.__setattr__(self, "origin_m", f32_tuple(self.origin_m, 3, "origin_m"))
+        (step,) = f32_tuple((self.step_m,), 1, "step_m")
+        if not step > 0:
+            raise ValueError(f"step_m must be positive, got {self.step_m!r}")
+        object.__setattr__(self, "step_m", step)
+        offsets = np.asarray(self.offsets)
+        if offsets.ndim != 2 or offsets.shape[1] != 3 or offsets.shape[0] > MAX_POINTS_PER_CHUNK:
+            raise ValueError(f"offsets must be (N, 3) with N ≤ {MAX_POINTS_PER_CHUNK}, got {offsets.shape}")
+        if offsets.dtype != np.int16:
+            if offsets.size and (
+                not np.issubdtype(offsets.dtype, np.integer) or np.abs(offsets).max() > 32767
+            ):
+                raise ValueError("offsets must be integers within int16")
+            offsets = offsets.astype(np.int16)
+        offsets = offsets.copy()
+        offsets.flags.writeable = False
+        object.__setattr__(self, "offsets", offsets)
+
+    def points_m(self) -> np.ndarray:
+        """Return the chunk's points (N, 3) in metres."""
+        return np.asarray(self.origin_m) + self.offsets.astype(np.float64) * self.step_m
+
+    def _key(self) -> tuple:
+        return (
+            self.seq,
+            self.send_time_us,
+            self.cloud_id,
+            self.chunk_index,
+            self.chunk_count,
+            self.origin_m,
+            self.step_m,
+            self.offsets.tobytes(),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self) and self._key() == other._key()  # type: ignore[attr-defined]
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def _encode_body(self) -> bytes:
+        n = self.offsets.shape[0]
+        fixed = _CLOUD.pack(self.cloud_id, self.chunk_index, self.chunk_count, *self.origin_m, self.step_m, n)
+        return fixed + self.offsets.astype("<i2").tobytes()
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> PointCloudChunk:
+        cloud_id, index, count, ox, oy, oz, step, n = _CLOUD.unpack_from(body)
+        if n > MAX_POINTS_PER_CHUNK or len(body) != _CLOUD.size + 6 * n:
+            raise LinkError(f"point cloud chunk says {n} points but holds {len(body) - _CLOUD.size} bytes")
+        offsets = np.frombuffer(body, dtype="<i2", count=3 * n, offset=_CLOUD.size).reshape(n, 3)
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            cloud_id=cloud_id,
+            chunk_index=index,
+            chunk_count=count,
+            origin_m=(ox, oy, oz),
+            step_m=step,
+            offsets=offsets.astype(np.int16),
+        )
+
+
+_VIDEO = struct.Struct("<IHHB")
+VIDEO_CHUNK_HEADER_BYTES = HEADER_BYTES + _VIDEO.size
+MAX_VIDEO_CHUNK_BYTES = MAX_DATAGRAM_BYTES - AUTH_TAG_BYTES - VIDEO_CHUNK_HEADER_BYTES
+"""1165 bytes of encoded video per datagram."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class VideoChunk(_Message):
+    """One datagram of an encoded video frame, for the video-feedback baseline only.
+
+    Body: frame id u32, chunk index u16, chunk count u16, codec u8, then the chunk's bytes.
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.VIDEO_CHUNK
+    frame_id: int
+    chunk_index: int
+    chunk_count: int
+    codec: VideoCodec
+    data: bytes
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_uint(self.frame_id, 32, "frame_id")
+        _check_uint(self.chunk_count, 16, "chunk_count")
+        _check_uint(self.chunk_index, 16, "chunk_index")
+        if not self.chunk_index < self.chunk_count:
+            raise ValueError(f"chunk_index {self.chunk_index} must be below chunk_count {self.chunk_count}")
+        try:
+            object.__setattr__(self, "codec", VideoCodec(self.codec))
+        except ValueError:
+            raise ValueError(f"codec {self.codec!r} is none of {[c.name for c in VideoCodec]}") from None
+        object.__setattr__(self, "data", bytes(self.data))
+        if len(self.data) > MAX_VIDEO_CHUNK_BYTES:
+            raise ValueError(f"data is {len(self.data)} bytes, at most {MAX_VIDEO_CHUNK_BYTES} fit a chunk")
+
+    def _encode_body(self) -> bytes:
+        return _VIDEO.pack(self.frame_id, self.chunk_index, self.chunk_count, self.codec) + self.data
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> VideoChunk:
+        frame_id, index, count, codec = _VIDEO.unpack_from(body)
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            frame_id=frame_id,
+            chunk_index=index,
+            chunk_count=count,
+            codec=codec,
+            data=bytes(body[_VIDEO.size :]),
+        )
+
+
+_HEARTBEAT = struct.Struct("<BIQ")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Heartbeat(_Message):
+    """Liveness of a side, and an echo for measuring the round trip without synchronised clocks.
+
+    Body: role u8, uptime u32 (ms, wraps after 49 days), echo send time u64 (µs).
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.HEARTBEAT
+    role: Role
+    uptime_ms: int = 0
+    echo_send_time_us: int = 0
+    """`send_time_us` of the latest message received from the peer (0: none yet); RTT = now − echo."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        try:
+            object.__setattr__(self, "role", Role(self.role))
+        except ValueError:
+            raise ValueError(f"role {self.role!r} is none of {[r.name for r in Role]}") from None
+        _check_uint(self.uptime_ms, 32, "uptime_ms")
+        _check_uint(self.echo_send_time_us, 64, "echo_send_time_us")
+
+    def _encode_body(self) -> bytes:
+        return _HEARTBEAT.pack(self.role, self.uptime_ms, self.echo_send_time_us)
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> Heartbeat:
+        role, uptime_ms, echo = _HEARTBEAT.unpack(body)
+        return cls(seq=seq, send_time_us=send_time_us, role=role, uptime_ms=uptime_ms, echo_send_time_us=echo)
+
+
+HEARTBEAT_BYTES = HEADER_BYTES + _HEARTBEAT.size
+
+Message = PoseFrame | RobotState | ObjectUpdate | PointCloudChunk | VideoChunk | Heartbeat
+"""Any message `decode` may return."""
+
+_BY_TYPE: dict[int, type[_Message]] = {
+    cls.TYPE: cls for cls in (PoseFrame, RobotState, ObjectUpdate, PointCloudChunk, VideoChunk, Heartbeat)
+}
+# Fixed-size bodies must match exactly; the two chunk kinds have a fixed part and a bounded tail.
+_BODY_BYTES: dict[int, tuple[int, int]] = {
+    MessageType.POSE_FRAME: (_POSE.size, _POSE.size),
+    MessageType.ROBOT_STATE: (_ROBOT.size, _ROBOT.size),
+    MessageType.OBJECT_UPDATE: (_OBJECT.size, _OBJECT.size),
+    MessageType.POINT_CLOUD_CHUNK: (_CLOUD.size, _CLOUD.size + 6 * MAX_POINTS_PER_CHUNK),
+    MessageType.VIDEO_CHUNK: (_VIDEO.size, _VIDEO.size + MAX_VIDEO_CHUNK_BYTES),
+    MessageType.HEARTBEAT: (_HEARTBEAT.size, _HEARTBEAT.size),
+}
+
+
+def encode(msg: Message) -> bytes:
+    """Return the datagram payload of msg."""
+    return _HEADER.pack(WIRE_VERSION, msg.TYPE, msg.seq, msg.send_time_us) + msg._encode_body()
+
+
+def decode(data: bytes | bytearray | memoryview) -> Message:
+    """Return the message in an untrusted datagram payload; anything malformed raises LinkError."""
+    view = memoryview(data).cast("B")
+    if len(view) < HEADER_BYTES:
+        raise LinkError(f"datagram of {len(view)} bytes is shorter than the {HEADER_BYTES}-byte header")
+    version, mtype, seq, send_time_us = _HEADER.unpack_from(view)
+    if version != WIRE_VERSION:
+        raise LinkError(f"wire version {version} is not supported (this side speaks {WIRE_VERSION})")
+    cls = _BY_TYPE.get(mtype)
+    if cls is None:
+        raise LinkError(f"unknown message type {mtype}")
+    body = view[HEADER_BYTES:]
+    low, high = _BODY_BYTES[mtype]
+    if not low <= len(body) <= high:
+        expected = f"{low}" if low == high else f"{low}..{high}"
+        raise LinkError(f"{cls.__name__} body is {len(body)} bytes, expected {expected}")
+    try:
+        return cls._decode_body(seq, send_time_us, body)  # type: ignore[return-value]
+    except (ValueError, struct.error, OverflowError) as exc:
+        raise LinkError(f"malformed {cls.__name__}: {exc}") from exc

@@ -1,0 +1,37 @@
+"""The `Transport` protocol: an unreliable, message-oriented link that carries one datagram at a time.
+
+Backends (`UdpTransport`, the in-memory `loopback_pair`, later Zenoh) and wrappers (`NetworkEmulator`)
+satisfy it without inheriting. A transport moves bytes only; `messages.encode`/`decode` give them
+meaning. Like UDP it may lose, delay, duplicate or reorder datagrams; it never merges or splits them.
+"""
+
+from __future__ import annotations
+
+from types import TracebackType
+from typing import Protocol, Self, runtime_checkable
+
+
+@runtime_checkable
+class Transport(Protocol):
+    """Sends and receives whole datagrams; raises `LinkError` when the link is closed or broken."""
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram; returns without waiting for delivery."""
+        ...
+
+    def recv(self, timeout_s: float | None) -> bytes | None:
+        """Return the next datagram, or None if none came within timeout_s (None: wait for ever)."""
+        ...
+
+    def close(self) -> None:
+        """Release the link; closing twice is allowed, using it afterwards raises `LinkError`."""
+        ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
