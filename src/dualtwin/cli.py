@@ -71,7 +71,7 @@ def snapshot(
 @app.command()
 def demo(
     scene: SceneOption = None,
-    speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 40.0,
+    speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 20.0,
     drawing: Annotated[
         Path | None, typer.Option("--drawing", help="Write a PNG of the sheet with the physical pen's ink.")
     ] = None,

@@ -21,7 +21,7 @@ def test_spiral_points_lie_on_the_centre_line_and_are_evenly_spaced():
 
 def test_printed_path_has_the_configured_width():
     for width in (0.004, 0.01):
-        spiral = SpiralConfig(path_width_m=width)
+        spiral = SpiralConfig(turns=3, pitch_m=0.02, path_width_m=width)
         image = printed_sheet_image(spiral, (0.297, 0.21), pixels_per_m=4000)
         row = image[image.shape[0] // 2, :, 0].astype(float)  # through the centre, along x
         dark = row < 128

@@ -31,7 +31,7 @@ LIFT_HEIGHT_M = 0.02
 class TraceConfig:
     """How the demo draws: speed along the spiral, control rates, and how often it reports."""
 
-    speed_m_s: float = 0.04
+    speed_m_s: float = 0.02
     control_rate_hz: float = 1000.0
     servo_rate_hz: float = 500.0
     approach_s: float = 1.5

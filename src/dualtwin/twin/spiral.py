@@ -11,10 +11,11 @@ import numpy as np
 class SpiralConfig:
     """An Archimedean spiral r = start_radius + pitch·θ/2π, printed with a path of width path_width_m."""
 
-    turns: float = 3.0
-    pitch_m: float = 0.02
-    start_radius_m: float = 0.005
-    path_width_m: float = 0.006
+    # 50 mm across: it fits the Geomagic Touch's 70 mm workspace depth at 1:1 and in micro mode (×1.3).
+    turns: float = 2.5
+    pitch_m: float = 0.009
+    start_radius_m: float = 0.0025
+    path_width_m: float = 0.004
 
     def __post_init__(self) -> None:
         if not 0 < self.turns <= 20:
