@@ -49,6 +49,11 @@ _F32_MAX = float(np.finfo(np.float32).max)
 _Q_SCALE = 32767.0 * math.sqrt(2.0)  # maps a non-largest component, within ±1/√2, onto int16
 
 
+def seq_is_newer(seq: int, last: int) -> bool:
+    """Return whether u32 sequence number seq comes after last, modulo wrap-around (RFC 1982 style)."""
+    return 0 < ((seq - last) & U32_MASK) < 0x8000_0000
+
+
 def now_us() -> int:
     """Return the send timestamp clock: wall-clock microseconds since the Unix epoch."""
     return time.time_ns() // 1000

@@ -67,6 +67,9 @@ class LinkImpairment:
     """Packets held by the emulator at once, whatever the settings; more are dropped at the tail."""
     seed: int | None = None
     """Seed of this direction's random generator (None: a fresh one per run)."""
+    outages_s: tuple[tuple[float, float], ...] = ()
+    """Windows (start, end), in seconds since the emulator was made, in which every packet is lost: a cut
+    cable on a schedule, so a test of the watchdog repeats exactly."""
 
     def __post_init__(self) -> None:
         for name in ("delay_ms", "jitter_ms", "reorder_extra_delay_ms"):
@@ -88,6 +91,9 @@ class LinkImpairment:
             )
         if self.rate_limit_bps is not None and not self.rate_limit_bps > 0:
             raise ConfigError(f"rate_limit_bps must be positive or None, got {self.rate_limit_bps}")
+        for window in self.outages_s:
+            if len(window) != 2 or not 0.0 <= window[0] < window[1]:
+                raise ConfigError(f"outages_s must hold (start, end) pairs, 0 ≤ start < end, got {window!r}")
         if self.per_packet_overhead_bytes < 0:
             raise ConfigError(f"per_packet_overhead_bytes must be ≥ 0, got {self.per_packet_overhead_bytes}")
         if self.queue_limit_bytes < 1 or self.max_in_flight_packets < 1:
@@ -135,6 +141,7 @@ class LinkCounters:
     dropped_loss: int = 0
     dropped_burst: int = 0
     dropped_queue: int = 0
+    dropped_outage: int = 0
     duplicated: int = 0
     reordered: int = 0
     delivered: int = 0
@@ -146,14 +153,15 @@ class LinkCounters:
     @property
     def dropped(self) -> int:
         """All packets lost, whatever the cause."""
-        return self.dropped_loss + self.dropped_burst + self.dropped_queue
+        return self.dropped_loss + self.dropped_burst + self.dropped_queue + self.dropped_outage
 
 
 class ImpairmentModel:
     """Decides, packet by packet, whether and when a packet arrives; pure bookkeeping, no clock of its own."""
 
-    def __init__(self, impairment: LinkImpairment) -> None:
+    def __init__(self, impairment: LinkImpairment, origin_s: float = 0.0) -> None:
         self.impairment = impairment
+        self.origin_s = origin_s  # outages_s count from here
         self.counters = LinkCounters()
         self._rng = random.Random(impairment.seed)
         self._bad = False
@@ -169,6 +177,10 @@ class ImpairmentModel:
         c.bytes_offered += size_bytes
         if imp.burst_p_good_to_bad > 0:
             self._bad = u_state >= imp.burst_p_bad_to_good if self._bad else u_state < imp.burst_p_good_to_bad
+        since_s = now_s - self.origin_s
+        if any(start <= since_s < end for start, end in imp.outages_s):
+            c.dropped_outage += 1
+            return ()
         if in_flight >= imp.max_in_flight_packets:
             c.dropped_queue += 1
             return ()
@@ -214,8 +226,9 @@ class NetworkEmulator:
     def __init__(self, inner: Transport, config: NetemConfig | None = None) -> None:
         self.inner = inner
         self.config = config or NetemConfig()
-        self._out_model = ImpairmentModel(self.config.outgoing)
-        self._in_model = ImpairmentModel(self.config.incoming)
+        origin_s = time.monotonic()
+        self._out_model = ImpairmentModel(self.config.outgoing, origin_s)
+        self._in_model = ImpairmentModel(self.config.incoming, origin_s)
         self._order = itertools.count()  # ties in due time keep sending order
         self._out_heap: list[tuple[float, int, bytes]] = []
         self._in_heap: list[tuple[float, int, bytes]] = []

@@ -1,0 +1,216 @@
+"""OperatorSide: loop 1 (stylus → DT1 at 1 kHz, DT1's contact → stylus force) and its end of loop 2.
+
+Each tick: read the newest stylus sample from shared memory, map it (home, clutch, scaling) to a tool
+target, run RMPflow and DT1's physics one step, write DT1's pen-tip force back for the device loop; every
+1/pose_rate_hz send DT1's commanded tool pose as a PoseFrame; take in the RobotState that came back and
+keep the measured robot's tool pose beside DT1's (the drift an operator should see). Loop 1 never waits
+on the network.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from dualtwin.errors import ConfigError, DeviceError, LinkError
+from dualtwin.haptics.device import HapticState
+from dualtwin.haptics.shm import HapticChannel
+from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
+from dualtwin.link.transport import Transport
+from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig
+from dualtwin.motion.rmpflow import RmpFlow
+from dualtwin.sides.timing import DeadlineLoop
+from dualtwin.spatial import quat_to_matrix
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.twin import DigitalTwin
+
+_PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, normal 1, macro 2; 3 custom
+
+
+@dataclass(frozen=True, kw_only=True)
+class OperatorConfig:
+    """How the operator side runs: loop-1 rate, pose stream rate, motion scaling, evaluation log size."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    loop_rate_hz: float = 1000.0
+    pose_rate_hz: float = 100.0
+    scaling: str | float = "normal"
+    log_capacity_s: float = 900.0  # how much of the run the evaluation log keeps (DT1 tip at loop rate)
+
+    def __post_init__(self) -> None:
+        if not 100.0 <= self.loop_rate_hz <= 2000.0:
+            raise ConfigError(f"loop_rate_hz must be in [100, 2000] Hz, got {self.loop_rate_hz}")
+        if not 1.0 <= self.pose_rate_hz <= min(1000.0, self.loop_rate_hz):
+            raise ConfigError(
+                f"pose_rate_hz must be in [1, 1000] Hz and ≤ loop_rate_hz, got {self.pose_rate_hz}"
+            )
+        ratio = self.loop_rate_hz / self.pose_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ConfigError(
+                f"pose_rate_hz ({self.pose_rate_hz}) must divide loop_rate_hz ({self.loop_rate_hz}): "
+                "e.g. 100, 125, 200, 250, 500 or 1000 at 1 kHz"
+            )
+        MotionMapperConfig(scaling=self.scaling)  # validates the scaling
+
+
+@dataclass
+class OperatorStats:
+    """What the operator side counted (plain numbers, so they travel between processes)."""
+
+    ticks: int = 0
+    missed_ticks: int = 0
+    pose_frames_sent: int = 0
+    bytes_sent: int = 0
+    bytes_received: int = 0
+    robot_states_received: int = 0
+    bad_datagrams: int = 0
+    stale_stylus_ticks: int = 0
+    remote_holding: bool = False
+    drift_mm: float = float("nan")
+
+
+class OperatorSide:
+    """Loop 1 and the operator's end of loop 2, over any Transport and a HapticChannel."""
+
+    def __init__(self, config: OperatorConfig, transport: Transport, channel: HapticChannel):
+        self.config = config
+        self.transport = transport
+        self.channel = channel
+        self.twin = DigitalTwin(config.scene, name="DT1")
+        self.rmp = RmpFlow(self.twin.model)
+        self.rmp.reset(self.twin.joint_positions())
+        self.mapper = MotionMapper(MotionMapperConfig(scaling=config.scaling))
+        self.stats = OperatorStats()
+        self._dt_s = 1.0 / config.loop_rate_hz
+        self._pose_every = round(config.loop_rate_hz / config.pose_rate_hz)
+        self._preset = _PRESET_INDEX.get(config.scaling, 3) if isinstance(config.scaling, str) else 3
+        self._seq = 0
+        self._last_stylus_seen = -1.0
+        self._last_target: np.ndarray | None = None
+        # The measured robot, posed in a scratch copy of DT1's model: its tool tip is the drift reference.
+        self._robot_data = mujoco.MjData(self.twin.model)
+        self._tip_site = self.twin.model.site("pen_tip").id
+        self.robot_state: RobotState | None = None
+        self.robot_tip_m: np.ndarray | None = None
+        capacity = int(config.log_capacity_s * config.loop_rate_hz)
+        self.log_time_s = np.zeros(capacity)  # wall clock (time.time), comparable across processes
+        self.log_dt1_tip_m = np.zeros((capacity, 3))
+        self.log_latency_s = np.zeros(capacity)  # stylus sample → DT1 command, per tick
+        self.log_count = 0
+
+    def calibrate(self, timeout_s: float = 10.0) -> HapticState:
+        """Wait for the first stylus sample and anchor it to DT1's tool home (the paper's pose correction)."""
+        deadline = time.monotonic() + timeout_s
+        while (state := self.channel.read_state()) is None:
+            if time.monotonic() > deadline:
+                raise DeviceError(
+                    f"no stylus sample on the haptic channel within {timeout_s:g} s: "
+                    "is the device loop running?"
+                )
+            time.sleep(0.001)
+        self.mapper.calibrate(state.pose, self.twin.tool_tip_pose())
+        return state
+
+    def tick(self) -> None:
+        """One loop-1 step (see the module doc); never blocks."""
+        state = self.channel.read_state()
+        if state is None:
+            raise DeviceError("the haptic channel has no stylus sample: call calibrate() first")
+        if state.timestamp_s == self._last_stylus_seen:
+            self.stats.stale_stylus_ticks += 1
+        self._last_stylus_seen = state.timestamp_s
+        target = self.mapper.map(state)
+        axis = quat_to_matrix(target.orientation)[:, 2]
+        velocity = None
+        if self._last_target is not None:
+            velocity = (target.position_m - self._last_target) / self._dt_s
+        self._last_target = target.position_m
+        self.rmp.set_target(target.position_m, axis=axis, velocity_m_s=velocity)
+        q = self.rmp.step(self._dt_s)
+        self.twin.command_joints(q, self.rmp.qd)
+        latency_s = time.monotonic() - state.timestamp_s
+        self.twin.step()
+        contact = self.twin.tool_tip_contact()
+        self.channel.write_force(self.mapper.force_to_stylus(contact.force_vector_n))
+
+        stats = self.stats
+        if stats.ticks % self._pose_every == 0:
+            self._send_pose(target.gripper, target.clutch)
+        self._receive()
+        if self.log_count < len(self.log_time_s):
+            i = self.log_count
+            self.log_time_s[i] = time.time()
+            self.log_dt1_tip_m[i] = self.twin.data.site_xpos[self._tip_site]
+            self.log_latency_s[i] = latency_s
+            self.log_count += 1
+        stats.ticks += 1
+
+    def _send_pose(self, gripper: int, clutch: bool) -> None:
+        frame = PoseFrame(
+            seq=self._seq,
+            send_time_us=now_us(),
+            position_m=tuple(self.rmp.tip_position()),
+            orientation=tuple(self.twin.tool_tip_pose().quaternion),
+            gripper=gripper,
+            clutch_engaged=clutch,
+            scaling_preset=self._preset,
+        )
+        data = encode(frame)
+        self.transport.send(data)
+        self._seq = (self._seq + 1) & 0xFFFF_FFFF
+        self.stats.pose_frames_sent += 1
+        self.stats.bytes_sent += len(data)
+
+    def _receive(self) -> None:
+        while (data := self.transport.recv(0.0)) is not None:
+            self.stats.bytes_received += len(data)
+            try:
+                message = decode(data)
+            except LinkError:
+                self.stats.bad_datagrams += 1
+                continue
+            if isinstance(message, RobotState):
+                self._take_robot_state(message)
+
+    def _take_robot_state(self, state: RobotState) -> None:
+        if self.robot_state is not None and not seq_is_newer(state.seq, self.robot_state.seq):
+            return  # newest wins: an old state arriving late tells nothing new
+        self.robot_state = state
+        self.stats.robot_states_received += 1
+        self.stats.remote_holding = state.watchdog_holding
+        self._robot_data.qpos[:6] = state.joint_positions_rad
+        mujoco.mj_kinematics(self.twin.model, self._robot_data)
+        self.robot_tip_m = self._robot_data.site_xpos[self._tip_site].copy()
+        dt1_tip = self.twin.data.site_xpos[self._tip_site]
+        self.stats.drift_mm = float(np.linalg.norm(dt1_tip - self.robot_tip_m) * 1000)
+
+    def run(
+        self, duration_s: float, progress=None, progress_every_s: float = 1.0, stop=None
+    ) -> OperatorStats:
+        """Run loop 1 in real time for duration_s (or until stop.is_set()); report progress lines."""
+        loop = DeadlineLoop(self.config.loop_rate_hz)
+        end = time.monotonic() + duration_s
+        next_report = time.monotonic()
+        while time.monotonic() < end and not (stop is not None and stop.is_set()):
+            loop.wait()
+            self.tick()
+            if progress is not None and time.monotonic() >= next_report:
+                progress(self.progress_line(duration_s - (end - time.monotonic())))
+                next_report += progress_every_s
+        self.stats.missed_ticks = loop.missed
+        return self.stats
+
+    def progress_line(self, elapsed_s: float) -> str:
+        """One status line: what the operator side sees right now."""
+        s = self.stats
+        tip = self.twin.data.site_xpos[self._tip_site]
+        holding = "  REMOTE HOLDING (no fresh pose)" if s.remote_holding else ""
+        drift = f"{s.drift_mm:5.2f} mm" if np.isfinite(s.drift_mm) else "   —    "
+        return (
+            f"t={elapsed_s:5.1f} s  DT1 tip=({tip[0]:+.3f}, {tip[1]:+.3f}, {tip[2]:+.4f}) m  "
+            f"poses sent {s.pose_frames_sent:6d}  robot states {s.robot_states_received:5d}  "
+            f"robot vs DT1 {drift}{holding}"
+        )

@@ -1,0 +1,217 @@
+"""Running a side as a whole program: its transport, emulator and devices, for the CLI and the demo.
+
+`run_operator` owns the haptic device process and DT1; `run_remote` owns DT2 and the robot. Each takes
+the emulator options of its end of the link. They return reports of plain numbers and arrays, so the
+demo can run them in separate processes and compute the summary from both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dualtwin.errors import ConfigError
+from dualtwin.haptics.device_loop import DeviceProcess
+from dualtwin.haptics.shm import HapticChannel
+from dualtwin.haptics.virtual import ScriptedStylusConfig, make_scripted_stylus
+from dualtwin.link.netem import LinkImpairment, NetemConfig, NetworkEmulator
+from dualtwin.link.transport import Transport
+from dualtwin.link.udp import UdpConfig, UdpTransport
+from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
+from dualtwin.sides.operator import OperatorConfig, OperatorSide
+from dualtwin.sides.remote import RemoteConfig, RemoteSide
+from dualtwin.twin.scene import SHEET_THICKNESS_M
+
+# The scripted operator presses the pen this far into the paper (the pen's spring gives ≈ 1 N).
+PRESS_DEPTH_M = 0.0025
+STYLUS_HOME_M = (0.0, 0.0, 0.045)  # in the Touch's workspace (±60 mm high): room to go down 100 mm
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkOptions:
+    """The emulated network at one end of the link (both directions), as the CLI flags give it."""
+
+    rtt_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+    burst_p_good_to_bad: float = 0.0  # Gilbert–Elliott bursts on top of `loss`; 0: none
+    burst_p_bad_to_good: float = 0.25  # mean burst length 1/p packets
+    outages_s: tuple[tuple[float, float], ...] = ()  # cut the link in these windows (s since start)
+    seed: int = 0
+
+    def netem(self) -> NetemConfig | None:
+        """Return the emulator config, or None when the link is not impaired at all."""
+        if not (self.rtt_ms or self.jitter_ms or self.loss or self.burst_p_good_to_bad or self.outages_s):
+            return None
+
+        def one_way(seed: int) -> LinkImpairment:
+            return LinkImpairment(
+                delay_ms=self.rtt_ms / 2,
+                jitter_ms=self.jitter_ms,
+                loss=self.loss,
+                burst_p_good_to_bad=self.burst_p_good_to_bad,
+                burst_p_bad_to_good=self.burst_p_bad_to_good,
+                outages_s=self.outages_s,
+                seed=seed,
+            )
+
+        return NetemConfig(outgoing=one_way(self.seed), incoming=one_way(self.seed + 1))
+
+
+def open_transport(udp: UdpConfig, link: LinkOptions) -> Transport:
+    """Return the UDP transport, wrapped in the emulator when the link options impair it."""
+    transport: Transport = UdpTransport(udp)
+    netem = link.netem()
+    return NetworkEmulator(transport, netem) if netem is not None else transport
+
+
+def spiral_stylus_config(
+    operator: OperatorConfig, speed_m_s: float, hold_s: float = 1.0
+) -> ScriptedStylusConfig:
+    """Return the scripted operator: from the stylus home, down onto the paper, then along the spiral.
+
+    The stylus home maps onto DT1's tool home (the pen 10 cm above the sheet centre), so the pen reaches
+    the paper when the stylus has come down by (home height − paper height) × scaling ratio.
+    """
+    from dualtwin.motion.mapping import resolve_scaling
+    from dualtwin.twin.twin import DigitalTwin
+
+    ratio = resolve_scaling(operator.scaling)
+    with DigitalTwin(operator.scene) as twin:
+        tool_home_z = twin.tool_tip_pose().position[2]
+    paper_z = SHEET_THICKNESS_M - PRESS_DEPTH_M
+    centre = operator.scene.sheet.centre_m
+    return ScriptedStylusConfig(
+        spiral=operator.scene.sheet.spiral,
+        speed_m_s=speed_m_s * ratio,
+        centre_xy_m=(STYLUS_HOME_M[0] + ratio * centre[0], STYLUS_HOME_M[1] + ratio * centre[1]),
+        trace_z_m=STYLUS_HOME_M[2] - ratio * (tool_home_z - paper_z),
+        lift_m=0.01 * ratio,
+        home_m=STYLUS_HOME_M,
+        hold_s=hold_s,
+    )
+
+
+@dataclass
+class OperatorReport:
+    """What the operator side measured: counters, loop timing, and DT1's tool tip over time."""
+
+    stats: dict
+    duration_s: float
+    loop_rate_hz: float
+    latency_p50_ms: float
+    latency_p99_ms: float
+    time_s: np.ndarray
+    dt1_tip_m: np.ndarray
+    netem: dict | None
+
+
+@dataclass
+class RemoteReport:
+    """What the remote side measured; physical_tip_m is evaluation-only ground truth of a simulated robot."""
+
+    stats: dict
+    duration_s: float
+    servo_rate_hz: float
+    missed_ratio: float
+    time_s: np.ndarray
+    physical_tip_m: np.ndarray
+    holding: np.ndarray  # per tick: whether the watchdog held the robot
+    netem: dict | None
+
+
+def _netem_counters(transport: Transport) -> dict | None:
+    if isinstance(transport, NetworkEmulator):
+        return {
+            "outgoing": dataclasses.asdict(transport.outgoing_counters),
+            "incoming": dataclasses.asdict(transport.incoming_counters),
+        }
+    return None
+
+
+def run_operator(
+    config: OperatorConfig,
+    stylus: ScriptedStylusConfig,
+    udp: UdpConfig,
+    link: LinkOptions,
+    duration_s: float,
+    progress: Callable[[str], None] | None = None,
+) -> OperatorReport:
+    """Run the operator side for duration_s: device loop process, loop 1, the link; return its report."""
+    if duration_s <= 0:
+        raise ConfigError(f"duration must be positive, got {duration_s} s")
+    factory = functools.partial(make_scripted_stylus, stylus)
+    with (
+        open_transport(udp, link) as transport,
+        HapticChannel.create() as channel,
+        DeviceProcess(factory, channel.name) as _device_loop,
+    ):
+        side = OperatorSide(config, transport, channel)
+        side.calibrate()
+        t0 = time.monotonic()
+        side.run(duration_s, progress=progress)
+        elapsed = time.monotonic() - t0
+        n = side.log_count
+        latency_ms = side.log_latency_s[:n] * 1000
+        return OperatorReport(
+            stats=dataclasses.asdict(side.stats),
+            duration_s=elapsed,
+            loop_rate_hz=side.stats.ticks / elapsed,
+            latency_p50_ms=float(np.percentile(latency_ms, 50)) if n else float("nan"),
+            latency_p99_ms=float(np.percentile(latency_ms, 99)) if n else float("nan"),
+            time_s=side.log_time_s[:n].copy(),
+            dt1_tip_m=side.log_dt1_tip_m[:n].copy(),
+            netem=_netem_counters(transport),
+        )
+
+
+def run_remote(
+    config: RemoteConfig,
+    robot_config: SimulatedUR3Config,
+    udp: UdpConfig,
+    link: LinkOptions,
+    duration_s: float,
+    stop=None,
+    ready: Callable[[tuple[str, int]], None] | None = None,
+) -> RemoteReport:
+    """Run the remote side with the simulated UR3 until duration_s passes or stop is set."""
+    capacity = int(duration_s * config.servo_rate_hz) + 1
+    log_t = np.zeros(capacity)
+    log_tip = np.zeros((capacity, 3))
+    log_hold = np.zeros(capacity, dtype=bool)
+    count = 0
+    with open_transport(udp, link) as transport, SimulatedUR3(robot_config) as robot:
+        side = RemoteSide(config, transport, robot)
+        side.start()
+        truth = robot.ground_truth  # evaluation only: logged, never used for control
+
+        def record(s: RemoteSide) -> None:
+            nonlocal count
+            if count < capacity:
+                log_t[count] = time.time()
+                log_tip[count] = truth.tool_tip_pose().position
+                log_hold[count] = s.stats.holding
+                count += 1
+
+        if ready is not None:
+            inner = transport.inner if isinstance(transport, NetworkEmulator) else transport
+            ready(inner.local_address)
+        t0 = time.monotonic()
+        stats = side.run(duration_s, stop=stop, on_tick=record)
+        elapsed = time.monotonic() - t0
+        total = stats.ticks + stats.missed_ticks
+        return RemoteReport(
+            stats=dataclasses.asdict(stats),
+            duration_s=elapsed,
+            servo_rate_hz=stats.ticks / elapsed,
+            missed_ratio=stats.missed_ticks / total if total else 0.0,
+            time_s=log_t[:count].copy(),
+            physical_tip_m=log_tip[:count].copy(),
+            holding=log_hold[:count].copy(),
+            netem=_netem_counters(transport),
+        )

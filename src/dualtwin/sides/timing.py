@@ -1,0 +1,44 @@
+"""A deadline schedule for the real-time loops: sleep to the next tick, count the ticks that were missed."""
+
+from __future__ import annotations
+
+import time
+
+
+class DeadlineLoop:
+    """Ticks at rate_hz on absolute deadlines (no drift); a tick more than a period late skips ahead.
+
+    Sleeping only, never spinning: the 2-core machines this runs on host both sides and the device loop.
+    """
+
+    def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep):
+        if not 1.0 <= rate_hz <= 10_000.0:
+            raise ValueError(f"loop rate must be in [1, 10000] Hz, got {rate_hz}")
+        self.period_s = 1.0 / rate_hz
+        self._clock, self._sleep = clock, sleep
+        self._next_s = clock()
+        self.ticks = 0
+        self.missed = 0
+        self.max_lateness_s = 0.0
+
+    def wait(self) -> float:
+        """Sleep until the next deadline; return how late this tick starts (s, ≥ 0)."""
+        self._next_s += self.period_s
+        now = self._clock()
+        if self._next_s > now:
+            self._sleep(self._next_s - now)
+            now = self._clock()
+        lateness = max(0.0, now - self._next_s)
+        if lateness > self.period_s:
+            skipped = int(lateness / self.period_s)
+            self.missed += skipped
+            self._next_s += skipped * self.period_s
+        self.max_lateness_s = max(self.max_lateness_s, lateness)
+        self.ticks += 1
+        return lateness
+
+    @property
+    def missed_ratio(self) -> float:
+        """Missed deadlines per scheduled tick."""
+        total = self.ticks + self.missed
+        return self.missed / total if total else 0.0
