@@ -16,6 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
 )
 
 SceneOption = Annotated[
@@ -69,7 +70,7 @@ def snapshot(
 
 
 @app.command()
-def demo(
+def trace(
     scene: SceneOption = None,
     speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 20.0,
     drawing: Annotated[
@@ -82,9 +83,10 @@ def demo(
         ),
     ] = None,
 ) -> None:
-    """Draw the printed spiral: DT1 runs RMPflow at 1 kHz and the simulated physical UR3 follows at 500 Hz.
+    """DT1 alone draws the spiral (RMPflow, 1 kHz) and the simulated UR3 follows its joints directly.
 
-    No hardware needed. The network between the two sides comes with the next release of the demo.
+    No network and no operator: a quick look at the twin, the controller and the physical robot, faster
+    than real time. `dualtwin demo` runs the whole system.
     """
     from dualtwin.experiments.spiral_trace import TraceConfig, draw_ink_on_sheet, run_spiral_trace
 
@@ -94,7 +96,7 @@ def demo(
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
     typer.echo(
-        "DualTwin demo: DT1 (the operator's twin) draws the spiral; the physical UR3 follows its joints."
+        "DualTwin trace: DT1 (the operator's twin) draws the spiral; the physical UR3 follows its joints."
     )
     summary = run_spiral_trace(scene_config, trace, report=typer.echo)
     typer.echo("")
@@ -106,6 +108,230 @@ def demo(
     if drawing is not None:
         path = draw_ink_on_sheet(scene_config, summary.ink_xy_m, drawing)
         typer.echo(f"\nwrote {path}: the printed spiral with the physical pen's ink in red")
+
+
+Rtt = Annotated[float, typer.Option("--rtt-ms", help="Emulated round-trip time (half each way).")]
+Jitter = Annotated[
+    float, typer.Option("--jitter-ms", help="Emulated delay jitter, ± each way (no reordering).")
+]
+Loss = Annotated[float, typer.Option("--loss", help="Emulated random packet loss, 0–1, each way.")]
+Burst = Annotated[
+    float,
+    typer.Option("--burst", help="Mean length (packets) of Gilbert–Elliott loss bursts; 0: no bursts."),
+]
+BurstRate = Annotated[
+    float, typer.Option("--burst-rate", help="Chance per packet that a loss burst starts (with --burst).")
+]
+Seed = Annotated[
+    int, typer.Option("--seed", help="Seed of the emulated losses: the same seed, the same pattern.")
+]
+Scaling = Annotated[
+    str, typer.Option("--scaling", help="Motion scaling: micro (1.3:1), normal, macro (0.7:1) or a ratio.")
+]
+PoseRate = Annotated[float, typer.Option("--pose-rate-hz", help="Pose frames per second, 1–1000.")]
+Duration = Annotated[
+    float | None, typer.Option("--duration", help="Seconds to run (default: the whole scripted spiral).")
+]
+
+
+def _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed):
+    from dualtwin.sides.session import LinkOptions
+
+    if burst < 0 or (burst and burst < 1):
+        raise ValueError(f"--burst is a mean burst length in packets (≥ 1), got {burst}")
+    return LinkOptions(
+        rtt_ms=rtt_ms,
+        jitter_ms=jitter_ms,
+        loss=loss,
+        burst_p_good_to_bad=burst_rate if burst else 0.0,
+        burst_p_bad_to_good=1.0 / burst if burst else 0.25,
+        seed=seed,
+    )
+
+
+def _scaling(text: str) -> str | float:
+    from dualtwin.motion.mapping import SCALING_PRESETS
+
+    if text in SCALING_PRESETS:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(
+            f"--scaling must be one of {sorted(SCALING_PRESETS)} or a number, got {text!r}"
+        ) from None
+
+
+def _address(text: str, flag: str, any_port: bool = False) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    lowest = 0 if any_port else 1
+    if not sep or not host or not port.isdigit() or not lowest <= int(port) < 65536:
+        raise ValueError(f"{flag} must be HOST:PORT (e.g. 127.0.0.1:47000), got {text!r}")
+    return host, int(port)
+
+
+@app.command()
+def demo(
+    rtt_ms: Rtt = 0.0,
+    jitter_ms: Jitter = 0.0,
+    loss: Loss = 0.0,
+    burst: Burst = 0.0,
+    burst_rate: BurstRate = 0.01,
+    seed: Seed = 0,
+    duration_s: Duration = None,
+    scaling: Scaling = "normal",
+    pose_rate_hz: PoseRate = 100.0,
+    speed_mm_s: Annotated[
+        float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
+    ] = 20.0,
+    headless: Annotated[
+        bool, typer.Option("--headless", help="No live progress lines: only the summary (for scripts).")
+    ] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
+    drawing: Annotated[
+        Path | None, typer.Option("--drawing", help="Write a PNG of the sheet with the robot's ink.")
+    ] = None,
+    scene: SceneOption = None,
+) -> None:
+    """The whole system on this machine: operator and remote sides as two processes on 127.0.0.1.
+
+    A scripted operator traces the spiral with the stylus; DT1 follows at 1 kHz and streams its pose over
+    UDP through the network emulator; the remote side's DT2 and RMPflow drive the simulated UR3 at
+    500 Hz and stream its state back. Prints progress, then a summary of tracking, timing and bandwidth.
+    """
+    import json
+
+    from dualtwin.experiments.spiral_trace import draw_ink_on_sheet
+    from dualtwin.robot.simulated import SimulatedUR3Config
+    from dualtwin.sides.demo import DemoConfig, format_summary, run_demo
+    from dualtwin.sides.operator import OperatorConfig
+    from dualtwin.sides.remote import RemoteConfig
+
+    try:
+        scene_config = _load_scene(scene)
+        config = DemoConfig(
+            operator=OperatorConfig(scene=scene_config, scaling=_scaling(scaling), pose_rate_hz=pose_rate_hz),
+            remote=RemoteConfig(scene=scene_config),
+            robot=SimulatedUR3Config(scene=scene_config),
+            link=_link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed),
+            speed_m_s=speed_mm_s / 1000,
+            duration_s=duration_s,
+        )
+    except (DualTwinError, ValueError) as exc:
+        _fail(exc)
+    typer.echo(
+        f"DualTwin demo: operator and remote sides on 127.0.0.1, RTT {rtt_ms:g} ms, loss {loss:g}, "
+        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}. Starting (building the twins)…"
+    )
+    try:
+        summary, ink = run_demo(config, report=None if headless else typer.echo)
+    except DualTwinError as exc:
+        _fail(exc)
+    typer.echo("")
+    typer.echo(format_summary(summary))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(summary, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if drawing is not None:
+        path = draw_ink_on_sheet(scene_config, ink, drawing)
+        typer.echo(f"wrote {path}: the printed spiral with the robot's ink in red")
+
+
+@app.command()
+def operator(
+    remote: Annotated[str, typer.Option("--remote", help="HOST:PORT of the remote side.")],
+    bind: Annotated[str, typer.Option("--bind", help="HOST:PORT to bind (port 0: any).")] = "127.0.0.1:0",
+    rtt_ms: Rtt = 0.0,
+    jitter_ms: Jitter = 0.0,
+    loss: Loss = 0.0,
+    burst: Burst = 0.0,
+    burst_rate: BurstRate = 0.01,
+    seed: Seed = 0,
+    duration_s: Duration = None,
+    scaling: Scaling = "normal",
+    pose_rate_hz: PoseRate = 100.0,
+    speed_mm_s: Annotated[
+        float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
+    ] = 20.0,
+    scene: SceneOption = None,
+) -> None:
+    """Run the operator side (stylus, DT1, loop 1) against a remote side on another machine.
+
+    The emulator options impair this end of the link (both directions), like those of `dualtwin remote`.
+    """
+    from dualtwin.haptics.virtual import ScriptedStylus
+    from dualtwin.link.udp import UdpConfig
+    from dualtwin.sides.operator import OperatorConfig
+    from dualtwin.sides.session import run_operator, spiral_stylus_config
+
+    try:
+        host, port = _address(remote, "--remote")
+        bind_host, bind_port = _address(bind, "--bind", any_port=True)
+        config = OperatorConfig(
+            scene=_load_scene(scene), scaling=_scaling(scaling), pose_rate_hz=pose_rate_hz
+        )
+        stylus = spiral_stylus_config(config, speed_mm_s / 1000)
+        link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
+        udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
+    except (DualTwinError, ValueError) as exc:
+        _fail(exc)
+    duration = duration_s or ScriptedStylus(stylus).duration_s + 1.0
+    typer.echo(f"operator side → {host}:{port}, running {duration:.1f} s")
+    report = run_operator(config, stylus, udp, link, duration, progress=typer.echo)
+    stats = report.stats
+    typer.echo(
+        f"done: {stats['pose_frames_sent']} poses sent, "
+        f"{stats['robot_states_received']} robot states received, "
+        f"loop 1 at {report.loop_rate_hz:.0f} Hz (stylus → DT1 p99 {report.latency_p99_ms:.2f} ms)"
+    )
+
+
+@app.command()
+def remote(
+    listen: Annotated[str, typer.Option("--listen", help="HOST:PORT to listen on.")] = "127.0.0.1:47000",
+    rtt_ms: Rtt = 0.0,
+    jitter_ms: Jitter = 0.0,
+    loss: Loss = 0.0,
+    burst: Burst = 0.0,
+    burst_rate: BurstRate = 0.01,
+    seed: Seed = 0,
+    duration_s: Annotated[float, typer.Option("--duration", help="Seconds to run.")] = 600.0,
+    scene: SceneOption = None,
+) -> None:
+    """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
+
+    Binds 127.0.0.1 unless told otherwise: give the machine's address (or 0.0.0.0) to accept operators
+    from the network. Stop it with Ctrl-C.
+    """
+    from dualtwin.link.udp import UdpConfig
+    from dualtwin.robot.simulated import SimulatedUR3Config
+    from dualtwin.sides.remote import RemoteConfig
+    from dualtwin.sides.session import run_remote
+
+    try:
+        host, port = _address(listen, "--listen")
+        scene_config = _load_scene(scene)
+        link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
+    except (DualTwinError, ValueError) as exc:
+        _fail(exc)
+    typer.echo(f"remote side listening on {host}:{port} for {duration_s:g} s (Ctrl-C stops)")
+    try:
+        report = run_remote(
+            RemoteConfig(scene=scene_config),
+            SimulatedUR3Config(scene=scene_config),
+            UdpConfig(bind_host=host, bind_port=port),
+            link,
+            duration_s,
+        )
+    except KeyboardInterrupt:
+        typer.echo("stopped")
+        return
+    stats = report.stats
+    typer.echo(
+        f"done: {stats['pose_frames_applied']} poses applied of {stats['pose_frames_received']} received, "
+        f"servo at {report.servo_rate_hz:.0f} Hz, {stats['watchdog_holds']} watchdog holds"
+    )
 
 
 def main() -> None:

@@ -90,8 +90,8 @@ def scripted_duration_s(config: DemoConfig) -> float:
     return stylus.duration_s + 1.0
 
 
-def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) -> dict:
-    """Run the demo and return its summary (the keys of `--json`)."""
+def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) -> tuple[dict, np.ndarray]:
+    """Run the demo; return its summary (the keys of `--json`) and where the robot's pen inked the paper."""
     duration_s = config.duration_s or scripted_duration_s(config)
     context = multiprocessing.get_context("spawn")
     out = context.Queue()
@@ -140,7 +140,7 @@ def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) ->
                 process.join(timeout=10.0)
                 if process.is_alive():
                     process.terminate()
-    return summarise(config, results["operator"], results["remote"])
+    return summarise(config, results["operator"], results["remote"]), results["remote"].ink_xy_m
 
 
 def summarise(config: DemoConfig, op: OperatorReport, rem: RemoteReport) -> dict:
@@ -167,6 +167,8 @@ def summarise(config: DemoConfig, op: OperatorReport, rem: RemoteReport) -> dict
         "servo_missed_ratio": round(rem.missed_ratio, 5),
         "watchdog_holds": rstats["watchdog_holds"],
         "loop1_p50_ms": round(op.latency_p50_ms, 3),
+        "pose_to_servo_p50_ms": round(rem.pose_to_servo_p50_ms, 3),
+        "pose_to_servo_p99_ms": round(rem.pose_to_servo_p99_ms, 3),
         "pose_rate_hz": config.operator.pose_rate_hz,
         "scaling": config.operator.scaling,
         "max_tip_step_mm": round(
@@ -174,6 +176,8 @@ def summarise(config: DemoConfig, op: OperatorReport, rem: RemoteReport) -> dict
         ),
         "dropped_stale": rstats["dropped_stale"],
         "dropped_duplicate_or_old": rstats["dropped_duplicate_or_old"],
+        "hold_delays_ms": [round(d * 1000, 2) for d in rstats["hold_delays_s"]],
+        "reengaged": stats["reengaged"],
     }
 
 

@@ -5,6 +5,13 @@ target, run RMPflow and DT1's physics one step, write DT1's pen-tip force back f
 1/pose_rate_hz send DT1's commanded tool pose as a PoseFrame; take in the RobotState that came back and
 keep the measured robot's tool pose beside DT1's (the drift an operator should see). Loop 1 never waits
 on the network.
+
+Re-engaging after a hold: when the remote reports that its watchdog holds the robot (the link was cut),
+the operator side acts as if the clutch were pressed with DT1's target on the robot's measured tool pose:
+DT1 glides back to where the robot stopped and waits there, so the poses sent come back near the robot,
+which is what the remote needs to resume without a jump. Once the remote reports it follows again, the
+map is re-anchored at the stylus's current pose (the hand's travel meanwhile is absorbed, as after a
+clutch) and the operator is in control again.
 """
 
 from __future__ import annotations
@@ -20,13 +27,14 @@ from dualtwin.haptics.device import HapticState
 from dualtwin.haptics.shm import HapticChannel
 from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
 from dualtwin.link.transport import Transport
-from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig
+from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig, ToolTarget
 from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.sides.timing import DeadlineLoop
-from dualtwin.spatial import quat_to_matrix
+from dualtwin.spatial import Pose, matrix_to_quat, quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
+LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
 _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, normal 1, macro 2; 3 custom
 
 
@@ -69,6 +77,7 @@ class OperatorStats:
     bad_datagrams: int = 0
     stale_stylus_ticks: int = 0
     remote_holding: bool = False
+    reengaged: int = 0  # times DT1 was re-anchored onto the held robot
     drift_mm: float = float("nan")
 
 
@@ -89,6 +98,9 @@ class OperatorSide:
         self._preset = _PRESET_INDEX.get(config.scaling, 3) if isinstance(config.scaling, str) else 3
         self._seq = 0
         self._last_stylus_seen = -1.0
+        self._last_stylus: HapticState | None = None
+        self._last_state_rx_s: float | None = None
+        self._reengage_tool: Pose | None = None  # while set, DT1's target waits on the held robot
         self._last_target: np.ndarray | None = None
         # The measured robot, posed in a scratch copy of DT1's model: its tool tip is the drift reference.
         self._robot_data = mujoco.MjData(self.twin.model)
@@ -122,7 +134,16 @@ class OperatorSide:
         if state.timestamp_s == self._last_stylus_seen:
             self.stats.stale_stylus_ticks += 1
         self._last_stylus_seen = state.timestamp_s
+        self._last_stylus = state
         target = self.mapper.map(state)
+        if self._reengage_tool is not None:
+            target = ToolTarget(
+                position_m=self._reengage_tool.position,
+                orientation=self._reengage_tool.quaternion,
+                gripper=target.gripper,
+                clutch=True,
+                timestamp_s=target.timestamp_s,
+            )
         axis = quat_to_matrix(target.orientation)[:, 2]
         velocity = None
         if self._last_target is not None:
@@ -179,11 +200,19 @@ class OperatorSide:
         if self.robot_state is not None and not seq_is_newer(state.seq, self.robot_state.seq):
             return  # newest wins: an old state arriving late tells nothing new
         self.robot_state = state
+        self._last_state_rx_s = time.monotonic()
         self.stats.robot_states_received += 1
-        self.stats.remote_holding = state.watchdog_holding
         self._robot_data.qpos[:6] = state.joint_positions_rad
         mujoco.mj_kinematics(self.twin.model, self._robot_data)
         self.robot_tip_m = self._robot_data.site_xpos[self._tip_site].copy()
+        if state.watchdog_holding and self._reengage_tool is None and self._last_stylus is not None:
+            rotation = self._robot_data.site_xmat[self._tip_site].reshape(3, 3)
+            self._reengage_tool = Pose(self.robot_tip_m, matrix_to_quat(rotation))
+            self.stats.reengaged += 1
+        elif not state.watchdog_holding and self._reengage_tool is not None and self._last_stylus is not None:
+            self.mapper.calibrate(self._last_stylus.pose, self._reengage_tool)
+            self._reengage_tool = None
+        self.stats.remote_holding = state.watchdog_holding
         dt1_tip = self.twin.data.site_xpos[self._tip_site]
         self.stats.drift_mm = float(np.linalg.norm(dt1_tip - self.robot_tip_m) * 1000)
 
@@ -207,10 +236,12 @@ class OperatorSide:
         """One status line: what the operator side sees right now."""
         s = self.stats
         tip = self.twin.data.site_xpos[self._tip_site]
-        holding = "  REMOTE HOLDING (no fresh pose)" if s.remote_holding else ""
+        holding = "  REMOTE HOLDING: re-engaging" if s.remote_holding else ""
+        if self._last_state_rx_s is not None and time.monotonic() - self._last_state_rx_s > LINK_SILENT_S:
+            holding = "  LINK SILENT: no robot state"
         drift = f"{s.drift_mm:5.2f} mm" if np.isfinite(s.drift_mm) else "   —    "
         return (
             f"t={elapsed_s:5.1f} s  DT1 tip=({tip[0]:+.3f}, {tip[1]:+.3f}, {tip[2]:+.4f}) m  "
             f"poses sent {s.pose_frames_sent:6d}  robot states {s.robot_states_received:5d}  "
-            f"robot vs DT1 {drift}{holding}"
+            f"robot behind DT1 by {drift}{holding}"
         )

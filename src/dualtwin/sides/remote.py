@@ -76,7 +76,7 @@ class RemoteStats:
     robot_states_sent: int = 0
     watchdog_holds: int = 0
     holding: bool = False
-    hold_started_at_s: list = field(default_factory=list)  # monotonic times at which holds began
+    hold_delays_s: list = field(default_factory=list)  # per hold: time from the last valid pose to the hold
 
 
 class RemoteSide:
@@ -99,6 +99,10 @@ class RemoteSide:
         self._gripper = 0
         self._tip_site = self.twin.model.site("pen_tip").id
         self.last_pose_applied_at_s: float | None = None
+        self._pose_rx_s: float | None = None  # when the pose the next servo command uses was taken in
+        # Pose in → servo out, per applied pose (s): from the tick that took the pose to its servo call.
+        self.pose_to_servo_s = np.zeros(200_000)
+        self.pose_to_servo_count = 0
 
     def start(self) -> None:
         """Connect the robot and start from where it is: DT2 and RMPflow take its measured joints."""
@@ -123,10 +127,15 @@ class RemoteSide:
         ):
             stats.holding = True
             stats.watchdog_holds += 1
-            stats.hold_started_at_s.append(now_s)
+            stats.hold_delays_s.append(now_s - self._last_valid_rx_s)
         if not stats.holding:
             self._q_command = self.rmp.step(self._dt_s)
         self.robot.servo(self._q_command, self._dt_s)
+        if self._pose_rx_s is not None and not stats.holding:
+            if self.pose_to_servo_count < len(self.pose_to_servo_s):
+                self.pose_to_servo_s[self.pose_to_servo_count] = time.monotonic() - self._pose_rx_s
+                self.pose_to_servo_count += 1
+            self._pose_rx_s = None
         joints = self.robot.read_joints()
         self.twin.sync_joints(joints.position_rad, joints.velocity_rad_s, gripper=joints.gripper)
         # The state goes to whoever sends us poses: nothing to send before the first datagram.
@@ -181,6 +190,7 @@ class RemoteSide:
         self._last_pose = frame
         self._last_valid_rx_s = now_s
         self.last_pose_applied_at_s = now_s
+        self._pose_rx_s = time.monotonic()
         stats.pose_frames_applied += 1
 
     def _send_state(self, joints) -> None:

@@ -119,10 +119,17 @@ class RemoteReport:
     duration_s: float
     servo_rate_hz: float
     missed_ratio: float
+    pose_to_servo_p50_ms: float
+    pose_to_servo_p99_ms: float
     time_s: np.ndarray
     physical_tip_m: np.ndarray
     holding: np.ndarray  # per tick: whether the watchdog held the robot
     netem: dict | None
+    ink_xy_m: np.ndarray  # evaluation only: where the simulated pen touched the paper
+
+
+def _percentile_ms(samples_s: np.ndarray, q: float) -> float:
+    return float(np.percentile(samples_s, q) * 1000) if len(samples_s) else float("nan")
 
 
 def _netem_counters(transport: Transport) -> dict | None:
@@ -210,8 +217,11 @@ def run_remote(
             duration_s=elapsed,
             servo_rate_hz=stats.ticks / elapsed,
             missed_ratio=stats.missed_ticks / total if total else 0.0,
+            pose_to_servo_p50_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 50),
+            pose_to_servo_p99_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 99),
             time_s=log_t[:count].copy(),
             physical_tip_m=log_tip[:count].copy(),
             holding=log_hold[:count].copy(),
             netem=_netem_counters(transport),
+            ink_xy_m=truth.marks().position_m[:, :2].copy(),
         )
