@@ -134,6 +134,27 @@ Duration = Annotated[
 ]
 
 
+JsonOut = Annotated[Path | None, typer.Option("--json", help="Write the side's counters and timing as JSON.")]
+LogOut = Annotated[
+    Path | None, typer.Option("--log", help="Write the tool-tip trajectory (time_s, tip) as a .npz file.")
+]
+
+
+def _write_report(report, arrays: dict, json_out: Path | None, log_out: Path | None) -> None:
+    import dataclasses
+    import json
+
+    import numpy as np
+
+    if json_out is not None:
+        fields = {k: v for k, v in dataclasses.asdict(report).items() if not isinstance(v, np.ndarray)}
+        json_out.write_text(json.dumps(fields, indent=2, default=float) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if log_out is not None:
+        np.savez(log_out, **arrays)
+        typer.echo(f"wrote {log_out}")
+
+
 def _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed):
     from dualtwin.sides.session import LinkOptions
 
@@ -254,6 +275,8 @@ def operator(
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
+    json_out: JsonOut = None,
+    log_out: LogOut = None,
     scene: SceneOption = None,
 ) -> None:
     """Run the operator side (stylus, DT1, loop 1) against a remote side on another machine.
@@ -280,6 +303,7 @@ def operator(
     typer.echo(f"operator side → {host}:{port}, running {duration:.1f} s")
     report = run_operator(config, stylus, udp, link, duration, progress=typer.echo)
     stats = report.stats
+    _write_report(report, {"time_s": report.time_s, "dt1_tip_m": report.dt1_tip_m}, json_out, log_out)
     typer.echo(
         f"done: {stats['pose_frames_sent']} poses sent, "
         f"{stats['robot_states_received']} robot states received, "
@@ -297,6 +321,8 @@ def remote(
     burst_rate: BurstRate = 0.01,
     seed: Seed = 0,
     duration_s: Annotated[float, typer.Option("--duration", help="Seconds to run.")] = 600.0,
+    json_out: JsonOut = None,
+    log_out: LogOut = None,
     scene: SceneOption = None,
 ) -> None:
     """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
@@ -328,6 +354,9 @@ def remote(
         typer.echo("stopped")
         return
     stats = report.stats
+    _write_report(
+        report, {"time_s": report.time_s, "physical_tip_m": report.physical_tip_m}, json_out, log_out
+    )
     typer.echo(
         f"done: {stats['pose_frames_applied']} poses applied of {stats['pose_frames_received']} received, "
         f"servo at {report.servo_rate_hz:.0f} Hz, {stats['watchdog_holds']} watchdog holds"

@@ -344,3 +344,12 @@ def test_a_background_send_failure_is_raised_by_the_next_send():
             time.sleep(0.005)
         with pytest.raises(LinkError, match="no peer"):
             emulated.send(b"next")
+
+
+def test_scheduled_outage_drops_everything_inside_its_window_only():
+    model = ImpairmentModel(LinkImpairment(outages_s=((1.0, 2.0),)), origin_s=100.0)
+    fates = [bool(model.admit(30, 100.0 + t / 10)) for t in range(30)]  # 0.0 … 2.9 s after the origin
+    assert fates == [True] * 10 + [False] * 10 + [True] * 10
+    assert model.counters.dropped_outage == 10 and model.counters.dropped == 10
+    with pytest.raises(ConfigError, match="outages_s"):
+        LinkImpairment(outages_s=((2.0, 1.0),))
