@@ -1,5 +1,6 @@
 """The `dualtwin` command as a user runs it: help, doctor, snapshot, bad scene files."""
 
+import json
 import subprocess
 import sys
 
@@ -59,3 +60,61 @@ def test_snapshot_rejects_a_malformed_toml_with_its_line(tmp_path):
     result = runner.invoke(app, ["snapshot", "--scene", str(scene), "--out", str(tmp_path / "x.png")])
     assert result.exit_code == 2
     assert "line 2" in result.output
+
+
+DEMO_KEYS = [
+    "duration_s",
+    "rtt_ms",
+    "loss",
+    "pose_frame_bytes",
+    "pose_frames_sent",
+    "pose_frames_applied",
+    "uplink_bytes_per_s",
+    "downlink_bytes_per_s",
+    "tracking_rms_mm",
+    "tracking_max_mm",
+    "lag_ms",
+    "loop1_rate_hz",
+    "loop1_p99_ms",
+    "servo_rate_hz",
+    "servo_missed_ratio",
+    "watchdog_holds",
+]
+
+
+def test_demo_runs_both_sides_and_writes_the_summary_json(tmp_path):
+    out = tmp_path / "summary.json"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dualtwin",
+            "demo",
+            "--duration",
+            "4",
+            "--rtt-ms",
+            "20",
+            "--headless",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Summary" in result.stdout and "t=" not in result.stdout  # headless: no progress lines
+    summary = json.loads(out.read_text())
+    for key in DEMO_KEYS:
+        assert key in summary, key
+    assert summary["pose_frame_bytes"] <= 46 and summary["rtt_ms"] == 20
+    assert summary["pose_frames_applied"] > 0
+
+
+def test_demo_rejects_bad_flags_with_what_to_do():
+    result = runner.invoke(app, ["demo", "--scaling", "huge"])
+    assert result.exit_code == 2 and "micro" in result.output
+    result = runner.invoke(app, ["demo", "--pose-rate-hz", "300"])
+    assert result.exit_code == 2 and "divide" in result.output
+    result = runner.invoke(app, ["operator", "--remote", "nohost"])
+    assert result.exit_code == 2 and "HOST:PORT" in result.output

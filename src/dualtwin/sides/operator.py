@@ -29,7 +29,7 @@ from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us
 from dualtwin.link.transport import Transport
 from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig, ToolTarget
 from dualtwin.motion.rmpflow import RmpFlow
-from dualtwin.sides.timing import DeadlineLoop
+from dualtwin.sides.timing import DeadlineLoop, no_gc_pauses
 from dualtwin.spatial import Pose, matrix_to_quat, quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -222,13 +222,14 @@ class OperatorSide:
         """Run loop 1 in real time for duration_s (or until stop.is_set()); report progress lines."""
         loop = DeadlineLoop(self.config.loop_rate_hz)
         end = time.monotonic() + duration_s
-        next_report = time.monotonic()
-        while time.monotonic() < end and not (stop is not None and stop.is_set()):
-            loop.wait()
-            self.tick()
-            if progress is not None and time.monotonic() >= next_report:
-                progress(self.progress_line(duration_s - (end - time.monotonic())))
-                next_report += progress_every_s
+        with no_gc_pauses():
+            next_report = time.monotonic()
+            while time.monotonic() < end and not (stop is not None and stop.is_set()):
+                loop.wait()
+                self.tick()
+                if progress is not None and time.monotonic() >= next_report:
+                    progress(self.progress_line(duration_s - (end - time.monotonic())))
+                    next_report += progress_every_s
         self.stats.missed_ticks = loop.missed
         return self.stats
 

@@ -23,7 +23,7 @@ from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us
 from dualtwin.link.transport import Transport
 from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.robot.driver import RobotDriver
-from dualtwin.sides.timing import DeadlineLoop
+from dualtwin.sides.timing import DeadlineLoop, no_gc_pauses
 from dualtwin.spatial import quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -215,10 +215,11 @@ class RemoteSide:
         """Run the servo loop in real time for duration_s (or until stop.is_set())."""
         loop = DeadlineLoop(self.config.servo_rate_hz)
         end = time.monotonic() + duration_s
-        while time.monotonic() < end and not (stop is not None and stop.is_set()):
-            loop.wait()
-            self.tick()
-            if on_tick is not None:
-                on_tick(self)
+        with no_gc_pauses():
+            while time.monotonic() < end and not (stop is not None and stop.is_set()):
+                loop.wait()
+                self.tick()
+                if on_tick is not None:
+                    on_tick(self)
         self.stats.missed_ticks = loop.missed
         return self.stats

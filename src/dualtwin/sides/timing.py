@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import gc
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 
 class DeadlineLoop:
@@ -42,3 +45,17 @@ class DeadlineLoop:
         """Missed deadlines per scheduled tick."""
         total = self.ticks + self.missed
         return self.missed / total if total else 0.0
+
+
+@contextmanager
+def no_gc_pauses() -> Iterator[None]:
+    """Keep Python's cyclic garbage collector out of a real-time loop: a full collection can stall a
+    tick for milliseconds. The loops free their objects by reference counting; collection resumes after."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
