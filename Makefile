@@ -27,6 +27,7 @@ lint: $(BIN)/dualtwin
 bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/rmpflow.py
 	$(BIN)/python benchmarks/twin.py
+	$(BIN)/python benchmarks/loops.py
 
 snapshot: $(BIN)/dualtwin
 	$(BIN)/dualtwin snapshot --out snapshot.png

@@ -242,7 +242,8 @@ def demo(
         _fail(exc)
     typer.echo(
         f"DualTwin demo: operator and remote sides on 127.0.0.1, RTT {rtt_ms:g} ms, loss {loss:g}, "
-        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}. Starting (building the twins)…"
+        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}. Starting: building the twins (the first run "
+        "also compiles the RMPflow kernel, ~20 s)…"
     )
     try:
         summary, ink = run_demo(config, report=None if headless else typer.echo)
