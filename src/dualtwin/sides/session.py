@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualtwin.errors import ConfigError
+from dualtwin.experiments.spiral_trace import PRESS_DEPTH_M
 from dualtwin.haptics.device_loop import DeviceProcess
 from dualtwin.haptics.shm import HapticChannel
 from dualtwin.haptics.virtual import ScriptedStylusConfig, make_scripted_stylus
@@ -27,8 +28,6 @@ from dualtwin.sides.operator import OperatorConfig, OperatorSide
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.twin.scene import SHEET_THICKNESS_M
 
-# The scripted operator presses the pen this far into the paper (the pen's spring gives ≈ 1 N).
-PRESS_DEPTH_M = 0.0025
 STYLUS_HOME_M = (0.0, 0.0, 0.045)  # in the Touch's workspace (±60 mm high): room to go down 100 mm
 
 
