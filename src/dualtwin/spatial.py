@@ -115,6 +115,18 @@ class Pose:
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "quaternion", quat_normalize(q))
 
+    @classmethod
+    def trusted(cls, position: np.ndarray, quaternion: np.ndarray) -> Pose:
+        """Return a Pose of float arrays already checked (3 finite, unit 4) without checking again.
+
+        For real-time loops whose inputs were validated where they entered (a HapticState, a decoded
+        message): validation costs tens of µs a tick. The arrays are used as given, not copied.
+        """
+        pose = object.__new__(cls)
+        object.__setattr__(pose, "position", position)
+        object.__setattr__(pose, "quaternion", quaternion)
+        return pose
+
     @staticmethod
     def identity() -> Pose:
         """Return the identity transform."""

@@ -93,7 +93,7 @@ class HapticState:
     @property
     def pose(self) -> Pose:
         """Return the stylus pose (position and orientation) as a Pose in the stylus frame."""
-        return Pose(self.position_m, self.orientation)
+        return Pose.trusted(self.position_m, self.orientation)  # both checked in __post_init__
 
     @property
     def gripper_button(self) -> bool:

@@ -213,7 +213,7 @@ class MotionMapper:
                 )
             else:
                 orientation = self._anchor_tool.quaternion
-            target = Pose(position, orientation)
+            target = Pose.trusted(position, orientation)  # from checked inputs: finite and unit
         self._clutched = clutch
         self._last_stylus, self._last_target = stylus, target
         return ToolTarget(
