@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -79,6 +80,9 @@ DEMO_KEYS = [
     "servo_rate_hz",
     "servo_missed_ratio",
     "watchdog_holds",
+    "stylus_force_max_n",
+    "stylus_force_mean_n",
+    "contact_time_s",
 ]
 
 
@@ -118,3 +122,33 @@ def test_demo_rejects_bad_flags_with_what_to_do():
     assert result.exit_code == 2 and "divide" in result.output
     result = runner.invoke(app, ["operator", "--remote", "nohost"])
     assert result.exit_code == 2 and "HOST:PORT" in result.output
+
+
+def test_a_recorded_stylus_stream_replays_through_the_demo(tmp_path):
+    recording, first, second = tmp_path / "stylus.csv", tmp_path / "a.json", tmp_path / "b.json"
+    for args, out in (
+        (["--duration", "7", "--record-stylus", str(recording)], first),
+        (["--device", f"replay:{recording}"], second),
+    ):
+        result = subprocess.run(
+            [sys.executable, "-m", "dualtwin", "demo", "--headless", "--json", str(out), *args],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+        assert result.returncode == 0, result.stdout + result.stderr
+    assert recording.read_text().startswith("# dualtwin stylus recording v1")
+    recorded, replayed = json.loads(first.read_text()), json.loads(second.read_text())
+    assert replayed["device"].startswith("replay:")
+    # The same hand, so the same motion: the pen reaches the paper and the robot follows alike.
+    assert replayed["contact_time_s"] > 0.5 and recorded["contact_time_s"] > 0.5
+    assert abs(replayed["lag_ms"] - recorded["lag_ms"]) < 15
+    assert replayed["stylus_force_max_n"] == pytest.approx(recorded["stylus_force_max_n"], rel=0.2)
+
+
+def test_demo_with_a_touch_but_no_sdk_fails_at_once_naming_the_virtual_devices():
+    result = runner.invoke(app, ["demo", "--device", "touch", "--duration", "2"])
+    assert result.exit_code == 2
+    assert "OpenHaptics" in result.output and "--device spiral" in result.output
+    result = runner.invoke(app, ["demo", "--device", "mouse"])
+    assert result.exit_code == 2 and "replay:FILE" in result.output

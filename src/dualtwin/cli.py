@@ -134,6 +134,20 @@ Duration = Annotated[
 ]
 
 
+DeviceOption = Annotated[
+    str,
+    typer.Option(
+        "--device",
+        help="The stylus: spiral (a scripted operator), touch (a Geomagic Touch) or replay:FILE "
+        "(a recording made with --record-stylus).",
+    ),
+]
+RecordStylus = Annotated[
+    Path | None,
+    typer.Option(
+        "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
+    ),
+]
 JsonOut = Annotated[Path | None, typer.Option("--json", help="Write the side's counters and timing as JSON.")]
 LogOut = Annotated[
     Path | None, typer.Option("--log", help="Write the tool-tip trajectory (time_s, tip) as a .npz file.")
@@ -205,6 +219,8 @@ def demo(
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
+    device: DeviceOption = "spiral",
+    record_stylus: RecordStylus = None,
     headless: Annotated[
         bool, typer.Option("--headless", help="No live progress lines: only the summary (for scripts).")
     ] = False,
@@ -237,6 +253,8 @@ def demo(
             link=_link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed),
             speed_m_s=speed_mm_s / 1000,
             duration_s=duration_s,
+            device=device,
+            record_stylus=None if record_stylus is None else str(record_stylus),
         )
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
@@ -251,6 +269,8 @@ def demo(
         _fail(exc)
     typer.echo("")
     typer.echo(format_summary(summary))
+    if record_stylus is not None:
+        typer.echo(f"wrote {record_stylus}: the stylus stream (replay: --device replay:{record_stylus})")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(summary, indent=2) + "\n")
@@ -276,6 +296,8 @@ def operator(
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
+    device: DeviceOption = "spiral",
+    record_stylus: RecordStylus = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -284,10 +306,9 @@ def operator(
 
     The emulator options impair this end of the link (both directions), like those of `dualtwin remote`.
     """
-    from dualtwin.haptics.virtual import ScriptedStylus
     from dualtwin.link.udp import UdpConfig
     from dualtwin.sides.operator import OperatorConfig
-    from dualtwin.sides.session import run_operator, spiral_stylus_config
+    from dualtwin.sides.session import run_operator, stylus_device
 
     try:
         host, port = _address(remote, "--remote")
@@ -295,14 +316,21 @@ def operator(
         config = OperatorConfig(
             scene=_load_scene(scene), scaling=_scaling(scaling), pose_rate_hz=pose_rate_hz
         )
-        stylus = spiral_stylus_config(config, speed_mm_s / 1000)
+        factory, natural_s = stylus_device(device, config, speed_mm_s / 1000)
+        duration = duration_s or natural_s
+        if duration is None:
+            raise ValueError(f"--device {device} has no end of its own: give --duration SECONDS")
         link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
         udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
-    duration = duration_s or ScriptedStylus(stylus).duration_s + 1.0
-    typer.echo(f"operator side → {host}:{port}, running {duration:.1f} s")
-    report = run_operator(config, stylus, udp, link, duration, progress=typer.echo)
+    typer.echo(f"operator side ({device}) → {host}:{port}, running {duration:.1f} s")
+    try:
+        report = run_operator(
+            config, factory, udp, link, duration, progress=typer.echo, record_stylus=record_stylus
+        )
+    except DualTwinError as exc:
+        _fail(exc)
     stats = report.stats
     _write_report(report, {"time_s": report.time_s, "dt1_tip_m": report.dt1_tip_m}, json_out, log_out)
     typer.echo(

@@ -24,7 +24,7 @@ from dualtwin.sides.session import (
     RemoteReport,
     run_operator,
     run_remote,
-    spiral_stylus_config,
+    stylus_device,
 )
 
 SETTLE_S = 2.0  # tracking is judged after this much of the run
@@ -40,7 +40,9 @@ class DemoConfig:
     robot: SimulatedUR3Config = field(default_factory=SimulatedUR3Config)
     link: LinkOptions = field(default_factory=LinkOptions)
     speed_m_s: float = 0.02
-    duration_s: float | None = None  # None: the whole scripted spiral
+    duration_s: float | None = None  # None: the whole scripted spiral (or recording)
+    device: str = "spiral"  # spiral, touch or replay:FILE
+    record_stylus: str | None = None  # write the stylus stream loop 1 used here
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:
@@ -67,32 +69,38 @@ def _remote_process(config: DemoConfig, duration_s: float, out, stop) -> None:
 
 def _operator_process(config: DemoConfig, address, duration_s: float, out) -> None:
     try:
-        stylus = spiral_stylus_config(config.operator, config.speed_m_s)
+        factory, _ = stylus_device(config.device, config.operator, config.speed_m_s)
         udp = UdpConfig(remote_host=address[0], remote_port=address[1])
         report = run_operator(
             config.operator,
-            stylus,
+            factory,
             udp,
             config.link,
             duration_s,
             progress=lambda line: out.put(("progress", line)),
+            record_stylus=config.record_stylus,
         )
         out.put(("operator", report))
     except BaseException as exc:
         out.put(("error", f"operator side: {type(exc).__name__}: {exc}"))
 
 
-def scripted_duration_s(config: DemoConfig) -> float:
-    """Return how long the scripted operator takes: lead-in, pen down, the spiral, plus one second."""
-    from dualtwin.haptics.virtual import ScriptedStylus
+def natural_duration_s(config: DemoConfig) -> float:
+    """Return how long the device's script or recording lasts (plus a second); a Touch needs --duration.
 
-    stylus = ScriptedStylus(spiral_stylus_config(config.operator, config.speed_m_s))
-    return stylus.duration_s + 1.0
+    It also checks the device can be had (SDK present, recording readable) before any process starts.
+    """
+    _, duration = stylus_device(config.device, config.operator, config.speed_m_s)
+    if config.duration_s is not None:
+        return config.duration_s
+    if duration is None:
+        raise DualTwinError(f"--device {config.device} has no end of its own: give --duration SECONDS")
+    return duration
 
 
 def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) -> tuple[dict, np.ndarray]:
     """Run the demo; return its summary (the keys of `--json`) and where the robot's pen inked the paper."""
-    duration_s = config.duration_s or scripted_duration_s(config)
+    duration_s = natural_duration_s(config)
     context = multiprocessing.get_context("spawn")
     out = context.Queue()
     stop = context.Event()
@@ -166,6 +174,12 @@ def summarise(config: DemoConfig, op: OperatorReport, rem: RemoteReport) -> dict
         "servo_rate_hz": round(rem.servo_rate_hz, 1),
         "servo_missed_ratio": round(rem.missed_ratio, 5),
         "watchdog_holds": rstats["watchdog_holds"],
+        "stylus_force_max_n": round(stats["stylus_force_max_n"], 4),
+        "stylus_force_mean_n": round(
+            stats["stylus_force_sum_in_contact_n"] / max(stats["contact_ticks"], 1), 4
+        ),
+        "contact_time_s": round(stats["contact_ticks"] / config.operator.loop_rate_hz, 3),
+        "device": config.device,
         "loop1_p50_ms": round(op.latency_p50_ms, 3),
         "pose_to_servo_p50_ms": round(rem.pose_to_servo_p50_ms, 3),
         "pose_to_servo_p99_ms": round(rem.pose_to_servo_p99_ms, 3),
@@ -198,6 +212,9 @@ SUMMARY_LABELS = [
     ("servo_rate_hz", "servo rate", "Hz"),
     ("servo_missed_ratio", "servo ticks missed", ""),
     ("watchdog_holds", "watchdog holds", ""),
+    ("contact_time_s", "DT1's pen on the paper", "s"),
+    ("stylus_force_mean_n", "stylus force while in contact, mean", "N"),
+    ("stylus_force_max_n", "stylus force, max", "N"),
 ]
 
 

@@ -24,6 +24,8 @@ import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError, LinkError
 from dualtwin.haptics.device import HapticState
+from dualtwin.haptics.force import ForceRenderer, ForceRendererConfig, wall_penetration
+from dualtwin.haptics.replay import StylusRecorder
 from dualtwin.haptics.shm import HapticChannel
 from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
 from dualtwin.link.transport import Transport
@@ -46,6 +48,7 @@ class OperatorConfig:
     loop_rate_hz: float = 1000.0
     pose_rate_hz: float = 100.0
     scaling: str | float = "normal"
+    force: ForceRendererConfig = field(default_factory=ForceRendererConfig)  # its geofence stops DT1 too
     log_capacity_s: float = 900.0  # how much of the run the evaluation log keeps (DT1 tip at loop rate)
 
     def __post_init__(self) -> None:
@@ -77,6 +80,9 @@ class OperatorStats:
     bad_datagrams: int = 0
     stale_stylus_ticks: int = 0
     remote_holding: bool = False
+    contact_ticks: int = 0  # ticks in which DT1's pen touched something
+    stylus_force_max_n: float = 0.0
+    stylus_force_sum_in_contact_n: float = 0.0  # for the mean force felt while in contact
     reengaged: int = 0  # times DT1 was re-anchored onto the held robot
     drift_mm: float = float("nan")
 
@@ -92,6 +98,11 @@ class OperatorSide:
         self.rmp = RmpFlow(self.twin.model)
         self.rmp.reset(self.twin.joint_positions())
         self.mapper = MotionMapper(MotionMapperConfig(scaling=config.scaling))
+        self.force = ForceRenderer(config.force, r_align=self.mapper.r_align, ratio=self.mapper.ratio)
+        fence = config.force.geofence
+        self._fence = None if fence is None else (np.array(fence.lower_m), np.array(fence.upper_m))
+        self._outside = np.zeros(3)
+        self.recorder: StylusRecorder | None = None  # set one to record the stylus stream loop 1 used
         self.stats = OperatorStats()
         self._dt_s = 1.0 / config.loop_rate_hz
         self._pose_every = round(config.loop_rate_hz / config.pose_rate_hz)
@@ -149,15 +160,27 @@ class OperatorSide:
         if self._last_target is not None:
             velocity = (target.position_m - self._last_target) / self._dt_s
         self._last_target = target.position_m
-        self.rmp.set_target(target.position_m, axis=axis, velocity_m_s=velocity)
+        goal = target.position_m
+        if self._fence is not None:
+            # DT1 stops at the geofence (the hand is pushed back by the renderer's wall force).
+            goal = goal - wall_penetration(goal, *self._fence, out=self._outside)
+        self.rmp.set_target(goal, axis=axis, velocity_m_s=velocity)
         q = self.rmp.step(self._dt_s)
         self.twin.command_joints(q, self.rmp.qd)
         latency_s = time.monotonic() - state.timestamp_s
         self.twin.step()
         contact = self.twin.tool_tip_contact()
-        self.channel.write_force(self.mapper.force_to_stylus(contact.force_vector_n))
+        stylus_force = self.force.render(contact.force_vector_n, target.position_m, self._dt_s)
+        self.channel.write_force(stylus_force)
+        if self.recorder is not None:
+            self.recorder.append(state)
 
         stats = self.stats
+        felt_n = float(np.sqrt(stylus_force @ stylus_force))
+        stats.stylus_force_max_n = max(stats.stylus_force_max_n, felt_n)
+        if contact.in_contact:
+            stats.contact_ticks += 1
+            stats.stylus_force_sum_in_contact_n += felt_n
         if stats.ticks % self._pose_every == 0:
             self._send_pose(target.gripper, target.clutch)
         self._receive()

@@ -12,14 +12,16 @@ import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.spiral_trace import PRESS_DEPTH_M
 from dualtwin.haptics.device_loop import DeviceProcess
+from dualtwin.haptics.replay import ReplayStylus, StylusRecorder, make_replay_stylus
 from dualtwin.haptics.shm import HapticChannel
-from dualtwin.haptics.virtual import ScriptedStylusConfig, make_scripted_stylus
+from dualtwin.haptics.virtual import ScriptedStylus, ScriptedStylusConfig, make_scripted_stylus
 from dualtwin.link.netem import LinkImpairment, NetemConfig, NetworkEmulator
 from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpTransport
@@ -96,6 +98,29 @@ def spiral_stylus_config(
     )
 
 
+DEVICE_CHOICES = "spiral, touch or replay:FILE"
+
+
+def stylus_device(spec: str, operator: OperatorConfig, speed_m_s: float) -> tuple[Callable, float | None]:
+    """Return (a picklable device factory, its natural duration in s or None) for --device SPEC.
+
+    `spiral`: the scripted operator tracing the sheet's spiral; `touch`: a Geomagic Touch (extra `touch`
+    and the OpenHaptics SDK); `replay:FILE`: a recorded stylus stream (`--record-stylus` writes one).
+    """
+    if spec == "spiral":
+        config = spiral_stylus_config(operator, speed_m_s)
+        return functools.partial(make_scripted_stylus, config), ScriptedStylus(config).duration_s + 1.0
+    if spec == "touch":
+        from dualtwin.haptics.touch import TouchDeviceConfig, check_openhaptics_sdk, make_touch_device
+
+        check_openhaptics_sdk()  # fail here, with what to install, not in the device process
+        return functools.partial(make_touch_device, TouchDeviceConfig()), None
+    if spec.startswith("replay:") and len(spec) > len("replay:"):
+        path = spec[len("replay:") :]
+        return functools.partial(make_replay_stylus, path), ReplayStylus(path).duration_s + 1.0
+    raise ConfigError(f"--device must be {DEVICE_CHOICES}, got {spec!r}")
+
+
 @dataclass
 class OperatorReport:
     """What the operator side measured: counters, loop timing, and DT1's tool tip over time."""
@@ -142,26 +167,34 @@ def _netem_counters(transport: Transport) -> dict | None:
 
 def run_operator(
     config: OperatorConfig,
-    stylus: ScriptedStylusConfig,
+    device_factory: Callable,
     udp: UdpConfig,
     link: LinkOptions,
     duration_s: float,
     progress: Callable[[str], None] | None = None,
+    record_stylus: str | Path | None = None,
 ) -> OperatorReport:
-    """Run the operator side for duration_s: device loop process, loop 1, the link; return its report."""
+    """Run the operator side for duration_s: device loop process, loop 1, the link; return its report.
+
+    With record_stylus, the stylus stream that loop 1 used is written there (haptics/replay.py's format).
+    """
     if duration_s <= 0:
         raise ConfigError(f"duration must be positive, got {duration_s} s")
-    factory = functools.partial(make_scripted_stylus, stylus)
+    factory = device_factory
     with (
         open_transport(udp, link) as transport,
         HapticChannel.create() as channel,
         DeviceProcess(factory, channel.name) as _device_loop,
     ):
         side = OperatorSide(config, transport, channel)
+        if record_stylus is not None:
+            side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 1)
         side.calibrate()
         t0 = time.monotonic()
         side.run(duration_s, progress=progress)
         elapsed = time.monotonic() - t0
+        if side.recorder is not None:
+            side.recorder.save()
         n = side.log_count
         latency_ms = side.log_latency_s[:n] * 1000
         return OperatorReport(

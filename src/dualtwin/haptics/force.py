@@ -1,0 +1,496 @@
+"""ForceRenderer: DT1's pen-tip contact force (table frame) → the force the stylus renders (stylus frame).
+
+Once per loop-1 tick (1 kHz), `ForceRenderer.render(contact_force_table_n, stylus_position_table_m, dt_s)`
+returns the stylus force, built in this order:
+
+1. **Contact force, scaled** (direct force reflection). DT1 is already a position-driven copy of the
+   stylus (RMPflow servoes its tool to the mapped stylus pose) and its pen is a spring
+   (`PEN_STIFFNESS_N_PER_M`): that spring *is* the coupling between hand and surface, so the renderer
+   reflects DT1's measured contact force instead of adding a second, virtual spring-damper between
+   the stylus and DT1's tip. A virtual coupling would also push on the hand whenever DT1 lags the stylus
+   in free space (RMPflow's velocity caps, obstacle avoidance), which is drag, not contact; direct
+   reflection renders exactly zero in free space and needs no tip position::
+
+       F_stylus = gain · ratio^p · R_alignᵀ · F_table
+
+   R_alignᵀ rotates table-frame vectors into the stylus frame (`MotionMapper.r_align`); `ratio` is the
+   mapper's stylus metres per robot metre; `gain` (default 1) is the operator's knob. The exponent p is
+   the *scaling rule*:
+
+   - ``"stiffness"`` (p = 1, default): the operator feels the surface's true stiffness at any scaling.
+     A stylus travel Δs moves the pen Δs/ratio, so the surface pushes k·Δs/ratio; rendering ratio times
+     that gives k·Δs. It is also the rule that keeps the haptic loop's stability margin the same at every
+     scaling, because what destabilises an impedance device is the stiffness it renders (a Touch manages
+     about 1–2 N/mm), and that stiffness no longer depends on the ratio. At 1:1 a 1 N pen contact is
+     rendered as 1 N; in micro (ratio 1.3) as 1.3 N.
+   - ``"force"`` (p = 0): the operator feels the contact force itself (1 N is 1 N at every scaling);
+     surfaces feel softer in micro mode (k/ratio) and harder in macro.
+   - ``"power"`` (p = −1): F·v is the same on both sides (an ideal lever, passive by construction);
+     surfaces feel k/ratio², i.e. much softer in micro mode.
+
+2. **Haptic walls** at an optional geofence, an axis-aligned box in the table frame (`GeofenceBox`; a
+   single "vertical threshold" plane is a box with one finite face, see `GeofenceBox.threshold`). When
+   the mapped stylus position leaves the box, a unilateral spring-damper pushes it back towards the
+   face it crossed: per penetrated axis f = −k·d − b·v, never pulling into the wall. d and v are the
+   penetration and its rate *in stylus metres* (table depth × ratio), so `wall_stiffness_n_per_m` is the
+   stiffness the operator feels whatever the scaling, and it must stay below what the device can render
+   stably (the Touch: about 1.02 N/mm along z, its softest axis). The velocity is the position's finite
+   difference, low-passed at `velocity_cutoff_hz` (raw differences of a 0.055 mm-resolution encoder at
+   1 kHz are too noisy to damp with).
+
+   This is the paper's edge module that "arrests the hand movement exactly at the vertical threshold":
+   the wall stops a hand that pushes with force F at a depth F/k past the boundary (0.5 N into the
+   default 800 N/m wall: 0.6 mm of stylus travel) and pushes it back out as the hand relaxes. A spring
+   cannot stop the hand at zero depth, nor hold a hand that pushes harder than the device's force limits
+   (below); to keep the *robot* exactly at the threshold, clamp DT1's target onto the box as well
+   (`wall_penetration` gives the correction: target − penetration is the boundary point).
+
+3. **Limits**, in this order of precedence: never above the device's peak force; a continuous-force
+   limit that keeps the mean force magnitude over every `continuous_window_s` (1 s) window at or below
+   the device's continuous force C; and a slew-rate limit, |ΔF| ≤ slew_n_per_s · dt_s per tick, so the
+   force never jumps (contact chatter, a link hiccup, a wall's onset).
+
+   The continuous limit is a burst budget (a token bucket, the simplest thermal-like model): a sustained
+   force S = sustained_force_fraction · C is always allowed; force above S spends the budget, force
+   below S refills it, and it holds at most E = (C − S) · window. Over any window of that length the
+   force's integral is then at most S · window + E = C · window, so the moving average never exceeds C
+   (and over longer spans it tends to S). The obvious alternative, capping each tick by what is left of
+   the exact 1 s moving average, meets the same bound but is bang-bang under a sustained push: it spends
+   the whole window's budget at once (2 N for 0.44 s), then must render zero until that burst leaves the
+   window, and repeats every second. The bucket instead gives a short burst (0.14 s of 2 N, 0.07 s of
+   the peak with the defaults) and then S (0.70 N), with no gap.
+
+   The budget is spent with a reserve for ramping down: a force S + x is allowed only while x · dt plus
+   the area of a ramp from x down to zero at the slew rate, x²/(2·slew), fits in what is left (see
+   `burst_force_cap`), so the renderer can always come back to S at the slew rate before the budget
+   runs out: the three limits never conflict, whatever the tick rate. Walls and contact share these
+   limits, so the wall holds a hand that pushes with less than S (at depth F/k); one that keeps pushing
+   harder feels up to the peak for a fraction of a second, then S, and goes through: the device's
+   thermal rating wins over the wall (which is why DT1's target should be clamped too).
+
+Counters (`ForceRenderer.stats`): ticks, peak and mean rendered magnitude, ticks clamped by the peak or
+the continuous limit, ticks the slew limit held back, ticks a wall was active; `burst_budget_n_s` is what
+is left of the burst budget.
+
+`render` allocates no arrays per tick: it works in preallocated buffers and returns the same read-only
+array each time (copy it to keep a value past the next call).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from dualtwin.errors import ConfigError
+from dualtwin.haptics.device import GEOMAGIC_TOUCH_LIMITS, HapticLimits
+
+ScalingRule = Literal["stiffness", "force", "power"]
+SCALING_RULE_EXPONENTS: dict[str, int] = {"stiffness": 1, "force": 0, "power": -1}
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+# --- pure pieces ----------------------------------------------------------------------------------------
+
+
+def force_scale(rule: str, ratio: float, gain: float) -> float:
+    """Return the factor gain · ratio^p that turns a rotated contact force into a stylus force (p by rule)."""
+    if rule not in SCALING_RULE_EXPONENTS:
+        raise ConfigError(f"force scaling rule {rule!r} is not one of {sorted(SCALING_RULE_EXPONENTS)}")
+    if not (math.isfinite(ratio) and ratio > 0):
+        raise ConfigError(f"motion ratio (stylus m per robot m) must be positive, got {ratio!r}")
+    return gain * ratio ** SCALING_RULE_EXPONENTS[rule]
+
+
+def contact_force_to_stylus(
+    force_table_n: np.ndarray, r_align: np.ndarray, factor: float, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Return factor · R_alignᵀ · force_table_n: a table-frame force as a scaled stylus-frame force."""
+    out = np.matmul(force_table_n, r_align, out=out)  # f · R = Rᵀ · f for a vector f
+    out *= factor
+    return out
+
+
+def clamp_magnitude(force_n: np.ndarray, max_n: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Return force_n scaled down, direction kept, to a magnitude of at most max_n (≥ 0)."""
+    if out is None:
+        out = np.array(force_n, dtype=float)
+    else:
+        np.copyto(out, force_n)
+    magnitude = math.sqrt(float(out @ out))
+    if magnitude > max_n:
+        out *= max_n / magnitude
+    return out
+
+
+def slew_limit(
+    previous_n: np.ndarray, target_n: np.ndarray, max_step_n: float, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Return the point nearest target_n within max_step_n of previous_n; out must not alias previous_n."""
+    out = np.subtract(target_n, previous_n, out=out)
+    step = math.sqrt(float(out @ out))
+    if step > max_step_n:
+        out *= max_step_n / step
+    out += previous_n
+    return out
+
+
+def burst_force_cap(budget_n_s: float, slew_n_per_s: float, dt_s: float) -> float:
+    """Return the largest excess x ≥ 0 over the sustained force with x·dt + x²/(2·slew) ≤ budget_n_s.
+
+    x²/(2·slew) is the area of a ramp from x down to zero at the slew rate, so a renderer that stays
+    under this cap can always ramp back to the sustained force before its burst budget runs out.
+    """
+    if budget_n_s <= 0.0:
+        return 0.0
+    step_n = slew_n_per_s * dt_s
+    return math.sqrt(step_n * step_n + 2.0 * budget_n_s * slew_n_per_s) - step_n
+
+
+def burst_budget_after(
+    budget_n_s: float, magnitude_n: float, sustained_n: float, dt_s: float, capacity_n_s: float
+) -> float:
+    """Return the burst budget after magnitude_n for dt_s: spent above sustained_n, refilled below it."""
+    return min(capacity_n_s, budget_n_s - (magnitude_n - sustained_n) * dt_s)
+
+
+def wall_penetration(
+    position_m: np.ndarray, lower_m: np.ndarray, upper_m: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Return how far position_m lies outside the box [lower_m, upper_m] per axis (zero inside)."""
+    out = np.minimum(position_m, upper_m, out=out)  # the nearest point of the box (np.clip is slower)
+    np.maximum(out, lower_m, out=out)
+    np.subtract(position_m, out, out=out)
+    return out
+
+
+def wall_force(
+    penetration_m: np.ndarray,
+    velocity_m_s: np.ndarray,
+    stiffness_n_per_m: float,
+    damping_n_s_per_m: float,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Return the unilateral spring-damper force −k·d − b·v on each penetrated axis, never into the wall."""
+    if out is None:
+        out = np.zeros(3)
+    for axis in range(3):
+        depth = float(penetration_m[axis])
+        if depth == 0.0:
+            out[axis] = 0.0
+            continue
+        push = -stiffness_n_per_m * depth - damping_n_s_per_m * float(velocity_m_s[axis])
+        # A wall pushes out, never pulls in: damping may not hold a hand that is already leaving it.
+        out[axis] = min(push, 0.0) if depth > 0.0 else max(push, 0.0)
+    return out
+
+
+# --- configuration ---------------------------------------------------------------------------------------
+
+
+def _bounds(name: str, value: tuple[float, ...]) -> None:
+    if len(value) != 3 or any(math.isnan(v) for v in value):
+        raise ConfigError(f"GeofenceBox.{name} must be 3 numbers in metres (±inf for open), got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GeofenceBox:
+    """An axis-aligned box in the table frame (metres) that the mapped stylus is kept inside.
+
+    A side left at ±inf is open, so a half-space ("vertical threshold") is a box with one finite face.
+    """
+
+    lower_m: tuple[float, float, float] = (-math.inf, -math.inf, -math.inf)
+    upper_m: tuple[float, float, float] = (math.inf, math.inf, math.inf)
+
+    def __post_init__(self) -> None:
+        _bounds("lower_m", self.lower_m)
+        _bounds("upper_m", self.upper_m)
+        if not all(lo < hi for lo, hi in zip(self.lower_m, self.upper_m, strict=True)):
+            raise ConfigError(
+                f"GeofenceBox.lower_m must be below upper_m on every axis, got {self.lower_m!r} "
+                f"and {self.upper_m!r}"
+            )
+        if not any(math.isfinite(v) for v in (*self.lower_m, *self.upper_m)):
+            raise ConfigError("GeofenceBox needs at least one finite face, got an unbounded box")
+        if any(v == math.inf for v in self.lower_m) or any(v == -math.inf for v in self.upper_m):
+            raise ConfigError(
+                f"GeofenceBox faces must face inwards: lower_m may not be +inf nor upper_m −inf, got "
+                f"{self.lower_m!r} and {self.upper_m!r}"
+            )
+
+    @classmethod
+    def threshold(cls, axis: str, limit_m: float, keep: Literal["below", "above"] = "below") -> GeofenceBox:
+        """Return the half-space {p : p[axis] ≤ limit_m} (keep="below") or ≥ (keep="above")."""
+        if axis not in _AXES:
+            raise ConfigError(f"GeofenceBox.threshold axis must be one of {sorted(_AXES)}, got {axis!r}")
+        if not math.isfinite(limit_m):
+            raise ConfigError(f"GeofenceBox.threshold limit_m must be finite, got {limit_m!r}")
+        if keep not in ("below", "above"):
+            raise ConfigError(f"GeofenceBox.threshold keep must be 'below' or 'above', got {keep!r}")
+        lower, upper = [-math.inf] * 3, [math.inf] * 3
+        (upper if keep == "below" else lower)[_AXES[axis]] = float(limit_m)
+        return cls(lower_m=tuple(lower), upper_m=tuple(upper))
+
+    def contains(self, position_m: np.ndarray) -> bool:
+        """Return whether position_m (table frame) is inside the box or on its faces."""
+        p = np.asarray(position_m, dtype=float)
+        return bool(np.all(p >= np.asarray(self.lower_m)) and np.all(p <= np.asarray(self.upper_m)))
+
+
+def _in_range(name: str, value: float, low: float, high: float, unit: str, *, open_low: bool = False) -> None:
+    ok = math.isfinite(value) and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        bracket = "(" if open_low else "["
+        units = f" {unit}" if unit else ""
+        raise ConfigError(
+            f"ForceRendererConfig.{name} must be in {bracket}{low:g}, {high:g}]{units}, got {value!r}"
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ForceRendererConfig:
+    """How contact forces become stylus forces: scaling, walls, ramp, and the device's limits."""
+
+    gain: float = 1.0  # on the scaled contact force; 1: a 1 N pen contact is rendered as 1 N at 1:1
+    scaling_rule: ScalingRule = "stiffness"  # see the module docstring: stiffness, force or power
+    slew_n_per_s: float = 100.0  # 0 → continuous force (0.88 N) in 9 ms, → peak (3.3 N) in 33 ms
+    geofence: GeofenceBox | None = None  # table frame; None: no walls
+    wall_stiffness_n_per_m: float = 800.0  # felt at the stylus; under the Touch's z 1.02 N/mm
+    wall_damping_n_s_per_m: float = 1.0  # on the low-passed stylus velocity into the wall
+    velocity_cutoff_hz: float = 30.0  # low-pass of the finite-difference velocity the damping uses
+    continuous_window_s: float = 1.0  # the moving-average window the continuous limit holds for
+    sustained_force_fraction: float = 0.8  # of the continuous force, always allowed; the rest is burst
+    limits: HapticLimits = GEOMAGIC_TOUCH_LIMITS
+
+    def __post_init__(self) -> None:
+        _in_range("gain", self.gain, 0.0, 10.0, "")
+        if self.scaling_rule not in SCALING_RULE_EXPONENTS:
+            raise ConfigError(
+                f"ForceRendererConfig.scaling_rule must be one of {sorted(SCALING_RULE_EXPONENTS)}, "
+                f"got {self.scaling_rule!r}"
+            )
+        _in_range("slew_n_per_s", self.slew_n_per_s, 0.0, 100_000.0, "N/s", open_low=True)
+        if self.geofence is not None and not isinstance(self.geofence, GeofenceBox):
+            raise ConfigError(
+                f"ForceRendererConfig.geofence must be a GeofenceBox or None, got {self.geofence!r}"
+            )
+        _in_range("wall_stiffness_n_per_m", self.wall_stiffness_n_per_m, 0.0, 5000.0, "N/m")
+        _in_range("wall_damping_n_s_per_m", self.wall_damping_n_s_per_m, 0.0, 50.0, "N·s/m")
+        _in_range("velocity_cutoff_hz", self.velocity_cutoff_hz, 0.0, 1000.0, "Hz", open_low=True)
+        _in_range("continuous_window_s", self.continuous_window_s, 0.0, 60.0, "s", open_low=True)
+        _in_range("sustained_force_fraction", self.sustained_force_fraction, 0.0, 1.0, "")
+        if not isinstance(self.limits, HapticLimits):
+            raise ConfigError(f"ForceRendererConfig.limits must be HapticLimits, got {self.limits!r}")
+
+    @property
+    def sustained_force_n(self) -> float:
+        """Return the force the continuous limit always allows: sustained_force_fraction · continuous."""
+        return self.sustained_force_fraction * self.limits.continuous_force_n
+
+    @property
+    def burst_budget_capacity_n_s(self) -> float:
+        """Return the burst budget when full: (continuous − sustained force) · continuous_window_s."""
+        return (self.limits.continuous_force_n - self.sustained_force_n) * self.continuous_window_s
+
+
+@dataclass(frozen=True)
+class ForceRendererStats:
+    """What a ForceRenderer counted since it was built or reset (a snapshot)."""
+
+    ticks: int
+    peak_rendered_n: float  # the largest magnitude rendered
+    mean_rendered_n: float  # the mean magnitude over all ticks
+    clamped_ticks: int  # ticks the peak or the continuous limit cut the force
+    continuous_clamped_ticks: int  # of those, the ticks the continuous limit was the binding one
+    slew_limited_ticks: int  # ticks the ramp held the force back from its target
+    wall_ticks: int  # ticks the mapped stylus was outside the geofence
+
+
+# --- the renderer -----------------------------------------------------------------------------------------
+
+
+class ForceRenderer:
+    """Contact force at DT1's pen tip (table frame) → stylus force (stylus frame), once per loop-1 tick.
+
+    r_align is the mapper's stylus → table rotation (`MotionMapper.r_align`), ratio its stylus metres per
+    robot metre (`MotionMapper.ratio`); call `set_ratio` when the mapper's scaling changes.
+    """
+
+    def __init__(
+        self,
+        config: ForceRendererConfig | None = None,
+        *,
+        r_align: np.ndarray | None = None,
+        ratio: float = 1.0,
+    ):
+        self._config = config if config is not None else ForceRendererConfig()
+        c = self._config
+        r = np.eye(3) if r_align is None else np.array(r_align, dtype=float)
+        if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ConfigError(f"ForceRenderer r_align must be a 3×3 rotation matrix, got {r_align!r}")
+        r.setflags(write=False)
+        self._r_align = r
+        self._peak_n = float(c.limits.peak_force_n)
+        self._sustained_n = c.sustained_force_n
+        self._budget_capacity_n_s = c.burst_budget_capacity_n_s
+        self._velocity_cutoff_rad_s = 2.0 * math.pi * c.velocity_cutoff_hz
+        if c.geofence is not None:
+            self._lower_m = np.array(c.geofence.lower_m, dtype=float)
+            self._upper_m = np.array(c.geofence.upper_m, dtype=float)
+        self._ratio = 1.0
+        self._factor = 1.0
+        self.set_ratio(ratio)
+        # Per-tick buffers: render() writes into these and allocates no arrays.
+        self._desired_n = np.zeros(3)
+        self._next_n = np.zeros(3)
+        self._output_n = np.zeros(3)
+        self._output_view = self._output_n.view()
+        self._output_view.setflags(write=False)
+        self._penetration_m = np.zeros(3)
+        self._velocity_m_s = np.zeros(3)
+        self._scratch = np.zeros(3)
+        self._wall_table_n = np.zeros(3)
+        self._wall_stylus_n = np.zeros(3)
+        self._last_position_m = np.zeros(3)
+        self.reset()
+
+    @property
+    def config(self) -> ForceRendererConfig:
+        """Return the renderer's configuration."""
+        return self._config
+
+    @property
+    def ratio(self) -> float:
+        """Return the motion ratio in use: stylus metres per robot metre."""
+        return self._ratio
+
+    @property
+    def force_n(self) -> np.ndarray:
+        """Return the last rendered stylus force (read-only; the same array render() returns)."""
+        return self._output_view
+
+    @property
+    def burst_budget_n_s(self) -> float:
+        """Return what is left of the continuous limit's burst budget, N·s (full at start)."""
+        return self._budget_n_s
+
+    @property
+    def stats(self) -> ForceRendererStats:
+        """Return a snapshot of the counters."""
+        return ForceRendererStats(
+            ticks=self._ticks,
+            peak_rendered_n=self._peak_rendered_n,
+            mean_rendered_n=self._magnitude_sum_n / self._ticks if self._ticks else 0.0,
+            clamped_ticks=self._clamped_ticks,
+            continuous_clamped_ticks=self._continuous_clamped_ticks,
+            slew_limited_ticks=self._slew_limited_ticks,
+            wall_ticks=self._wall_ticks,
+        )
+
+    def set_ratio(self, ratio: float) -> None:
+        """Use a new motion ratio (after `MotionMapper.set_scaling`); the ramp smooths the change."""
+        self._factor = force_scale(self._config.scaling_rule, float(ratio), self._config.gain)
+        self._ratio = float(ratio)
+
+    def reset(self) -> None:
+        """Forget the force, its history and the counters: only while the device renders no force."""
+        self._output_n[:] = 0.0
+        self._velocity_m_s[:] = 0.0
+        self._has_position = False
+        self._budget_n_s = self._budget_capacity_n_s  # a cold device
+        self._ticks = 0
+        self._peak_rendered_n = 0.0
+        self._magnitude_sum_n = 0.0
+        self._clamped_ticks = 0
+        self._continuous_clamped_ticks = 0
+        self._slew_limited_ticks = 0
+        self._wall_ticks = 0
+
+    def render(
+        self, contact_force_table_n: np.ndarray, stylus_position_table_m: np.ndarray, dt_s: float
+    ) -> np.ndarray:
+        """Return the stylus-frame force (3,) for this tick (read-only, reused: copy it to keep it).
+
+        contact_force_table_n is the force on DT1's pen (`TipContact.force_vector_n`, table frame, N);
+        stylus_position_table_m the mapped stylus position (the tool target, `ToolTarget.position_m`),
+        used only for the geofence; dt_s the time since the last call. ValueError on non-finite input.
+        """
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
+        desired = contact_force_to_stylus(contact_force_table_n, self._r_align, self._factor, self._desired_n)
+        if not (math.isfinite(desired[0]) and math.isfinite(desired[1]) and math.isfinite(desired[2])):
+            raise ValueError(f"contact_force_table_n must be 3 finite newtons, got {contact_force_table_n!r}")
+        if self._config.geofence is not None and self._add_wall(stylus_position_table_m, dt_s, desired):
+            self._wall_ticks += 1
+
+        slew_n_per_s = self._config.slew_n_per_s
+        max_step_n = slew_n_per_s * dt_s
+        continuous_cap_n = self._sustained_n + burst_force_cap(self._budget_n_s, slew_n_per_s, dt_s)
+        cap_n = min(self._peak_n, continuous_cap_n)
+        desired_magnitude = math.sqrt(float(desired @ desired))
+        if desired_magnitude > cap_n:
+            desired *= cap_n / desired_magnitude
+            self._clamped_ticks += 1
+            if continuous_cap_n < self._peak_n:
+                self._continuous_clamped_ticks += 1
+
+        output, next_force = self._output_n, self._next_n
+        np.subtract(desired, output, out=self._scratch)
+        if math.sqrt(float(self._scratch @ self._scratch)) > max_step_n:
+            self._slew_limited_ticks += 1
+        slew_limit(output, desired, max_step_n, out=next_force)
+        magnitude = math.sqrt(float(next_force @ next_force))
+        if magnitude > cap_n:
+            previous = math.sqrt(float(output @ output))
+            if previous > cap_n:
+                # The cap fell below the last force (never by more than a ramp step, see
+                # burst_force_cap): shrinking it radially is the step both limits allow.
+                np.multiply(output, cap_n / previous, out=next_force)
+            else:  # rounding
+                next_force *= cap_n / magnitude
+            magnitude = cap_n
+        output[:] = next_force
+
+        self._budget_n_s = burst_budget_after(
+            self._budget_n_s, magnitude, self._sustained_n, dt_s, self._budget_capacity_n_s
+        )
+        self._ticks += 1
+        self._magnitude_sum_n += magnitude
+        if magnitude > self._peak_rendered_n:
+            self._peak_rendered_n = magnitude
+        return self._output_view
+
+    def _add_wall(self, position_table_m: np.ndarray, dt_s: float, desired: np.ndarray) -> bool:
+        # Velocity first, from every sample, so the damping has a settled estimate when a wall is reached.
+        p = np.asarray(position_table_m)
+        if p.shape != (3,) or not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+            raise ValueError(f"stylus_position_table_m must be 3 finite metres, got {position_table_m!r}")
+        velocity, scratch = self._velocity_m_s, self._scratch
+        if self._has_position:
+            np.subtract(p, self._last_position_m, out=scratch)
+            scratch /= dt_s
+            scratch -= velocity
+            scratch *= 1.0 - math.exp(-self._velocity_cutoff_rad_s * dt_s)
+            velocity += scratch
+        self._last_position_m[:] = p
+        self._has_position = True
+
+        penetration = wall_penetration(p, self._lower_m, self._upper_m, self._penetration_m)
+        if not (penetration[0] or penetration[1] or penetration[2]):
+            return False
+        # Table metres → stylus metres, so the wall's stiffness is the one felt at the stylus.
+        penetration *= self._ratio
+        np.multiply(velocity, self._ratio, out=scratch)
+        wall_force(
+            penetration,
+            scratch,
+            self._config.wall_stiffness_n_per_m,
+            self._config.wall_damping_n_s_per_m,
+            self._wall_table_n,
+        )
+        np.matmul(self._wall_table_n, self._r_align, out=self._wall_stylus_n)
+        desired += self._wall_stylus_n
+        return True

@@ -1,0 +1,70 @@
+"""OperatorSide in-process: DT1 follows the stylus through the mapping, and its contact pushes back."""
+
+import numpy as np
+import pytest
+
+from dualtwin.haptics.device import BUTTON_CLUTCH, HapticState
+from dualtwin.haptics.shm import HapticChannel
+from dualtwin.link.netem import loopback_pair
+from dualtwin.sides.operator import OperatorConfig, OperatorSide
+
+LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture
+def rig():
+    operator_end, _remote_end = loopback_pair()
+    with HapticChannel.create() as channel:
+        yield channel, operator_end
+
+
+def make_side(rig, scaling="normal"):
+    channel, transport = rig
+    channel.write_state(HapticState(np.zeros(3), LEVEL, 0, 0.0))
+    side = OperatorSide(OperatorConfig(scaling=scaling), transport, channel)
+    side.calibrate()
+    return side
+
+
+def hold(side, channel, position, buttons=0, ticks=800, t0=[0.0]):  # noqa: B006 (a shared clock)
+    for _ in range(ticks):
+        t0[0] += 0.001
+        channel.write_state(HapticState(np.asarray(position, float), LEVEL, buttons, t0[0]))
+        side.tick()
+    return side.twin.tool_tip_pose().position.copy()
+
+
+def test_micro_scaling_moves_dt1_10_mm_for_13_mm_of_stylus(rig):
+    channel, _ = rig
+    side = make_side(rig, "micro")
+    start = hold(side, channel, [0, 0, 0])
+    moved = hold(side, channel, [0.013, 0, 0], ticks=1500)
+    np.testing.assert_allclose(moved - start, [0.010, 0, 0], atol=3e-4)
+
+
+def test_clutch_held_stylus_moves_nothing_and_release_does_not_jump(rig):
+    channel, _ = rig
+    side = make_side(rig)
+    start = hold(side, channel, [0, 0, 0])
+    during = hold(side, channel, [0.02, -0.01, 0.0], buttons=BUTTON_CLUTCH, ticks=800)
+    np.testing.assert_allclose(during, start, atol=2e-4)
+    after = hold(side, channel, [0.02, -0.01, 0.0], ticks=400)  # released where the hand now is
+    np.testing.assert_allclose(after, start, atol=2e-4)
+    moved = hold(side, channel, [0.03, -0.01, 0.0], ticks=1200)
+    np.testing.assert_allclose(moved - start, [0.01, 0, 0], atol=3e-4)
+
+
+def test_pressing_dt1s_pen_5_mm_into_the_table_pushes_the_stylus_up_within_limits(rig):
+    channel, _ = rig
+    side = make_side(rig)
+    tip_z = side.twin.tool_tip_pose().position[2]
+    hold(side, channel, [0, 0, -(tip_z - 0.02)], ticks=1500)  # 2 cm above the table: free
+    free, _ = channel.read_force()
+    np.testing.assert_allclose(free, 0.0, atol=1e-9)
+    hold(side, channel, [0, 0, -(tip_z + 0.005)], ticks=2000)  # 5 mm below the table top
+    force, _ = channel.read_force()
+    limits = side.force.config.limits
+    assert force[2] > 0.3 and np.linalg.norm(force[:2]) < 0.2 * force[2]  # up, along +z
+    assert np.linalg.norm(force) <= limits.continuous_force_n + 1e-9  # a steady press: the sustained level
+    assert side.stats.contact_ticks > 1000
+    assert 0 < side.stats.stylus_force_max_n <= limits.peak_force_n
