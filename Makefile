@@ -28,6 +28,7 @@ bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/rmpflow.py
 	$(BIN)/python benchmarks/twin.py
 	$(BIN)/python benchmarks/loops.py
+	$(BIN)/python benchmarks/haptics.py
 
 snapshot: $(BIN)/dualtwin
 	$(BIN)/dualtwin snapshot --out snapshot.png

@@ -1,7 +1,7 @@
 """Haptics: the HapticDevice protocol, the shared-memory channel and 1 kHz device loop, virtual styluses.
 
-Vendor backends (the Geomagic Touch through pyOpenHaptics) import their SDK lazily in their own module,
-so importing this package needs none of them.
+Vendor backends (the Geomagic Touch through pyOpenHaptics: `dualtwin.haptics.touch`) import their SDK
+lazily, when a device connects, so importing this package needs none of them.
 """
 
 from dualtwin.haptics.device import (
@@ -14,10 +14,19 @@ from dualtwin.haptics.device import (
     HapticState,
 )
 from dualtwin.haptics.device_loop import DeviceLoopConfig, DeviceProcess, run_device_loop
+from dualtwin.haptics.force import ForceRenderer, ForceRendererConfig, GeofenceBox
+from dualtwin.haptics.replay import ReplayStylus, StylusRecorder, load_recording, make_replay_stylus
 from dualtwin.haptics.shm import ChannelCounters, DeviceLoopStats, HapticChannel
 from dualtwin.haptics.virtual import ScriptedStylus, ScriptedStylusConfig, make_scripted_stylus, scripted_path
 
 __all__ = [
+    "ForceRenderer",
+    "ForceRendererConfig",
+    "GeofenceBox",
+    "ReplayStylus",
+    "StylusRecorder",
+    "load_recording",
+    "make_replay_stylus",
     "BUTTON_CLUTCH",
     "BUTTON_GRIPPER",
     "GEOMAGIC_TOUCH_LIMITS",
