@@ -31,10 +31,10 @@ SceneOption = Annotated[
 
 
 def _load_scene(path: Path | None):
-    from dualtwin.config import load_toml
     from dualtwin.twin.scene_config import SceneConfig
+    from dualtwin.twin.scene_file import load_scene_file
 
-    return load_toml(SceneConfig, path) if path else SceneConfig()
+    return load_scene_file(path) if path else SceneConfig()
 
 
 def _fail(exc: Exception) -> None:

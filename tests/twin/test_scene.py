@@ -58,3 +58,10 @@ def test_scene_has_the_d415_at_vga_and_the_table_top_at_zero():
     assert list(model.cam_resolution[cam.id]) == [640, 480]
     top = model.geom("table_top")
     assert np.isclose(model.geom_pos[top.id][2] + model.geom_size[top.id][2], 0.0)
+
+
+def test_fixed_length_tuples_are_converted_element_by_element():
+    config = from_dict(SceneConfig, {"table": {"size_m": [1, 0.8]}, "robot": {"base_pos_m": [-0.3, 0.1, 0]}})
+    assert config.table.size_m == (1.0, 0.8) and config.robot.base_pos_m == (-0.3, 0.1, 0.0)
+    with pytest.raises(ConfigError, match="expected 2 values"):
+        from_dict(SceneConfig, {"table": {"size_m": [1, 0.8, 0.1]}})

@@ -101,14 +101,16 @@ class SimulatedUR3Config:
         masses = tuple(float(m) for m in np.array(UR3_LINK_MASS_KG) * self.link_mass_factors())
         params = Ur3Params(link_mass_kg=masses, joint_friction_nm=tuple(self.joint_friction_nm))
         if not any(self.base_offset_m) and not any(self.base_offset_rpy_deg):
-            return WorldVariant(robot_params=params)
+            return WorldVariant(robot_params=params, with_scene_objects=True)
         nominal = self.nominal_base_pose()
         rotation = quat_from_euler_xyz(np.radians(self.base_offset_rpy_deg))
         delta = Pose(np.array(self.base_offset_m, float), rotation)
         # build_scene applies the offset in the world frame (real = offset ∘ nominal); ours is expressed in
         # the nominal base frame, the frame a calibration reports (real = nominal ∘ delta).
         return WorldVariant(
-            robot_params=params, base_offset=nominal.compose(delta).compose(nominal.inverse())
+            robot_params=params,
+            base_offset=nominal.compose(delta).compose(nominal.inverse()),
+            with_scene_objects=True,
         )
 
     def nominal_base_pose(self) -> Pose:

@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.twin.scene import HIDDEN_Z_M, SLOT_SHAPES, WORLD_CONAFFINITY, WORLD_CONTYPE
+from dualtwin.twin.shapes import geom_size_from_dimensions
 
 
 @dataclass(frozen=True)
@@ -24,27 +25,6 @@ class ObjectHandle:
     geom_id: int
     mocap_id: int
     body_id: int
-
-
-def geom_size_from_dimensions(shape: str, size_m: tuple[float, ...] | np.ndarray) -> np.ndarray:
-    """Return MuJoCo's geom size for full dimensions: box [x, y, z]; sphere [diameter]; cylinder or
-    capsule [diameter, length] (the capsule's length without its caps)."""
-    size = np.asarray(size_m, dtype=float).reshape(-1)
-    expected = {"sphere": 1, "box": 3, "cylinder": 2, "capsule": 2}
-    layout = {"sphere": "[diameter]", "box": "[x, y, z]"}.get(shape, "[diameter, length]")
-    if shape not in expected:
-        raise ValueError(f"unknown shape {shape!r}; use one of {sorted(expected)}")
-    if size.shape != (expected[shape],) or not np.all(np.isfinite(size)) or np.any(size <= 0):
-        raise ValueError(
-            f"{shape} size must be {expected[shape]} positive number(s) in metres "
-            f"{layout}, "
-            f"got {size_m!r}"
-        )
-    if shape == "sphere":
-        return np.array([size[0] / 2, 0.0, 0.0])
-    if shape == "box":
-        return size / 2
-    return np.array([size[0] / 2, size[1] / 2, 0.0])
 
 
 def _bounds(shape: str, s: np.ndarray) -> tuple[float, np.ndarray]:

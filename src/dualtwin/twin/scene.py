@@ -11,9 +11,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dualtwin.spatial import Pose, matrix_to_quat, quat_from_axis_angle
+from dualtwin.spatial import Pose, matrix_to_quat, quat_from_axis_angle, quat_from_euler_xyz
 from dualtwin.twin.gripper import add_gripper_actuator, add_gripper_with_pen
 from dualtwin.twin.scene_config import CameraConfig, SceneConfig
+from dualtwin.twin.shapes import SHAPE_GEOM_TYPES, geom_size_from_dimensions
 from dualtwin.twin.spiral import printed_sheet_image
 from dualtwin.twin.ur3 import UR3_DH_D_M, Ur3Params, add_ur3, add_ur3_actuators
 
@@ -24,12 +25,7 @@ SHEET_THICKNESS_M = 0.0002
 # the sheet from above (a 0.2 mm box would let the tip pass through and flip the contact normal).
 SHEET_EMBED_M = 0.01
 HIDDEN_Z_M = -20.0  # where unused object slots wait, far below the floor and out of every view
-SLOT_SHAPES = {
-    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
-    "box": mujoco.mjtGeom.mjGEOM_BOX,
-    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
-}
+SLOT_SHAPES = SHAPE_GEOM_TYPES
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,6 +34,7 @@ class WorldVariant:
 
     robot_params: Ur3Params = Ur3Params()
     base_offset: Pose | None = None  # where the real base is relative to where the twins believe it is
+    with_scene_objects: bool = False  # the physical world holds the scene's extra objects; twins do not
 
 
 def camera_quat(pos: np.ndarray, look_at: np.ndarray) -> np.ndarray:
@@ -139,6 +136,20 @@ def _add_object_slots(spec: mujoco.MjSpec, config: SceneConfig) -> None:
             geom.contype, geom.conaffinity = 0, 0
 
 
+def _add_scene_objects(spec: mujoco.MjSpec, config: SceneConfig) -> None:
+    for k, obj in enumerate(config.objects):
+        body = spec.worldbody.add_body()
+        body.name = obj.name or f"scene_object_{k}"
+        body.pos = list(obj.pos_m)
+        body.quat = quat_from_euler_xyz(np.radians(obj.euler_deg))
+        geom = body.add_geom()
+        geom.name = f"{body.name}_geom"
+        geom.type = SLOT_SHAPES[obj.shape]
+        geom.size = geom_size_from_dimensions(obj.shape, obj.size_m)
+        geom.rgba = list(obj.rgba)
+        geom.contype, geom.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY
+
+
 def _add_lights_and_look(spec: mujoco.MjSpec) -> None:
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
@@ -212,6 +223,8 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant | None = None) -
     for cam in config.cameras:
         _add_camera(spec, cam)
     _add_object_slots(spec, config)
+    if variant.with_scene_objects:
+        _add_scene_objects(spec, config)
 
     key = spec.add_key()
     key.name = "home"

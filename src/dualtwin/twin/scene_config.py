@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from dualtwin.twin.scene_objects import SceneObject
 from dualtwin.twin.spiral import SpiralConfig
 
 
@@ -129,6 +130,7 @@ class SceneConfig:
     robot: RobotMountConfig = field(default_factory=RobotMountConfig)
     cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (default_d415(), default_overview()))
     object_slots: ObjectSlotsConfig = field(default_factory=ObjectSlotsConfig)
+    objects: tuple[SceneObject, ...] = ()  # the physical world's extra objects (`[[object]]` in a scene file)
     # Home: pen tip 10 cm above the sheet centre, pointing straight down.
     home_joints_rad: tuple[float, float, float, float, float, float] = (
         -0.3839,

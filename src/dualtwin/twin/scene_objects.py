@@ -1,0 +1,51 @@
+"""Extra objects of the physical world (known tools, foreign objects), as a scene file describes them:
+
+```toml
+[[object]]
+shape = "box"                # "box" | "cylinder" | "sphere" | "capsule"
+size_m = [0.04, 0.04, 0.04]  # box: full sides; sphere: [diameter]; cylinder, capsule: [diameter, length]
+pos_m = [0.05, -0.08, 0.02]  # centre, in the table frame (origin at the table-top centre, z up, x away from
+                             # the robot base)
+euler_deg = [0, 0, 30]       # extrinsic x, y, z; optional
+rgba = [0.5, 0.5, 0.5, 1]    # optional
+known = false                # a known tool (the detector's business) or a foreign object
+```
+
+Only the physical world holds them: the twins learn about them from the camera.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from dualtwin.twin.shapes import geom_size_from_dimensions
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneObject:
+    """One extra object of the physical world; see the module doc for the fields' meaning."""
+
+    shape: str
+    size_m: tuple[float, ...]
+    pos_m: tuple[float, float, float]
+    euler_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rgba: tuple[float, float, float, float] = (0.55, 0.55, 0.58, 1.0)
+    known: bool = False
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        geom_size_from_dimensions(self.shape, self.size_m)  # raises with the expected layout
+        if len(self.pos_m) != 3 or not np.all(np.isfinite(self.pos_m)):
+            raise ValueError(f"pos_m must be 3 finite numbers (m, table frame), got {list(self.pos_m)}")
+        if len(self.euler_deg) != 3 or not np.all(np.isfinite(self.euler_deg)):
+            raise ValueError(f"euler_deg must be 3 finite angles in degrees, got {list(self.euler_deg)}")
+        if len(self.rgba) != 4 or not all(0.0 <= c <= 1.0 for c in self.rgba):
+            raise ValueError(f"rgba must be 4 numbers in [0, 1], got {list(self.rgba)}")
+
+
+def object_table_lines(text: str) -> list[int]:
+    """Return the 1-based line number of each `[[object]]` header in a TOML text, in order."""
+    return [i + 1 for i, line in enumerate(text.splitlines()) if re.match(r"\s*\[\[\s*object\s*\]\]", line)]
