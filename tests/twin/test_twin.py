@@ -131,7 +131,7 @@ def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
     checked = 0
     for u, v in zip(rng.integers(0, 640, 300), rng.integers(0, 480, 300), strict=True):
         # MuJoCo cameras look along −z with y up; image rows grow downwards.
-        ray_cam = np.array([(u + 0.5 - k.cx) / k.fx, -(v + 0.5 - k.cy) / k.fy, -1.0])
+        ray_cam = np.array([(u - k.cx) / k.fx, -(v - k.cy) / k.fy, -1.0])
         direction = rot @ (ray_cam / np.linalg.norm(ray_cam))
         dist = mujoco.mj_ray(twin.model, twin.data, origin, direction, None, 1, -1, geom_id)
         if dist < 0:

@@ -40,13 +40,17 @@ class CameraIntrinsics:
 
 
 def camera_intrinsics(model: mujoco.MjModel, camera: str | int, width: int, height: int) -> CameraIntrinsics:
-    """Return the intrinsics MuJoCo renders with for a camera at width × height (square pixels)."""
+    """Return the intrinsics MuJoCo renders with for a camera at width × height (square pixels).
+
+    Pixel (u, v) integers are pixel centres, as in OpenCV and librealsense: the principal point of a
+    centred pinhole is then ((W − 1)/2, (H − 1)/2).
+    """
     cam_id = (
         camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     )
     fovy = np.radians(model.cam_fovy[cam_id])
     f = 0.5 * height / np.tan(fovy / 2)
-    return CameraIntrinsics(width, height, f, f, width / 2.0, height / 2.0)
+    return CameraIntrinsics(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
 @dataclass

@@ -1,0 +1,34 @@
+"""RGB-D cameras: the RgbdSource protocol and RgbdFrame, the simulated D415 and the RealSense D415.
+
+`SimulatedD415` (default) renders the simulated physical world with D415-like noise; `RealSenseD415`
+reads a real D415 or a recording of one through pyrealsense2 (the `realsense` extra, imported lazily).
+"""
+
+from dualtwin.camera.realsense import RealSenseD415, RealSenseD415Config
+from dualtwin.camera.simulated import GroundTruthView, SimulatedD415, SimulatedD415Config
+from dualtwin.camera.source import (
+    EndOfStream,
+    RgbdFrame,
+    RgbdSource,
+    default_d415_pose,
+    deproject_pixels,
+    optical_pose_from_camera_config,
+    optical_pose_from_mujoco_camera,
+    project_points,
+)
+
+__all__ = [
+    "EndOfStream",
+    "GroundTruthView",
+    "RealSenseD415",
+    "RealSenseD415Config",
+    "RgbdFrame",
+    "RgbdSource",
+    "SimulatedD415",
+    "SimulatedD415Config",
+    "default_d415_pose",
+    "deproject_pixels",
+    "optical_pose_from_camera_config",
+    "optical_pose_from_mujoco_camera",
+    "project_points",
+]

@@ -1,0 +1,275 @@
+"""SimulatedD415: the D415 of the simulated physical world, rendered from that world and made D415-like.
+
+It renders the physical world (`SimulatedUR3.model`/`.data`, which hold any foreign objects placed there)
+with its own SceneRenderer, then applies a seeded noise model:
+
+- Depth noise in disparity, as in a stereo camera: d = fx·B/Z, d' = d + N(0, subpixel²), Z' = fx·B/d'.
+  To first order σ_Z = Z²·subpixel/(fx·B) (librealsense #3904; about 1.4 mm at 0.8 m at VGA). Then the
+  depth is quantised to the Z16 depth unit (1 mm by default), as the device reports it.
+- Invalid (0) depth: pixels whose true depth jumps by more than `edge_jump_m` to a 4-neighbour (both
+  sides of the jump, widened to `edge_band_px`), pixels nearer than `min_range_m` or farther than
+  `max_range_m`, and pixels that see nothing. Stereo cameras lose depth at silhouettes where the left and
+  right views disagree; the band stands for that (the one-sided occlusion shadow is not modelled).
+- Colour: a slight photometric mismatch with the twin's renderer (per-channel gain and offset after a
+  gamma) and Gaussian noise, so that detectors are not tested on pixels identical to the twin's.
+
+The noise of frame n is drawn from a generator seeded with (seed, n), so a run is repeatable frame by
+frame. The frames keep the twin camera's intrinsics (same scene camera, same renderer maths).
+`ground_truth_view()` returns the noise-free depth and geom segmentation: for evaluation only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+import cv2
+import mujoco
+import numpy as np
+
+from dualtwin.camera.source import RgbdFrame, optical_pose_from_mujoco_camera
+from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.robot.simulated import SimulatedUR3
+from dualtwin.spatial import Pose
+from dualtwin.twin.render import CameraIntrinsics, SceneRenderer, camera_intrinsics
+
+
+def _invalid(name: str, allowed: str, value: object) -> ConfigError:
+    return ConfigError(f"SimulatedD415Config.{name} must be {allowed}, got {value!r}")
+
+
+def _check_range(name: str, value: float, low: float, high: float, unit: str = "") -> None:
+    if not (np.isfinite(value) and low <= value <= high):
+        raise _invalid(name, f"in [{low:g}, {high:g}]{unit}", value)
+
+
+def _check_three(name: str, value: tuple[float, float, float], low: float, high: float) -> None:
+    if len(value) != 3 or not all(np.isfinite(v) and low <= v <= high for v in value):
+        raise _invalid(name, f"3 numbers (R, G, B) in [{low:g}, {high:g}]", value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulatedD415Config:
+    """The simulated D415's noise model (see the module doc) and which scene camera it is."""
+
+    camera: str = "d415"
+    seed: int = 0
+    subpixel_px: float = 0.08  # disparity noise RMS (D415 datasheet-level figure, librealsense #3904)
+    baseline_m: float = 0.055
+    min_range_m: float = 0.16
+    max_range_m: float = 10.0
+    depth_unit_m: float = 0.001  # Z16 quantisation step; 0 keeps float depth
+    edge_jump_m: float = 0.02  # a true-depth step larger than this to a 4-neighbour invalidates both sides
+    edge_band_px: int = 1  # 1: the pixels either side of a jump (2 px); n: the band widened to 2n px; 0: off
+    colour_noise_sigma: float = 2.0  # Gaussian noise RMS, in 8-bit levels
+    colour_gain: tuple[float, float, float] = (1.03, 1.0, 0.96)
+    colour_offset: tuple[float, float, float] = (0.01, 0.0, -0.005)  # fraction of full scale
+    colour_gamma: float = 1.05  # out = gain · in^gamma + offset, in and out in [0, 1]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.camera, str) or not self.camera:
+            raise _invalid("camera", "a camera name of the scene", self.camera)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise _invalid("seed", "a non-negative integer", self.seed)
+        _check_range("subpixel_px", self.subpixel_px, 0.0, 1.0, " px")
+        _check_range("baseline_m", self.baseline_m, 0.01, 0.5, " m")
+        _check_range("min_range_m", self.min_range_m, 0.0, 5.0, " m")
+        _check_range("max_range_m", self.max_range_m, 0.1, 100.0, " m")
+        if not self.min_range_m < self.max_range_m:
+            raise _invalid("max_range_m", f"greater than min_range_m {self.min_range_m}", self.max_range_m)
+        _check_range("depth_unit_m", self.depth_unit_m, 0.0, 0.01, " m")
+        _check_range("edge_jump_m", self.edge_jump_m, 1e-4, 10.0, " m")
+        if isinstance(self.edge_band_px, bool) or not isinstance(self.edge_band_px, int):
+            raise _invalid("edge_band_px", "an integer in [0, 5]", self.edge_band_px)
+        _check_range("edge_band_px", self.edge_band_px, 0, 5, " px")
+        _check_range("colour_noise_sigma", self.colour_noise_sigma, 0.0, 50.0, " levels")
+        _check_three("colour_gain", self.colour_gain, 0.5, 2.0)
+        _check_three("colour_offset", self.colour_offset, -0.2, 0.2)
+        _check_range("colour_gamma", self.colour_gamma, 0.5, 2.0)
+
+    def depth_noise_rms_m(self, depth_m: np.ndarray | float, fx_px: float) -> np.ndarray | float:
+        """Return the model's depth noise RMS in metres at z-depth depth_m: Z²·subpixel/(fx·baseline)."""
+        return np.square(depth_m) * self.subpixel_px / (fx_px * self.baseline_m)
+
+
+@dataclass(frozen=True)
+class GroundTruthView:
+    """EVALUATION ONLY: the noise-free view of the simulated camera (what the D415 would see if perfect).
+
+    `depth_m` H×W float32 (0 where nothing is hit, no range or edge invalidation), `segmentation` H×W int32
+    geom ids of the physical world's model (−1 for background), `rgb` the world's own render before the
+    colour mismatch and noise, at `timestamp_s` (compare with RgbdFrame.timestamp_s).
+    """
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    segmentation: np.ndarray
+    intrinsics: CameraIntrinsics
+    camera_pose: Pose
+    timestamp_s: float
+
+
+def edge_mask(depth_m: np.ndarray, jump_m: float, band_px: int) -> np.ndarray:
+    """Return the H×W mask of pixels within band_px of a depth jump larger than jump_m (0 counts as far)."""
+    if band_px == 0:
+        return np.zeros(depth_m.shape, bool)
+    z = np.where(depth_m > 0, depth_m, np.inf).astype(np.float64)
+    with np.errstate(invalid="ignore"):  # inf − inf between two empty pixels: nan, which is no jump
+        dx = np.abs(np.diff(z, axis=1)) > jump_m
+        dy = np.abs(np.diff(z, axis=0)) > jump_m
+    mask = np.zeros(depth_m.shape, bool)
+    mask[:, 1:] |= dx
+    mask[:, :-1] |= dx
+    mask[1:, :] |= dy
+    mask[:-1, :] |= dy
+    if band_px > 1:
+        size = 2 * band_px - 1
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)
+    return mask
+
+
+class SimulatedD415:
+    """The simulated physical world's D415: renders `robot`'s world and adds D415-like noise; an RgbdSource.
+
+    `robot` must be connected before `connect()`; the camera sees the world as it is at each `read()`
+    (lock-step, like the robot). One GL context per camera: create it once and reuse it.
+    """
+
+    def __init__(self, robot: SimulatedUR3, config: SimulatedD415Config | None = None) -> None:
+        self.robot = robot
+        self.config = config or SimulatedD415Config()
+        self._renderer: SceneRenderer | None = None
+        self._intrinsics: CameraIntrinsics | None = None
+        self._cam_id = -1
+        self._frame_count = 0
+        c = self.config
+        self._gain = np.array(c.colour_gain, np.float32)
+        self._offset = np.array(c.colour_offset, np.float32)
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Create the renderer for the robot's world; the robot must be connected."""
+        if self._renderer is not None:
+            return
+        try:
+            model = self.robot.model
+        except DeviceError as exc:
+            raise DeviceError(
+                f"SimulatedD415 renders the SimulatedUR3's world: connect the robot first ({exc})"
+            ) from exc
+        name = self.config.camera
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cam_id < 0:
+            names = [model.camera(i).name for i in range(model.ncam)]
+            raise ConfigError(
+                f"SimulatedD415Config.camera {name!r} is not in the physical world; it has {names}"
+            )
+        scene_cam = next((cam for cam in self.robot.config.scene.cameras if cam.name == name), None)
+        width, height = (scene_cam.width_px, scene_cam.height_px) if scene_cam else (640, 480)
+        self._renderer = SceneRenderer(model, width, height)
+        self._intrinsics = camera_intrinsics(model, cam_id, width, height)
+        self._cam_id = cam_id
+        self._frame_count = 0
+
+    def close(self) -> None:
+        """Free the renderer; safe to call twice."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, traceback: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _require_connected(self) -> SceneRenderer:
+        if self._renderer is None:
+            raise DeviceError(
+                "SimulatedD415 is not connected: call connect() first, or use it in a `with` block."
+            )
+        return self._renderer
+
+    # --- RgbdSource ------------------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        """The pinhole intrinsics of the frames, the same as the twin's render of the same scene camera."""
+        self._require_connected()
+        assert self._intrinsics is not None
+        return self._intrinsics
+
+    @property
+    def camera_pose(self) -> Pose:
+        """The optical frame's pose in the world (x right, y down, z forward; see camera.source)."""
+        self._require_connected()
+        data = self.robot.data
+        return optical_pose_from_mujoco_camera(
+            data.cam_xpos[self._cam_id].copy(), data.cam_xmat[self._cam_id].reshape(3, 3)
+        )
+
+    def read(self) -> RgbdFrame:
+        """Render the world as it is now and return it with D415-like noise (frame n uses seed (seed, n))."""
+        renderer = self._require_connected()
+        view = renderer.render(self.robot.data, self._cam_id, rgb=True, depth=True)
+        assert view.rgb is not None and view.depth is not None
+        frame_id = self._frame_count
+        self._frame_count += 1
+        rng = np.random.default_rng((self.config.seed, frame_id))
+        return RgbdFrame(
+            rgb=self._noisy_colour(view.rgb, rng),
+            depth_m=self._noisy_depth(view.depth, rng),
+            intrinsics=self.intrinsics,
+            camera_pose=self.camera_pose,
+            timestamp_s=float(self.robot.time_s),
+            frame_id=frame_id,
+        )
+
+    def ground_truth_view(self) -> GroundTruthView:
+        """EVALUATION ONLY: the noise-free depth, geom segmentation and colour of the current view.
+
+        Call it right after read(), before the world advances, to get the truth of that frame. Operator-
+        and remote-side code must not use it: a real camera has no such thing.
+        """
+        renderer = self._require_connected()
+        view = renderer.render(self.robot.data, self._cam_id, rgb=True, depth=True, segmentation=True)
+        assert view.rgb is not None and view.depth is not None and view.segmentation is not None
+        return GroundTruthView(
+            rgb=view.rgb,
+            depth_m=view.depth,
+            segmentation=view.segmentation,
+            intrinsics=self.intrinsics,
+            camera_pose=self.camera_pose,
+            timestamp_s=float(self.robot.time_s),
+        )
+
+    # --- noise model -----------------------------------------------------------------------------
+    def _noisy_depth(self, true_depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        c = self.config
+        focal_baseline = self.intrinsics.fx * c.baseline_m  # px·m: disparity d = fx·B / Z
+        hit = true_depth_m > 0
+        disparity = np.zeros(true_depth_m.shape, np.float64)
+        disparity[hit] = focal_baseline / true_depth_m[hit]
+        disparity += rng.normal(0.0, c.subpixel_px, true_depth_m.shape) if c.subpixel_px > 0 else 0.0
+        depth = np.zeros(true_depth_m.shape, np.float64)
+        positive = hit & (disparity > 0)  # a far pixel's noise can push its disparity through zero
+        depth[positive] = focal_baseline / disparity[positive]
+        if c.depth_unit_m > 0:
+            depth = np.rint(depth / c.depth_unit_m) * c.depth_unit_m
+        invalid = ~positive | (depth < c.min_range_m) | (depth > c.max_range_m)
+        invalid |= edge_mask(true_depth_m, c.edge_jump_m, c.edge_band_px)
+        depth[invalid] = 0.0
+        return depth.astype(np.float32)
+
+    def _noisy_colour(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        c = self.config
+        x = rgb.astype(np.float32) / np.float32(255.0)
+        if c.colour_gamma != 1.0:
+            x = np.power(x, np.float32(c.colour_gamma))
+        x = (x * self._gain + self._offset) * np.float32(255.0)
+        if c.colour_noise_sigma > 0:
+            x += rng.normal(0.0, c.colour_noise_sigma, x.shape).astype(np.float32)
+        return np.clip(np.rint(x), 0, 255).astype(np.uint8)
