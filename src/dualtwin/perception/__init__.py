@@ -1,0 +1,33 @@
+"""Perception: comparing what the real camera sees with the twin's render (SSIM, foreign objects)."""
+
+from dualtwin.perception.foreign import (
+    DiscrepancyConfig,
+    DiscrepancyDebug,
+    DiscrepancyDetector,
+    ForeignObject,
+    camera_to_world_matrix,
+    deproject_pixels,
+    voxel_downsample,
+)
+from dualtwin.perception.ssim import (
+    SsimWorkspace,
+    depth_ssim_map,
+    fill_invalid_depth,
+    ssim_map,
+    ssim_map_rgb,
+)
+
+__all__ = [
+    "DiscrepancyConfig",
+    "DiscrepancyDebug",
+    "DiscrepancyDetector",
+    "ForeignObject",
+    "SsimWorkspace",
+    "camera_to_world_matrix",
+    "deproject_pixels",
+    "depth_ssim_map",
+    "fill_invalid_depth",
+    "ssim_map",
+    "ssim_map_rgb",
+    "voxel_downsample",
+]

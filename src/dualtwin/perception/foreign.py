@@ -1,0 +1,436 @@
+"""Foreign objects: what the real camera sees that the twin does not (RoboTwin, Algorithm 1).
+
+Per frame, from a real RGB-D image and the twin's render of the same camera:
+
+1. SSIM of the colour images (per-channel minimum) and of the depth images (invalid pixels filled, see
+   `perception.ssim.fill_invalid_depth`);
+2. fusion by pixel-wise minimum, thresholded: a pixel is a candidate where either SSIM is low;
+3. erosion then dilation (an opening) to drop speckle from sensor noise;
+4. the twin's own geoms that are known (the robot, recognised objects) are masked out, dilated so that
+   a real robot a few pixels off its twin (latency, calibration) does not show as a difference;
+5. a geometric check: the real surface must be nearer than the twin's by more than the sensor's noise.
+   SSIM reacts to any change of appearance, so this is what rejects lighting, shadows and exposure; an
+   object on the table always occludes the twin's background (an object *missing* from the real scene,
+   farther than the twin, is not a foreign object and is not reported). With hysteresis: components
+   need seed pixels clearly nearer, then grow over pixels barely nearer or without real depth;
+6. connected components with too few seed pixels dropped, each deprojected with the *real* depth into
+   a world-frame point cloud, voxel-downsampled and quantised for the link.
+
+SSIM runs on images area-averaged by `ssim_downsample_factor` (2 by default, for speed); everything
+else is at full resolution.
+
+Camera conventions: `camera_pose` is the camera-to-world transform (4×4 or `Pose`) of the optical frame,
+OpenCV / librealsense style (x right in the image, y down, z forward), as `camera.source` uses; set
+`camera_frame="mujoco"` to pass MuJoCo's camera frame (x right, y up, looking along −z) as-is. Pixel
+(u, v) = (column, row) has its centre at integer coordinates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from dualtwin.errors import ConfigError
+from dualtwin.perception.ssim import SsimWorkspace, fill_invalid_depth
+from dualtwin.spatial import Pose
+
+CAMERA_FRAMES = ("optical", "mujoco")
+RGB_REDUCTIONS = ("min", "mean")
+# Voxel keys are packed into one int64 (21 bits an axis) so np.unique works on a flat array; 2^20 voxels
+# either side of the origin is 5 km at 5 mm voxels.
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+class PinholeIntrinsics(Protocol):
+    """Pinhole intrinsics in pixels: what `CameraIntrinsics` (twin.render) and a RealSense profile give."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def _invalid(name: str, allowed: str, value) -> ConfigError:
+    return ConfigError(f"DiscrepancyConfig.{name} must be {allowed}, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiscrepancyConfig:
+    """Tuning of the discrepancy detector; defaults fit a D415 at 0.5–1.5 m over a table at 640×480."""
+
+    # SSIM windows: skimage's defaults (7×7 uniform; or a Gaussian of σ 1.5 px when gaussian_sigma_px).
+    ssim_win_size_px: int = 7
+    gaussian_sigma_px: float | None = None
+    rgb_reduce: str = "min"  # per-channel minimum keeps single-channel (hue) differences
+    # SSIM on images area-averaged by this factor, its maps then resized back (everything after it, the
+    # depth gap included, is at full resolution, so outlines stay sharp). 2 makes SSIM 4× cheaper (the
+    # whole detector ~2.5×) and halves the noise it sees; a 7-px window then spans 14 px. 1: the paper's.
+    ssim_downsample_factor: int = 2
+    # A pixel is a candidate where its colour SSIM or its depth SSIM is below its threshold (with equal
+    # thresholds this is the paper's min-fusion then threshold). Noise-only pixels of a D415 sit ≳ 0.8.
+    rgb_ssim_threshold: float = 0.6
+    depth_ssim_threshold: float = 0.6
+    # Depth relief counted as structure by the depth SSIM (C2 = (0.03·L)²), see depth_ssim_map.
+    depth_data_range_m: float = 0.25
+    # Opening against speckle: one 3×3 erosion removes blobs ≤ 2 px wide, the dilation restores the rest.
+    erode_kernel_px: int = 3
+    erode_iterations: int = 1
+    dilate_kernel_px: int = 3
+    dilate_iterations: int = 1
+    # Margin around known geoms (robot, recognised objects): ~1° of joint lag moves the UR3's wrist by
+    # ~7 mm, ~6 px at 0.8 m.
+    ignore_dilation_px: int = 8
+    # Depth gap (twin depth − real depth) with hysteresis: a component needs seed pixels, nearer than the
+    # twin by max(seed_depth_gap_m, seed_gap_sigmas·σ(z)), and grows over candidate pixels nearer by
+    # max(grow_depth_gap_m, grow_gap_sigmas·σ(z)) or without real depth (stereo holes at silhouettes),
+    # so the foot of an object, within a few mm of the table, is not cut off. σ(z) = depth_noise_per_m·z²
+    # is a stereo camera's RMS depth noise: 0.08 px subpixel / (fx 659 px · baseline 55 mm) for a D415 at
+    # VGA, 1.4 mm at 0.8 m, 5 mm at 1.5 m. Seeds at ≥ 8 mm (≥ 5σ at 0.8 m) keep noise out while a 2 cm
+    # object still has seeds; growth at 3 mm (2σ) joins only stray table pixels next to an object.
+    depth_noise_per_m: float = 0.0022
+    seed_depth_gap_m: float = 0.008
+    seed_gap_sigmas: float = 4.0
+    grow_depth_gap_m: float = 0.003
+    grow_gap_sigmas: float = 2.0
+    min_component_area_px: int = 60
+    max_depth_m: float = 3.0  # beyond this the sensor is not trusted: depth clipped, all "far" equal
+    voxel_size_m: float = 0.005
+    quantisation_step_m: float = 0.001  # points are rounded to this for the wire (mm: int16 holds ±32 m)
+    camera_frame: str = "optical"
+
+    def __post_init__(self) -> None:
+        for name in ("ssim_win_size_px", "erode_kernel_px", "dilate_kernel_px"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1 and value % 2 == 1 and value <= 31):
+                raise _invalid(name, "an odd integer in [1, 31]", value)
+        if self.ssim_win_size_px < 3:
+            raise _invalid("ssim_win_size_px", "an odd integer in [3, 31]", self.ssim_win_size_px)
+        if self.ssim_downsample_factor not in (1, 2, 4):
+            raise _invalid("ssim_downsample_factor", "1, 2 or 4", self.ssim_downsample_factor)
+        if self.gaussian_sigma_px is not None and not 0.3 <= self.gaussian_sigma_px <= 5.0:
+            raise _invalid("gaussian_sigma_px", "None or in [0.3, 5] px", self.gaussian_sigma_px)
+        if self.rgb_reduce not in RGB_REDUCTIONS:
+            raise _invalid("rgb_reduce", f"one of {RGB_REDUCTIONS}", self.rgb_reduce)
+        for name in ("rgb_ssim_threshold", "depth_ssim_threshold"):
+            if not -1.0 < getattr(self, name) <= 1.0:
+                raise _invalid(name, "in (−1, 1] (SSIM's range)", getattr(self, name))
+        for name in ("erode_iterations", "dilate_iterations", "ignore_dilation_px", "min_component_area_px"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and 0 <= value <= 100_000):
+                raise _invalid(name, "an integer ≥ 0", value)
+        for name in ("depth_data_range_m", "max_depth_m", "voxel_size_m", "quantisation_step_m"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise _invalid(name, "a positive number of metres", value)
+        for name in ("depth_noise_per_m", "seed_gap_sigmas", "grow_gap_sigmas", "grow_depth_gap_m"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise _invalid(name, "≥ 0", value)
+        if not (np.isfinite(self.seed_depth_gap_m) and self.seed_depth_gap_m >= self.grow_depth_gap_m):
+            raise _invalid(
+                "seed_depth_gap_m", f"≥ grow_depth_gap_m ({self.grow_depth_gap_m} m)", self.seed_depth_gap_m
+            )
+        if self.seed_gap_sigmas < self.grow_gap_sigmas:
+            raise _invalid(
+                "seed_gap_sigmas", f"≥ grow_gap_sigmas ({self.grow_gap_sigmas})", self.seed_gap_sigmas
+            )
+        if self.quantisation_step_m > self.voxel_size_m:
+            raise _invalid(
+                "quantisation_step_m", f"≤ voxel_size_m ({self.voxel_size_m} m)", self.quantisation_step_m
+            )
+        if self.camera_frame not in CAMERA_FRAMES:
+            raise _invalid("camera_frame", f"one of {CAMERA_FRAMES}", self.camera_frame)
+
+
+@dataclass(frozen=True)
+class ForeignObject:
+    """One thing the real camera sees and the twin does not.
+
+    `mask` is H×W bool; `points_m` the voxel-downsampled world-frame cloud (N×3, quantised);
+    `centroid_m` the mean of the deprojected points of all its pixels with real depth (before
+    downsampling); `pixel_count` counts the mask, holes in the real depth included;
+    `bbox_px` is (x, y, width, height) of the mask in pixels.
+    """
+
+    mask: np.ndarray
+    points_m: np.ndarray
+    centroid_m: np.ndarray
+    pixel_count: int
+    bbox_px: tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class DiscrepancyDebug:
+    """The intermediate images of one detection, H×W each, for tuning and display."""
+
+    rgb_ssim: np.ndarray  # float32
+    depth_ssim: np.ndarray  # float32
+    fused_ssim: np.ndarray  # float32, pixel-wise minimum of the two
+    candidate_mask: np.ndarray  # bool: thresholded and opened
+    ignored_mask: np.ndarray  # bool: known geoms, dilated
+    seed_mask: np.ndarray  # bool: real depth nearer than the twin's by the seed gap
+    grow_mask: np.ndarray  # bool: nearer by the growth gap, or no real depth
+    mask: np.ndarray  # bool: the union of the objects' masks
+    objects: list[ForeignObject] = field(default_factory=list)
+
+
+def camera_to_world_matrix(camera_pose: np.ndarray | Pose, camera_frame: str = "optical") -> np.ndarray:
+    """Return the 4×4 optical-frame-to-world transform of a pose given in `camera_frame`."""
+    if isinstance(camera_pose, Pose):
+        t = camera_pose.matrix()
+    else:
+        t = np.asarray(camera_pose, dtype=float)
+        if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+            raise ValueError(f"camera_pose must be a Pose or a finite 4×4 matrix, got shape {t.shape}")
+    if camera_frame == "mujoco":
+        t = t.copy()
+        t[:3, 1:3] *= -1.0  # a half turn about x: MuJoCo (y up, looking along −z) → optical
+    elif camera_frame != "optical":
+        raise ValueError(f"camera_frame must be one of {CAMERA_FRAMES}, got {camera_frame!r}")
+    return t
+
+
+def deproject_pixels(
+    u_px: np.ndarray,
+    v_px: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    camera_to_world: np.ndarray,
+) -> np.ndarray:
+    """Return the N×3 world points of pixels (u column, v row) at depths along the optical axis."""
+    z = np.asarray(depth_m, dtype=np.float64)
+    x = (np.asarray(u_px, dtype=np.float64) - intrinsics.cx) * (z / intrinsics.fx)
+    y = (np.asarray(v_px, dtype=np.float64) - intrinsics.cy) * (z / intrinsics.fy)
+    points_cam = np.stack((x, y, z), axis=1)
+    return points_cam @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+
+
+def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Return the centroid of the points in each occupied voxel (M×3, in voxel-key order)."""
+    if len(points_m) == 0:
+        return np.empty((0, 3))
+    keys = np.floor(points_m / voxel_size_m).astype(np.int64) + _KEY_OFFSET
+    packed = (keys[:, 0] << (2 * _KEY_BITS)) | (keys[:, 1] << _KEY_BITS) | keys[:, 2]
+    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points_m[:, k]) for k in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def _disk(radius_px: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+
+
+class DiscrepancyDetector:
+    """Finds foreign objects by comparing a real RGB-D frame with the twin's render (Algorithm 1).
+
+    Keeps SSIM buffers for the last image size, so one detector per camera stream; not thread-safe.
+    """
+
+    def __init__(self, config: DiscrepancyConfig | None = None):
+        self.config = config or DiscrepancyConfig()
+        c = self.config
+        self._workspace: SsimWorkspace | None = None
+        self._depth_workspace: SsimWorkspace | None = None
+        self._erode_kernel = np.ones((c.erode_kernel_px, c.erode_kernel_px), np.uint8)
+        self._dilate_kernel = np.ones((c.dilate_kernel_px, c.dilate_kernel_px), np.uint8)
+        self._ignore_kernel = _disk(c.ignore_dilation_px) if c.ignore_dilation_px > 0 else None
+
+    def _workspaces_for(self, height: int, width: int) -> tuple[SsimWorkspace, SsimWorkspace]:
+        if self._workspace is None or self._workspace.shape != (height, width):
+            c = self.config
+            win = {"win_size": c.ssim_win_size_px, "gaussian_sigma_px": c.gaussian_sigma_px}
+            self._workspace = SsimWorkspace(height, width, **win)
+            self._depth_workspace = SsimWorkspace(height, width, dtype=np.float64, **win)
+        return self._workspace, self._depth_workspace
+
+    def detect(
+        self,
+        real_rgb: np.ndarray,
+        real_depth_m: np.ndarray,
+        synth_rgb: np.ndarray,
+        synth_depth_m: np.ndarray,
+        synth_segmentation: np.ndarray | None,
+        *,
+        intrinsics: PinholeIntrinsics,
+        camera_pose: np.ndarray | Pose,
+        ignore_geom_ids: Iterable[int] = (),
+    ) -> list[ForeignObject]:
+        """Return the foreign objects, largest first (see the module docstring for the steps).
+
+        rgb H×W×3 uint8, depth H×W metres along the optical axis (0 = invalid), segmentation H×W geom
+        ids of the twin's render (−1 background; None: nothing is ignored); `ignore_geom_ids` are the
+        twin's geoms that are not foreign (the robot, recognised objects).
+        """
+        return self.detect_with_debug(
+            real_rgb,
+            real_depth_m,
+            synth_rgb,
+            synth_depth_m,
+            synth_segmentation,
+            intrinsics=intrinsics,
+            camera_pose=camera_pose,
+            ignore_geom_ids=ignore_geom_ids,
+        ).objects
+
+    def detect_with_debug(
+        self,
+        real_rgb: np.ndarray,
+        real_depth_m: np.ndarray,
+        synth_rgb: np.ndarray,
+        synth_depth_m: np.ndarray,
+        synth_segmentation: np.ndarray | None,
+        *,
+        intrinsics: PinholeIntrinsics,
+        camera_pose: np.ndarray | Pose,
+        ignore_geom_ids: Iterable[int] = (),
+    ) -> DiscrepancyDebug:
+        """Return the objects with every intermediate image of `detect`."""
+        c = self.config
+        h, w = real_depth_m.shape[:2]
+        for name, image, shape in (
+            ("real_rgb", real_rgb, (h, w, 3)),
+            ("real_depth_m", real_depth_m, (h, w)),
+            ("synth_rgb", synth_rgb, (h, w, 3)),
+            ("synth_depth_m", synth_depth_m, (h, w)),
+        ):
+            if image.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {image.shape}")
+        if synth_segmentation is not None and synth_segmentation.shape != (h, w):
+            raise ValueError(f"synth_segmentation must have shape {(h, w)}, got {synth_segmentation.shape}")
+        camera_to_world = camera_to_world_matrix(camera_pose, c.camera_frame)
+        real_depth, synth_depth, real_valid = fill_invalid_depth(
+            real_depth_m, synth_depth_m, max_depth_m=c.max_depth_m
+        )
+
+        # 1–2. SSIM of colour and depth, fused by minimum and thresholded.
+        factor = c.ssim_downsample_factor
+        ssim_inputs = (real_rgb, synth_rgb, real_depth, synth_depth)
+        if factor > 1:
+            small = (max(w // factor, c.ssim_win_size_px), max(h // factor, c.ssim_win_size_px))
+            ssim_inputs = tuple(cv2.resize(im, small, interpolation=cv2.INTER_AREA) for im in ssim_inputs)
+        rgb_ssim, depth_ssim = self._ssim_maps(*ssim_inputs)
+        if factor > 1:
+            rgb_ssim = cv2.resize(rgb_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
+            depth_ssim = cv2.resize(depth_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
+        fused_ssim = np.minimum(rgb_ssim, depth_ssim)
+        candidate = ((rgb_ssim < c.rgb_ssim_threshold) | (depth_ssim < c.depth_ssim_threshold)).view(np.uint8)
+
+        # 3. Opening against speckle.
+        if c.erode_iterations:
+            candidate = cv2.erode(candidate, self._erode_kernel, iterations=c.erode_iterations)
+        if c.dilate_iterations:
+            candidate = cv2.dilate(candidate, self._dilate_kernel, iterations=c.dilate_iterations)
+        candidate_mask = candidate.view(bool)
+
+        # 4. Known geoms (robot, recognised objects) of the twin, dilated.
+        ignored_mask = _geom_mask(synth_segmentation, ignore_geom_ids, (h, w))
+        if self._ignore_kernel is not None and ignored_mask.any():
+            ignored_mask = cv2.dilate(ignored_mask.view(np.uint8), self._ignore_kernel).view(bool)
+
+        # 5. A real geometric difference: the real surface nearer than the twin's beyond the noise.
+        # gap > max(floor, n·σ(z)) as two comparisons, in place: fresh full-frame temporaries each cost
+        # ~0.3 ms of page faults, more than the arithmetic.
+        gap_m = np.subtract(synth_depth, real_depth)
+        sigma_m = np.multiply(real_depth, real_depth)
+        sigma_m *= np.float32(c.depth_noise_per_m)
+        scaled_m = np.multiply(sigma_m, np.float32(c.seed_gap_sigmas))
+        seed_mask = np.greater(gap_m, np.float32(c.seed_depth_gap_m))
+        seed_mask &= gap_m > scaled_m
+        seed_mask &= real_valid
+        np.multiply(sigma_m, np.float32(c.grow_gap_sigmas), out=scaled_m)
+        grow_mask = np.greater(gap_m, np.float32(c.grow_depth_gap_m))
+        grow_mask &= gap_m > scaled_m
+        grow_mask |= ~real_valid
+
+        allowed = candidate_mask & ~ignored_mask
+        objects = self._components(
+            allowed & grow_mask, allowed & seed_mask, real_valid, real_depth, intrinsics, camera_to_world
+        )
+        mask = np.zeros((h, w), bool)
+        for obj in objects:
+            mask |= obj.mask
+        return DiscrepancyDebug(
+            rgb_ssim=rgb_ssim,
+            depth_ssim=depth_ssim,
+            fused_ssim=fused_ssim,
+            candidate_mask=candidate_mask,
+            ignored_mask=ignored_mask,
+            seed_mask=seed_mask,
+            grow_mask=grow_mask,
+            mask=mask,
+            objects=objects,
+        )
+
+    def _ssim_maps(
+        self, real_rgb: np.ndarray, synth_rgb: np.ndarray, real_depth: np.ndarray, synth_depth: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        ws, depth_ws = self._workspaces_for(*real_depth.shape)
+        rgb_ssim = ws.plane(real_rgb[..., 0], synth_rgb[..., 0], data_range=255.0)
+        channel = np.empty_like(rgb_ssim)
+        for k in (1, 2):
+            ws.plane(real_rgb[..., k], synth_rgb[..., k], data_range=255.0, out=channel)
+            if c.rgb_reduce == "min":
+                np.minimum(rgb_ssim, channel, out=rgb_ssim)
+            else:
+                rgb_ssim += channel
+        if c.rgb_reduce == "mean":
+            rgb_ssim /= np.float32(3)
+        depth_ssim = depth_ws.plane(real_depth, synth_depth, data_range=c.depth_data_range_m)
+        return rgb_ssim, depth_ssim.astype(np.float32)
+
+    def _components(
+        self,
+        region: np.ndarray,
+        seeds: np.ndarray,
+        real_valid: np.ndarray,
+        real_depth: np.ndarray,
+        intrinsics: PinholeIntrinsics,
+        camera_to_world: np.ndarray,
+    ) -> list[ForeignObject]:
+        c = self.config
+        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
+            region.view(np.uint8), connectivity=8, ltype=cv2.CV_32S
+        )
+        seed_counts = np.bincount(labels[seeds], minlength=n_labels)
+        keep = [i for i in range(1, n_labels) if seed_counts[i] >= c.min_component_area_px]
+        keep.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
+        objects = []
+        for i in keep:
+            x, y, bw, bh, area = (int(v) for v in stats[i])
+            # Work inside the component's box: a full-frame `labels == i` per object costs ~0.3 ms.
+            inside = labels[y : y + bh, x : x + bw] == i
+            rows, cols = np.nonzero(inside & real_valid[y : y + bh, x : x + bw])
+            rows += y
+            cols += x
+            points = deproject_pixels(cols, rows, real_depth[rows, cols], intrinsics, camera_to_world)
+            step = c.quantisation_step_m
+            cloud = np.round(voxel_downsample(points, c.voxel_size_m) / step) * step
+            object_mask = np.zeros(region.shape, bool)
+            object_mask[y : y + bh, x : x + bw] = inside
+            objects.append(
+                ForeignObject(
+                    mask=object_mask,
+                    points_m=cloud,
+                    centroid_m=points.mean(axis=0),
+                    pixel_count=area,
+                    bbox_px=(x, y, bw, bh),
+                )
+            )
+        return objects
+
+
+def _geom_mask(
+    segmentation: np.ndarray | None, geom_ids: Iterable[int], shape: tuple[int, int]
+) -> np.ndarray:
+    """Return where the segmentation shows one of `geom_ids`."""
+    ids = np.asarray(list(geom_ids) if not isinstance(geom_ids, np.ndarray) else geom_ids, dtype=np.int64)
+    if segmentation is None or ids.size == 0:
+        return np.zeros(shape, bool)
+    # numpy picks a lookup table for small integer ranges: ~0.5 ms at 640×480, no sort.
+    return np.isin(segmentation, ids)
