@@ -392,6 +392,54 @@ def remote(
     )
 
 
+eval_app = typer.Typer(
+    help="Evaluations of the pipeline against the simulated world's ground truth.",
+    no_args_is_help=True,
+    rich_markup_mode="markdown",
+)
+app.add_typer(eval_app, name="eval")
+
+
+@eval_app.command("foreign")
+def eval_foreign(
+    scene: Annotated[
+        Path,
+        typer.Option(
+            "--scene",
+            help="Scene file with [[object]] tables (the foreign objects).",
+            exists=True,
+            dir_okay=False,
+        ),
+    ],
+    frames: Annotated[int, typer.Option("--frames", help="Camera frames to run.")] = 100,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the camera noise and the robot's world.")] = 0,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
+) -> None:
+    """Run the foreign-object pipeline (simulated D415 vs DT2's render) and score it.
+
+    Writes mask_iou_mean, mask_iou_min, centroid_error_mm_median, false_positive_clusters, fps and
+    cloud_bytes_per_update.
+    """
+    import json
+
+    from dualtwin.experiments.foreign_eval import ForeignEvalConfig, run_foreign_eval
+
+    try:
+        scene_config = _load_scene(scene)
+        config = ForeignEvalConfig(frames=frames, seed=seed)
+    except (DualTwinError, ValueError) as exc:
+        _fail(exc)
+    if not any(not o.known for o in scene_config.objects):
+        _fail(ValueError(f"{scene} has no foreign object ([[object]] with known = false) to look for"))
+    figures = run_foreign_eval(scene_config, config, progress=typer.echo)
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        typer.echo(f"  {key:<{width}}  {value}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
 def main() -> None:
     """Entry point for `python -m dualtwin`."""
     sys.exit(app())
