@@ -75,6 +75,10 @@ class RemoteStats:
     bytes_sent: int = 0
     robot_states_sent: int = 0
     watchdog_holds: int = 0
+    # The loop while teleoperating, from the first applied pose on (not while the other side starts up):
+    teleop_ticks: int = 0
+    teleop_missed_ticks: int = 0
+    teleop_s: float = 0.0
     holding: bool = False
     hold_delays_s: list = field(default_factory=list)  # per hold: time from the last valid pose to the hold
 
@@ -215,11 +219,19 @@ class RemoteSide:
         """Run the servo loop in real time for duration_s (or until stop.is_set())."""
         loop = DeadlineLoop(self.config.servo_rate_hz)
         end = time.monotonic() + duration_s
+        start = None  # (monotonic time, ticks, missed) at the first applied pose
         with no_gc_pauses():
             while time.monotonic() < end and not (stop is not None and stop.is_set()):
                 loop.wait()
                 self.tick()
+                if start is None and self.stats.pose_frames_applied:
+                    start = (time.monotonic(), loop.ticks, loop.missed)
                 if on_tick is not None:
                     on_tick(self)
-        self.stats.missed_ticks = loop.missed
-        return self.stats
+        stats = self.stats
+        stats.missed_ticks = loop.missed
+        if start is not None:
+            stats.teleop_s = time.monotonic() - start[0]
+            stats.teleop_ticks = loop.ticks - start[1]
+            stats.teleop_missed_ticks = loop.missed - start[2]
+        return stats

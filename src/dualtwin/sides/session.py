@@ -243,12 +243,17 @@ def run_remote(
         t0 = time.monotonic()
         stats = side.run(duration_s, stop=stop, on_tick=record)
         elapsed = time.monotonic() - t0
-        total = stats.ticks + stats.missed_ticks
+        # Rate and misses while teleoperating (from the first pose); the whole run when no pose came.
+        ticks, missed, seconds = (
+            (stats.teleop_ticks, stats.teleop_missed_ticks, stats.teleop_s)
+            if stats.teleop_ticks
+            else (stats.ticks, stats.missed_ticks, elapsed)
+        )
         return RemoteReport(
             stats=dataclasses.asdict(stats),
             duration_s=elapsed,
-            servo_rate_hz=stats.ticks / elapsed,
-            missed_ratio=stats.missed_ticks / total if total else 0.0,
+            servo_rate_hz=ticks / seconds if seconds else 0.0,
+            missed_ratio=missed / (ticks + missed) if ticks + missed else 0.0,
             pose_to_servo_p50_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 50),
             pose_to_servo_p99_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 99),
             time_s=log_t[:count].copy(),

@@ -19,13 +19,17 @@ class DeadlineLoop:
             raise ValueError(f"loop rate must be in [1, 10000] Hz, got {rate_hz}")
         self.period_s = 1.0 / rate_hz
         self._clock, self._sleep = clock, sleep
-        self._next_s = clock()
+        self._next_s: float | None = None  # the schedule starts at the first wait(), not at construction
         self.ticks = 0
         self.missed = 0
         self.max_lateness_s = 0.0
 
     def wait(self) -> float:
         """Sleep until the next deadline; return how late this tick starts (s, ≥ 0)."""
+        if self._next_s is None:
+            self._next_s = self._clock()
+            self.ticks += 1
+            return 0.0
         self._next_s += self.period_s
         now = self._clock()
         if self._next_s > now:
