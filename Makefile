@@ -29,6 +29,7 @@ bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/twin.py
 	$(BIN)/python benchmarks/loops.py
 	$(BIN)/python benchmarks/haptics.py
+	$(BIN)/python benchmarks/perception.py
 
 snapshot: $(BIN)/dualtwin
 	$(BIN)/dualtwin snapshot --out snapshot.png
