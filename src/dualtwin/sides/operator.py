@@ -27,15 +27,26 @@ from dualtwin.haptics.device import HapticState
 from dualtwin.haptics.force import ForceRenderer, ForceRendererConfig, wall_penetration
 from dualtwin.haptics.replay import StylusRecorder
 from dualtwin.haptics.shm import HapticChannel
-from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
+from dualtwin.link.chunks import PointCloudAssembler
+from dualtwin.link.messages import (
+    PointCloudChunk,
+    PoseFrame,
+    RobotState,
+    decode,
+    encode,
+    now_us,
+    seq_is_newer,
+)
 from dualtwin.link.transport import Transport
 from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig, ToolTarget
-from dualtwin.motion.rmpflow import RmpFlow
+from dualtwin.motion.rmpflow import Obstacles, RmpFlow
+from dualtwin.perception.foreign import voxel_downsample
 from dualtwin.sides.timing import DeadlineLoop, no_gc_pauses
 from dualtwin.spatial import Pose, matrix_to_quat, quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
+DISPLAY_VOXEL_M = 0.01  # DT1 shows the foreign cloud as spheres of this size
 LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
 _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, normal 1, macro 2; 3 custom
 
@@ -84,6 +95,7 @@ class OperatorStats:
     stylus_force_max_n: float = 0.0
     stylus_force_sum_in_contact_n: float = 0.0  # for the mean force felt while in contact
     reengaged: int = 0  # times DT1 was re-anchored onto the held robot
+    clouds_received: int = 0  # foreign-object clouds from the remote
     drift_mm: float = float("nan")
 
 
@@ -112,6 +124,8 @@ class OperatorSide:
         self._last_stylus: HapticState | None = None
         self._last_state_rx_s: float | None = None
         self._reengage_tool: Pose | None = None  # while set, DT1's target waits on the held robot
+        self._clouds = PointCloudAssembler()
+        self.foreign_cloud_m = np.zeros((0, 3))
         self._last_target: np.ndarray | None = None
         # The measured robot, posed in a scratch copy of DT1's model: its tool tip is the drift reference.
         self._robot_data = mujoco.MjData(self.twin.model)
@@ -218,6 +232,18 @@ class OperatorSide:
                 continue
             if isinstance(message, RobotState):
                 self._take_robot_state(message)
+            elif isinstance(message, PointCloudChunk):
+                cloud = self._clouds.add(message)
+                if cloud is not None:
+                    self._take_foreign_cloud(cloud)
+
+    def _take_foreign_cloud(self, points_m: np.ndarray) -> None:
+        """The remote's foreign objects: DT1 keeps clear of them too, and shows them (and feels them)."""
+        self.foreign_cloud_m = points_m
+        self.stats.clouds_received += 1
+        self.rmp.set_obstacles(Obstacles(points_m=points_m))
+        shown = voxel_downsample(points_m, DISPLAY_VOXEL_M)[: self.twin.objects.capacity("sphere")]
+        self.twin.set_obstacle_spheres(shown, DISPLAY_VOXEL_M / 2)
 
     def _take_robot_state(self, state: RobotState) -> None:
         if self.robot_state is not None and not seq_is_newer(state.seq, self.robot_state.seq):

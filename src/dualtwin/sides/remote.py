@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dualtwin.errors import ConfigError, LinkError
+from dualtwin.link.chunks import split_point_cloud
 from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
 from dualtwin.link.transport import Transport
-from dualtwin.motion.rmpflow import RmpFlow
+from dualtwin.motion.rmpflow import Obstacles, RmpFlow
 from dualtwin.robot.driver import RobotDriver
 from dualtwin.sides.timing import DeadlineLoop, no_gc_pauses
 from dualtwin.spatial import quat_to_matrix
@@ -29,6 +30,8 @@ from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
 MAX_TARGET_SPEED_M_S = 0.5  # a faster pose-to-pose velocity estimate is a glitch, not a motion
+CLOUD_KEEPALIVE_S = 1.0  # the foreign-object cloud goes to the operator on change and at least this often
+CLOUD_CHUNKS_PER_TICK = 4  # pace the cloud's datagrams so one update never floods a servo tick
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,6 +77,7 @@ class RemoteStats:
     bytes_received: int = 0
     bytes_sent: int = 0
     robot_states_sent: int = 0
+    cloud_chunks_sent: int = 0
     watchdog_holds: int = 0
     # The loop while teleoperating, from the first applied pose on (not while the other side starts up):
     teleop_ticks: int = 0
@@ -103,6 +107,10 @@ class RemoteSide:
         self._gripper = 0
         self._tip_site = self.twin.model.site("pen_tip").id
         self.last_pose_applied_at_s: float | None = None
+        self._cloud_m = np.zeros((0, 3))
+        self._cloud_id = 0
+        self._cloud_queue: list = []
+        self._cloud_sent_s: float | None = None
         self._pose_rx_s: float | None = None  # when the pose the next servo command uses was taken in
         # Pose in → servo out, per applied pose (s): from the tick that took the pose to its servo call.
         self.pose_to_servo_s = np.zeros(200_000)
@@ -118,6 +126,35 @@ class RemoteSide:
         self._gripper = int(round(joints.gripper))
         # Until the first pose, the robot is held where it is.
         self.stats.holding = True
+
+    def set_foreign_clouds(self, clouds: list[np.ndarray]) -> None:
+        """Take the foreign objects perception found (world-frame point clouds, m).
+
+        DT2's RMPflow keeps the robot clear of them at once; the operator side gets them as point-cloud
+        chunks, now and again every CLOUD_KEEPALIVE_S (an empty cloud tells it they are gone).
+        """
+        points = (
+            np.vstack([np.asarray(c, dtype=float).reshape(-1, 3) for c in clouds])
+            if clouds
+            else np.zeros((0, 3))
+        )
+        self._cloud_m = points
+        self.rmp.set_obstacles(Obstacles(points_m=points))
+        self._queue_cloud()
+
+    def _queue_cloud(self) -> None:
+        self._cloud_id = (self._cloud_id + 1) & 0xFFFF_FFFF
+        self._cloud_queue = split_point_cloud(self._cloud_m, cloud_id=self._cloud_id, send_time_us=now_us())
+        self._cloud_sent_s = time.monotonic()
+
+    def _send_cloud_chunks(self) -> None:
+        if self._cloud_sent_s is not None and time.monotonic() - self._cloud_sent_s > CLOUD_KEEPALIVE_S:
+            self._queue_cloud()
+        for _ in range(min(CLOUD_CHUNKS_PER_TICK, len(self._cloud_queue))):
+            data = encode(self._cloud_queue.pop(0))
+            self.transport.send(data)
+            self.stats.bytes_sent += len(data)
+            self.stats.cloud_chunks_sent += 1
 
     def tick(self) -> None:
         """One servo tick (see the module doc)."""
@@ -145,6 +182,8 @@ class RemoteSide:
         # The state goes to whoever sends us poses: nothing to send before the first datagram.
         if stats.ticks % self._state_every == 0 and stats.bytes_received:
             self._send_state(joints)
+        if stats.bytes_received and (self._cloud_queue or self._cloud_sent_s is not None):
+            self._send_cloud_chunks()
         stats.ticks += 1
 
     def _receive(self, now_s: float) -> None:
