@@ -41,6 +41,7 @@ import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.haptics.device import GEOMAGIC_TOUCH_LIMITS, HapticLimits, HapticState
+from dualtwin.haptics.virtual import AppliedForceLog
 
 RECORDING_MAGIC = "# dualtwin stylus recording v1"
 RECORDING_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "buttons")
@@ -270,9 +271,7 @@ class ReplayStylus:
         self._orientations = orientations
         self._buttons = buttons.tolist()
         self._t0: float | None = None
-        self._last_force_n = np.zeros(3)
-        self._peak_force_n = 0.0
-        self._force_count = 0
+        self._forces = AppliedForceLog()
 
     @property
     def path(self) -> Path:
@@ -302,17 +301,17 @@ class ReplayStylus:
     @property
     def last_force_n(self) -> np.ndarray:
         """Return a copy of the last force applied, newtons in the stylus frame (zeros before any)."""
-        return self._last_force_n.copy()
+        return self._forces.last_force_n.copy()
 
     @property
     def peak_force_n(self) -> float:
         """Return the largest force magnitude applied since connect()."""
-        return self._peak_force_n
+        return self._forces.peak_force_n
 
     @property
     def force_count(self) -> int:
         """Return how many times apply_force() was called since connect()."""
-        return self._force_count
+        return self._forces.count
 
     def sample_at(self, elapsed_s: float) -> tuple[np.ndarray, np.ndarray, int]:
         """Return (position_m, unit quaternion, buttons) of the recording at elapsed_s after connect()."""
@@ -341,9 +340,7 @@ class ReplayStylus:
     def connect(self) -> None:
         """Start playback: its time zero is now; forget recorded forces."""
         self._t0 = self._clock()
-        self._last_force_n[:] = 0.0
-        self._peak_force_n = 0.0
-        self._force_count = 0
+        self._forces.reset()
 
     def read(self) -> HapticState:
         """Return the recording at the clock's present time (timestamped with the clock)."""
@@ -357,12 +354,7 @@ class ReplayStylus:
         """Record force_n (3,), newtons in the stylus frame; a recorded hand does not yield to it."""
         if self._t0 is None:
             raise DeviceError("ReplayStylus.apply_force() before connect(): call connect() first")
-        force = np.asarray(force_n, dtype=float)
-        if force.shape != (3,) or not np.all(np.isfinite(force)):
-            raise ValueError(f"force_n must be 3 finite numbers in newtons, got {force_n!r}")
-        self._last_force_n[:] = force
-        self._peak_force_n = max(self._peak_force_n, math.sqrt(float(force @ force)))
-        self._force_count += 1
+        self._forces.record(force_n)
 
     def close(self) -> None:
         """Stop playback; safe to call twice."""

@@ -106,6 +106,30 @@ def arc_lengths(path: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
 
 
+class AppliedForceLog:
+    """What a virtual stylus was asked to render (a scripted or recorded hand cannot yield to it)."""
+
+    def __init__(self) -> None:
+        self.last_force_n = np.zeros(3)
+        self.peak_force_n = 0.0
+        self.count = 0
+
+    def reset(self) -> None:
+        """Forget every force recorded so far."""
+        self.last_force_n[:] = 0.0
+        self.peak_force_n = 0.0
+        self.count = 0
+
+    def record(self, force_n: np.ndarray) -> None:
+        """Record one force command (3,), newtons in the stylus frame; ValueError if it is not finite."""
+        force = np.asarray(force_n, dtype=float)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise ValueError(f"force_n must be 3 finite numbers in newtons, got {force_n!r}")
+        self.last_force_n[:] = force
+        self.peak_force_n = max(self.peak_force_n, math.sqrt(float(force @ force)))
+        self.count += 1
+
+
 class ScriptedStylus:
     """A HapticDevice that walks `scripted_path(config)` at config.speed_m_s and records applied forces.
 
@@ -123,9 +147,7 @@ class ScriptedStylus:
         self._s = arc_lengths(self._path).tolist()  # a list: bisect on it is cheaper than numpy per tick
         self._orientation = np.asarray(self._config.orientation, dtype=float)
         self._t0: float | None = None
-        self._last_force_n = np.zeros(3)
-        self._peak_force_n = 0.0
-        self._force_count = 0
+        self._forces = AppliedForceLog()
 
     @property
     def config(self) -> ScriptedStylusConfig:
@@ -150,17 +172,17 @@ class ScriptedStylus:
     @property
     def last_force_n(self) -> np.ndarray:
         """Return a copy of the last force applied, newtons in the stylus frame (zeros before any)."""
-        return self._last_force_n.copy()
+        return self._forces.last_force_n.copy()
 
     @property
     def peak_force_n(self) -> float:
         """Return the largest force magnitude applied since connect()."""
-        return self._peak_force_n
+        return self._forces.peak_force_n
 
     @property
     def force_count(self) -> int:
         """Return how many times apply_force() was called since connect()."""
-        return self._force_count
+        return self._forces.count
 
     def position_at(self, elapsed_s: float) -> np.ndarray:
         """Return the scripted position (3,) at elapsed_s after connect()."""
@@ -181,9 +203,7 @@ class ScriptedStylus:
     def connect(self) -> None:
         """Start the script: its time zero is now; forget recorded forces."""
         self._t0 = self._clock()
-        self._last_force_n[:] = 0.0
-        self._peak_force_n = 0.0
-        self._force_count = 0
+        self._forces.reset()
 
     def read(self) -> HapticState:
         """Return the scripted sample at the clock's present time."""
@@ -201,12 +221,7 @@ class ScriptedStylus:
         """Record force_n (3,), newtons in the stylus frame; a scripted hand does not yield to it."""
         if self._t0 is None:
             raise DeviceError("ScriptedStylus.apply_force() before connect(): call connect() first")
-        force = np.asarray(force_n, dtype=float)
-        if force.shape != (3,) or not np.all(np.isfinite(force)):
-            raise ValueError(f"force_n must be 3 finite numbers in newtons, got {force_n!r}")
-        self._last_force_n[:] = force
-        self._peak_force_n = max(self._peak_force_n, math.sqrt(float(force @ force)))
-        self._force_count += 1
+        self._forces.record(force_n)
 
     def close(self) -> None:
         """Stop the script; safe to call twice."""
