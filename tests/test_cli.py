@@ -152,3 +152,19 @@ def test_demo_with_a_touch_but_no_sdk_fails_at_once_naming_the_virtual_devices()
     assert "OpenHaptics" in result.output and "--device spiral" in result.output
     result = runner.invoke(app, ["demo", "--device", "mouse"])
     assert result.exit_code == 2 and "replay:FILE" in result.output
+
+
+def test_snapshot_with_objects_shows_the_physical_worlds_extra_objects(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(
+        '[[object]]\nshape = "box"\nsize_m = [0.05, 0.05, 0.05]\npos_m = [0.0, -0.1, 0.025]\n'
+        "rgba = [0.9, 0.1, 0.1, 1]\n"
+    )
+    shots = []
+    for extra in ([], ["--objects"]):
+        out = tmp_path / f"shot{len(shots)}.png"
+        result = runner.invoke(app, ["snapshot", "--scene", str(scene), "--out", str(out), *extra])
+        assert result.exit_code == 0, result.output
+        shots.append(np.asarray(Image.open(out)).astype(int))
+    red = [((s[..., 0] > 180) & (s[..., 1] < 60) & (s[..., 2] < 60)).sum() for s in shots]
+    assert red[0] < 50 < red[1]  # the twin's view has no red box; the physical world's has

@@ -58,12 +58,18 @@ def snapshot(
     out: Annotated[Path, typer.Option("--out", help="PNG file to write.")] = Path("snapshot.png"),
     scene: SceneOption = None,
     spheres: Annotated[bool, typer.Option("--spheres", help="Draw RMPflow's collision spheres.")] = False,
+    objects: Annotated[
+        bool,
+        typer.Option(
+            "--objects", help="Show the scene file's extra objects (the physical world; twins lack them)."
+        ),
+    ] = False,
 ) -> None:
     """Render the scene from the D415 (colour and depth) and an overview camera into one PNG."""
     from dualtwin.twin.snapshot import render_snapshot
 
     try:
-        path = render_snapshot(out, _load_scene(scene), show_spheres=spheres)
+        path = render_snapshot(out, _load_scene(scene), show_spheres=spheres, with_objects=objects)
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
     typer.echo(f"wrote {path} (D415 colour | D415 depth | overview)")
