@@ -127,7 +127,7 @@ def test_demo_rejects_bad_flags_with_what_to_do():
 def test_a_recorded_stylus_stream_replays_through_the_demo(tmp_path):
     recording, first, second = tmp_path / "stylus.csv", tmp_path / "a.json", tmp_path / "b.json"
     for args, out in (
-        (["--duration", "7", "--record-stylus", str(recording)], first),
+        (["--duration", "8", "--record-stylus", str(recording)], first),
         (["--device", f"replay:{recording}"], second),
     ):
         result = subprocess.run(

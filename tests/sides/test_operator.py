@@ -68,3 +68,19 @@ def test_pressing_dt1s_pen_5_mm_into_the_table_pushes_the_stylus_up_within_limit
     assert np.linalg.norm(force) <= limits.continuous_force_n + 1e-9  # a steady press: the sustained level
     assert side.stats.contact_ticks > 1000
     assert 0 < side.stats.stylus_force_max_n <= limits.peak_force_n
+
+
+def test_a_recording_starts_with_the_calibration_sample_so_a_replay_maps_the_hand_alike(rig, tmp_path):
+    from dualtwin.haptics.replay import ReplayStylus, StylusRecorder
+
+    channel, transport = rig
+    channel.write_state(HapticState(np.array([0.0, 0.0, 0.04]), LEVEL, 0, 0.0))  # where the hand was
+    side = OperatorSide(OperatorConfig(), transport, channel)
+    side.recorder = StylusRecorder(tmp_path / "hand.csv")
+    side.calibrate()
+    channel.write_state(HapticState(np.array([0.0, 0.0, 0.01]), LEVEL, 0, 0.5))  # moved before loop 1
+    side.tick()
+    side.recorder.save()
+    replay = ReplayStylus(tmp_path / "hand.csv")
+    np.testing.assert_allclose(replay.sample_at(0.0)[0], [0.0, 0.0, 0.04])
+    np.testing.assert_allclose(replay.sample_at(0.5)[0], [0.0, 0.0, 0.01])

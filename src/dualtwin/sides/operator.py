@@ -149,6 +149,10 @@ class OperatorSide:
                 )
             time.sleep(0.001)
         self.mapper.calibrate(state.pose, self.twin.tool_tip_pose())
+        if self.recorder is not None:
+            # The recording starts with the sample the mapping is anchored to, so a replay, which
+            # calibrates on its first sample, maps the hand exactly as this run did.
+            self.recorder.append(state)
         return state
 
     def tick(self) -> None:

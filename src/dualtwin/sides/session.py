@@ -180,33 +180,38 @@ def run_operator(
     """
     if duration_s <= 0:
         raise ConfigError(f"duration must be positive, got {duration_s} s")
-    factory = device_factory
-    with (
-        open_transport(udp, link) as transport,
-        HapticChannel.create() as channel,
-        DeviceProcess(factory, channel.name) as _device_loop,
-    ):
+    with open_transport(udp, link) as transport, HapticChannel.create() as channel:
+        # DT1 (and its first compile) is built before the device starts, so a scripted or replayed
+        # stylus, whose time starts at connect(), is not already seconds into its motion at calibration.
         side = OperatorSide(config, transport, channel)
         if record_stylus is not None:
-            side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 1)
-        side.calibrate()
-        t0 = time.monotonic()
-        side.run(duration_s, progress=progress)
-        elapsed = time.monotonic() - t0
-        if side.recorder is not None:
-            side.recorder.save()
-        n = side.log_count
-        latency_ms = side.log_latency_s[:n] * 1000
-        return OperatorReport(
-            stats=dataclasses.asdict(side.stats),
-            duration_s=elapsed,
-            loop_rate_hz=side.stats.ticks / elapsed,
-            latency_p50_ms=float(np.percentile(latency_ms, 50)) if n else float("nan"),
-            latency_p99_ms=float(np.percentile(latency_ms, 99)) if n else float("nan"),
-            time_s=side.log_time_s[:n].copy(),
-            dt1_tip_m=side.log_dt1_tip_m[:n].copy(),
-            netem=_netem_counters(transport),
-        )
+            side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 2)
+        with DeviceProcess(device_factory, channel.name):
+            return _run_operator_side(side, transport, duration_s, progress)
+
+
+def _run_operator_side(
+    side: OperatorSide, transport: Transport, duration_s: float, progress: Callable[[str], None] | None
+) -> OperatorReport:
+    """Calibrate on the first stylus sample, run loop 1 for duration_s, save any recording; the report."""
+    side.calibrate()
+    t0 = time.monotonic()
+    side.run(duration_s, progress=progress)
+    elapsed = time.monotonic() - t0
+    if side.recorder is not None:
+        side.recorder.save()
+    n = side.log_count
+    latency_ms = side.log_latency_s[:n] * 1000
+    return OperatorReport(
+        stats=dataclasses.asdict(side.stats),
+        duration_s=elapsed,
+        loop_rate_hz=side.stats.ticks / elapsed,
+        latency_p50_ms=float(np.percentile(latency_ms, 50)) if n else float("nan"),
+        latency_p99_ms=float(np.percentile(latency_ms, 99)) if n else float("nan"),
+        time_s=side.log_time_s[:n].copy(),
+        dt1_tip_m=side.log_dt1_tip_m[:n].copy(),
+        netem=_netem_counters(transport),
+    )
 
 
 def run_remote(
