@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -168,3 +169,31 @@ def test_snapshot_with_objects_shows_the_physical_worlds_extra_objects(tmp_path)
         shots.append(np.asarray(Image.open(out)).astype(int))
     red = [((s[..., 0] > 180) & (s[..., 1] < 60) & (s[..., 2] < 60)).sum() for s in shots]
     assert red[0] < 50 < red[1]  # the twin's view has no red box; the physical world's has
+
+
+def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
+    import signal
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    out = tmp_path / "remote.json"
+    remote = subprocess.Popen(
+        [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", "--duration", "120"]
+        + ["--json", str(out), "--log", str(tmp_path / "remote.npz")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert "listening on 127.0.0.1:" in remote.stdout.readline()
+        time.sleep(1.0)  # let the servo loop run
+        remote.send_signal(signal.SIGTERM)
+        output = remote.communicate(timeout=60)[0]
+    finally:
+        remote.kill()
+    assert remote.returncode == 0, output
+    assert "stopped" in output
+    assert json.loads(out.read_text())["stats"]["ticks"] > 0
+    assert len(np.load(tmp_path / "remote.npz")["time_s"]) > 0

@@ -315,6 +315,7 @@ def operator(
     from dualtwin.link.udp import UdpConfig
     from dualtwin.sides.operator import OperatorConfig
     from dualtwin.sides.session import run_operator, stylus_device
+    from dualtwin.sides.signals import stop_on_signals
 
     try:
         host, port = _address(remote, "--remote")
@@ -332,11 +333,14 @@ def operator(
         _fail(exc)
     typer.echo(f"operator side ({device}) → {host}:{port}, running {duration:.1f} s")
     try:
-        report = run_operator(
-            config, factory, udp, link, duration, progress=typer.echo, record_stylus=record_stylus
-        )
+        with stop_on_signals() as stop:
+            report = run_operator(
+                config, factory, udp, link, duration, typer.echo, record_stylus=record_stylus, stop=stop
+            )
     except DualTwinError as exc:
         _fail(exc)
+    if stop.is_set():
+        typer.echo("stopped early: writing what was measured")
     stats = report.stats
     _write_report(report, {"time_s": report.time_s, "dt1_tip_m": report.dt1_tip_m}, json_out, log_out)
     typer.echo(
@@ -363,12 +367,13 @@ def remote(
     """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
 
     Binds 127.0.0.1 unless told otherwise: give the machine's address (or 0.0.0.0) to accept operators
-    from the network. Stop it with Ctrl-C.
+    from the network. Ctrl-C (or SIGTERM) stops it and still writes --json and --log.
     """
     from dualtwin.link.udp import UdpConfig
     from dualtwin.robot.simulated import SimulatedUR3Config
     from dualtwin.sides.remote import RemoteConfig
     from dualtwin.sides.session import run_remote
+    from dualtwin.sides.signals import stop_on_signals
 
     try:
         host, port = _address(listen, "--listen")
@@ -376,18 +381,22 @@ def remote(
         link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
-    typer.echo(f"remote side listening on {host}:{port} for {duration_s:g} s (Ctrl-C stops)")
-    try:
+
+    def listening(address: tuple[str, int]) -> None:
+        typer.echo(f"remote side listening on {address[0]}:{address[1]} for {duration_s:g} s (Ctrl-C stops)")
+
+    with stop_on_signals() as stop:
         report = run_remote(
             RemoteConfig(scene=scene_config),
             SimulatedUR3Config(scene=scene_config),
             UdpConfig(bind_host=host, bind_port=port),
             link,
             duration_s,
+            stop=stop,
+            ready=listening,
         )
-    except KeyboardInterrupt:
-        typer.echo("stopped")
-        return
+    if stop.is_set():
+        typer.echo("stopped: writing what was measured")
     stats = report.stats
     _write_report(
         report, {"time_s": report.time_s, "physical_tip_m": report.physical_tip_m}, json_out, log_out

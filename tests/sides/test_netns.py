@@ -3,7 +3,8 @@
 
 The namespaces, the veth pair and its addresses are made by the test and removed after it; no traffic
 leaves them. Skipped, with the reason, where namespaces or netem cannot be had (no root, no iproute2, a
-kernel without sch_netem).
+kernel without sch_netem). Where only netem is missing, the second test still runs the sides across the
+veth pair, with the in-process emulator at both ends instead of the kernel's.
 """
 
 import json
@@ -67,20 +68,31 @@ def namespaces():
             result = _run(*step)
             if result.returncode != 0:
                 pytest.skip(f"cannot build the veth link ({' '.join(step[:4])}): {result.stderr.strip()}")
-        for ns, dev in ((ns_remote, f"vr{tag}"), (ns_operator, f"vo{tag}")):
-            result = _run(
-                "ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "50ms"
-            )
-            if result.returncode != 0:
-                pytest.skip(f"tc netem is not available in this kernel: {result.stderr.strip()}")
-        yield ns_remote, ns_operator
+        yield ns_remote, ns_operator, (f"vr{tag}", f"vo{tag}")
     finally:
         for ns in made:
             _run("ip", "netns", "delete", ns)
 
 
 def test_robot_follows_dt1_across_a_kernel_emulated_100_ms_link_as_through_the_emulator(namespaces, tmp_path):
-    ns_remote, ns_operator = namespaces
+    ns_remote, ns_operator, devices = namespaces
+    for ns, dev in zip((ns_remote, ns_operator), devices, strict=True):
+        result = _run(
+            "ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "50ms"
+        )
+        if result.returncode != 0:
+            pytest.skip(f"tc netem is not available in this kernel: {result.stderr.strip()}")
+    _assert_robot_follows_across_the_veth(ns_remote, ns_operator, tmp_path, emulator=[])
+
+
+def test_two_machines_with_the_emulator_at_both_ends_follow_alike_across_a_veth_pair(namespaces, tmp_path):
+    # Where the kernel has no netem, this is the closest to two machines: real interfaces, real routing,
+    # the sides bound to their own addresses, and half the 100 ms RTT emulated at each end (25 ms each way).
+    ns_remote, ns_operator, _ = namespaces
+    _assert_robot_follows_across_the_veth(ns_remote, ns_operator, tmp_path, emulator=["--rtt-ms", "50"])
+
+
+def _assert_robot_follows_across_the_veth(ns_remote, ns_operator, tmp_path, emulator):
     dualtwin = [sys.executable, "-m", "dualtwin"]
     remote = subprocess.Popen(
         [
@@ -96,13 +108,14 @@ def test_robot_follows_dt1_across_a_kernel_emulated_100_ms_link_as_through_the_e
             "25",
             "--log",
             str(tmp_path / "remote.npz"),
+            *emulator,
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
     )
     try:
-        operator = _run_operator(ns_operator, dualtwin, tmp_path)
+        operator = _run_operator(ns_operator, dualtwin, tmp_path, emulator)
         assert operator.returncode == 0, operator.stdout + operator.stderr
     finally:
         remote.terminate()
@@ -120,7 +133,7 @@ def test_robot_follows_dt1_across_a_kernel_emulated_100_ms_link_as_through_the_e
     assert tracking.rms_m < 1e-3
 
 
-def _run_operator(ns_operator, dualtwin, tmp_path):
+def _run_operator(ns_operator, dualtwin, tmp_path, emulator):
     return subprocess.run(
         [
             "ip",
@@ -139,6 +152,7 @@ def _run_operator(ns_operator, dualtwin, tmp_path):
             str(tmp_path / "operator.json"),
             "--log",
             str(tmp_path / "operator.npz"),
+            *emulator,
         ],
         capture_output=True,
         text=True,

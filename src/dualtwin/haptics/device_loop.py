@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -148,6 +149,13 @@ def run_device_loop(
     return stats
 
 
+def _device_loop_process(device_factory, channel_name, stop, config) -> None:
+    # Ctrl-C in a terminal reaches the whole process group: the loop must go on rendering (and end on
+    # zero force) until its owner, which handles the signal, stops it through the event.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    run_device_loop(device_factory, channel_name, stop, config)
+
+
 class DeviceProcess:
     """The device loop in its own process (spawned by default), with an Event to stop it.
 
@@ -167,7 +175,7 @@ class DeviceProcess:
         context = multiprocessing.get_context(start_method)
         self._stop = context.Event()
         self._process = context.Process(
-            target=run_device_loop,
+            target=_device_loop_process,
             args=(device_factory, channel_name, self._stop, config),
             name="dualtwin-haptic-device",
             daemon=True,

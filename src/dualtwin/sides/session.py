@@ -173,10 +173,12 @@ def run_operator(
     duration_s: float,
     progress: Callable[[str], None] | None = None,
     record_stylus: str | Path | None = None,
+    stop=None,
 ) -> OperatorReport:
     """Run the operator side for duration_s: device loop process, loop 1, the link; return its report.
 
     With record_stylus, the stylus stream that loop 1 used is written there (haptics/replay.py's format).
+    A set `stop` event ends the run early, with the report of what ran.
     """
     if duration_s <= 0:
         raise ConfigError(f"duration must be positive, got {duration_s} s")
@@ -187,16 +189,20 @@ def run_operator(
         if record_stylus is not None:
             side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 2)
         with DeviceProcess(device_factory, channel.name):
-            return _run_operator_side(side, transport, duration_s, progress)
+            return _run_operator_side(side, transport, duration_s, progress, stop)
 
 
 def _run_operator_side(
-    side: OperatorSide, transport: Transport, duration_s: float, progress: Callable[[str], None] | None
+    side: OperatorSide,
+    transport: Transport,
+    duration_s: float,
+    progress: Callable[[str], None] | None,
+    stop,
 ) -> OperatorReport:
     """Calibrate on the first stylus sample, run loop 1 for duration_s, save any recording; the report."""
     side.calibrate()
     t0 = time.monotonic()
-    side.run(duration_s, progress=progress)
+    side.run(duration_s, progress=progress, stop=stop)
     elapsed = time.monotonic() - t0
     if side.recorder is not None:
         side.recorder.save()
