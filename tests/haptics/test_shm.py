@@ -15,7 +15,7 @@ import pytest
 from dualtwin.errors import DeviceError, DualTwinError
 from dualtwin.haptics.device import HapticState
 from dualtwin.haptics.device_loop import DeviceLoopConfig, DeviceProcess
-from dualtwin.haptics.shm import CHANNEL_SIZE, FORCE_OFFSET, STATE_OFFSET, HapticChannel
+from dualtwin.haptics.shm import CHANNEL_SIZE, FORCE_OFFSET, LOOP_OFFSET, STATE_OFFSET, HapticChannel
 from dualtwin.haptics.virtual import ScriptedStylusConfig, make_scripted_stylus
 from dualtwin.twin.spiral import SpiralConfig
 
@@ -94,7 +94,7 @@ def test_reader_never_sees_a_torn_sample_while_a_writer_hammers(channel):
 def test_layout_is_fixed_little_endian_at_the_documented_offsets(channel):
     raw = SharedMemory(name=channel.name)
     try:
-        assert struct.unpack_from("<4sII", raw.buf, 0) == (b"DTHC", 1, CHANNEL_SIZE)
+        assert struct.unpack_from("<4sII", raw.buf, 0) == (b"DTHC", 2, CHANNEL_SIZE)
         channel.write_state_values(np.array([1.0, 2.0, 3.0]), np.array([1.0, 0.0, 0.0, 0.0]), 2, 9.5)
         assert struct.unpack_from("<Qd3d4dI", raw.buf, STATE_OFFSET) == (
             2,
@@ -110,6 +110,21 @@ def test_layout_is_fixed_little_endian_at_the_documented_offsets(channel):
         )
         channel.write_force(np.array([0.5, 0.0, -0.5]), timestamp_s=1.0)
         assert struct.unpack_from("<Qd3d", raw.buf, FORCE_OFFSET) == (2, 1.0, 0.5, 0.0, -0.5)
+        channel._publish_loop(
+            ticks=3,
+            missed=0,
+            stale=0,
+            clamped=0,
+            lateness_s=0.0,
+            rate_hz=1000.0,
+            applied_force_n=np.zeros(3),
+            running=True,
+            failed=False,
+            schedule_origin_s=12.5,
+        )
+        assert struct.unpack_from("<QQ", raw.buf, LOOP_OFFSET) == (2, 3)
+        assert struct.unpack_from("<d", raw.buf, LOOP_OFFSET + 88)[0] == 12.5  # schedule_origin_s
+        assert channel.read_loop_stats().schedule_origin_s == 12.5
     finally:
         raw.close()
 
@@ -222,3 +237,19 @@ def test_device_loop_streams_the_stylus_and_renders_a_clamped_guarded_force(chan
     travel_m = np.linalg.norm(states[-1].position_m - first.position_m)
     assert travel_m > 0.005  # the stylus moved (0.05 m/s for ~0.5 s)
     print(f"{final}, {counters}")
+
+
+def test_device_loop_publishes_its_schedule_so_a_reader_knows_when_samples_are_due(channel):
+    stylus = ScriptedStylusConfig(spiral=SpiralConfig(turns=1.0), speed_m_s=0.05)
+    before = time.monotonic()
+    with DeviceProcess(functools.partial(make_scripted_stylus, stylus), channel.name):
+        first = _wait_for(channel.read_state, "a first stylus sample")
+        stats = _wait_for(channel.read_loop_stats, "the loop's counters")
+        assert before < stats.schedule_origin_s <= first.timestamp_s  # its first deadline, this run's
+        assert stats.rate_hz == 1000.0
+        assert not channel.has_new_state() or channel.read_state() is not None
+        channel.read_state()
+        _wait_for(channel.has_new_state, "the next sample")
+        fresh = channel.read_state()
+        assert fresh.timestamp_s > first.timestamp_s
+        assert not channel.has_new_state() or channel.read_state().timestamp_s > fresh.timestamp_s

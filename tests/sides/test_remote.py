@@ -25,8 +25,14 @@ def link():
 
 
 def pose(seq, position, sent_us=None):
-    return encode(PoseFrame(seq=seq, send_time_us=now_us() if sent_us is None else sent_us,
-                            position_m=tuple(position), orientation=DOWN))
+    return encode(
+        PoseFrame(
+            seq=seq,
+            send_time_us=now_us() if sent_us is None else sent_us,
+            position_m=tuple(position),
+            orientation=DOWN,
+        )
+    )
 
 
 def home_tip(side):

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -43,6 +43,13 @@ _BUTTONS_MAX = 2**32 - 1  # the shared-memory layout holds buttons as uint32
 # → −x). Use it as v_stylus = OPENHAPTICS_TO_STYLUS @ v_openhaptics.
 OPENHAPTICS_TO_STYLUS = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 OPENHAPTICS_TO_STYLUS.setflags(write=False)
+
+
+def frozen_copy(value: np.ndarray) -> np.ndarray:
+    """Return a read-only float copy of an array (for frozen records whose fields were checked)."""
+    array = np.array(value, dtype=float)
+    array.setflags(write=False)
+    return array
 
 
 def _read_only_vector(owner: str, name: str, value: object, size: int) -> np.ndarray:
@@ -89,6 +96,21 @@ class HapticState:
         if not math.isfinite(self.timestamp_s):
             raise ValueError(f"HapticState.timestamp_s must be finite, got {self.timestamp_s!r}")
         object.__setattr__(self, "timestamp_s", float(self.timestamp_s))
+
+    @classmethod
+    def trusted(
+        cls, position_m: np.ndarray, orientation: np.ndarray, buttons: int, timestamp_s: float
+    ) -> Self:
+        """Return a sample from fields a HapticState already checked (the shared-memory reader's case).
+
+        The arrays are copied read-only, not checked again: checking costs tens of µs in loop 1's tick.
+        """
+        state = object.__new__(cls)
+        object.__setattr__(state, "position_m", frozen_copy(position_m))
+        object.__setattr__(state, "orientation", frozen_copy(orientation))
+        object.__setattr__(state, "buttons", buttons)
+        object.__setattr__(state, "timestamp_s", timestamp_s)
+        return state
 
     @property
     def pose(self) -> Pose:

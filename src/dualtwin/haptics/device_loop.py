@@ -74,13 +74,14 @@ def run_device_loop(
     last_count = 0
     quiet_ticks = timeout_ticks  # no command yet: render zero until the first one comes
     failed = True
+    origin_s = math.nan  # the first deadline: every tick is due at origin_s + k * period_s
     monotonic, sleep = time.monotonic, time.sleep  # locals: cheaper per tick than global lookups
     try:
         device = device_factory()
         peak_n = float(device.limits.peak_force_n)
         device.connect()
         try:
-            deadline = monotonic()
+            deadline = origin_s = monotonic()
             while not stop.is_set():
                 now = monotonic()
                 if now < deadline:
@@ -123,6 +124,7 @@ def run_device_loop(
                     applied_force_n=applied,
                     running=True,
                     failed=False,
+                    schedule_origin_s=origin_s,
                 )
                 deadline += period_s
             failed = False
@@ -143,6 +145,7 @@ def run_device_loop(
             applied_force_n=applied,
             running=False,
             failed=failed,
+            schedule_origin_s=origin_s,
         )
         stats = channel.read_loop_stats()
         channel.close()

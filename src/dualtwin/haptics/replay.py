@@ -346,9 +346,10 @@ class ReplayStylus:
         """Return the recording at the clock's present time (timestamped with the clock)."""
         if self._t0 is None:
             raise DeviceError("ReplayStylus.read() before connect(): call connect() or use it as a context")
-        now = self._clock()
+        now = float(self._clock())
         position, orientation, buttons = self.sample_at(now - self._t0)
-        return HapticState(position_m=position, orientation=orientation, buttons=buttons, timestamp_s=now)
+        # Samples of a file that was checked when it was read, interpolated: this runs at 1 kHz.
+        return HapticState.trusted(position, orientation, buttons, now)
 
     def apply_force(self, force_n: np.ndarray) -> None:
         """Record force_n (3,), newtons in the stylus frame; a recorded hand does not yield to it."""

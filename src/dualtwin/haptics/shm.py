@@ -11,9 +11,10 @@ Layout (little-endian, fixed; `LAYOUT_VERSION` changes with it)::
         64    80  state       seq u8, timestamp_s f8, position_m 3×f8, orientation 4×f8 (w,x,y,z),
                               buttons u4, pad u4                 writer: device loop; reader: DT1
        192    40  force       seq u8, timestamp_s f8, force_n 3×f8    writer: DT1; reader: device loop
-       256    88  loop stats  seq u8, ticks u8, missed_deadlines u8, stale_force_ticks u8,
+       256    96  loop stats  seq u8, ticks u8, missed_deadlines u8, stale_force_ticks u8,
                               clamped_ticks u8, max_lateness_s f8, rate_hz f8, applied_force_n 3×f8,
-                              running u4, failed u4                  writer: device loop; reader: anyone
+                              running u4, failed u4, schedule_origin_s f8
+                                                                     writer: device loop; reader: anyone
     384           end
 
 Each record sits on its own 64-byte cache lines, so the two directions do not false-share.
@@ -50,7 +51,7 @@ from dualtwin.errors import ConfigError, DeviceError, DualTwinError
 from dualtwin.haptics.device import HapticState
 
 MAGIC = 0x43485444  # b"DTHC" read as a little-endian u4
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2
 
 _HEADER_DTYPE = np.dtype([("magic", "<u4"), ("version", "<u4"), ("size", "<u4"), ("pad", "<u4")])
 _STATE_DTYPE = np.dtype(
@@ -76,6 +77,7 @@ _LOOP_DTYPE = np.dtype(
         ("applied_force_n", "<f8", (3,)),
         ("running", "<u4"),
         ("failed", "<u4"),
+        ("schedule_origin_s", "<f8"),
     ]
 )
 HEADER_OFFSET, STATE_OFFSET, FORCE_OFFSET, LOOP_OFFSET, CHANNEL_SIZE = 0, 64, 192, 256, 384
@@ -176,6 +178,9 @@ class DeviceLoopStats:
     applied_force_n: np.ndarray  # what the device rendered on the last tick, stylus frame
     running: bool
     failed: bool
+    # The loop's first deadline (time.monotonic): its ticks are due at origin + k / rate_hz, so a reader
+    # at the same rate can phase-lock to it and read each sample just after it is written.
+    schedule_origin_s: float = math.nan
 
 
 class HapticChannel:
@@ -269,6 +274,10 @@ class HapticChannel:
         fields["buttons"][...] = buttons
         self._state.end_write()
 
+    def has_new_state(self) -> bool:
+        """Return whether a sample was written (or is being written) since this handle last read one."""
+        return self._state.seq() != self._last_state_seq
+
     def read_state(self) -> HapticState | None:
         """Return the newest stylus sample (DT1 side); None until the first one is written."""
         seq = self._state.read()
@@ -277,11 +286,9 @@ class HapticChannel:
         if seq == 0:
             return None
         s = self._state.scratch
-        self._last_state = HapticState(
-            position_m=s["position_m"],
-            orientation=s["orientation"],
-            buttons=int(s["buttons"]),
-            timestamp_s=float(s["timestamp_s"]),
+        # The writer published a checked HapticState's fields (write_state), and the seqlock read is whole.
+        self._last_state = HapticState.trusted(
+            s["position_m"], s["orientation"], int(s["buttons"]), float(s["timestamp_s"])
         )
         self._last_state_seq = seq
         return self._last_state
@@ -335,6 +342,7 @@ class HapticChannel:
         applied_force_n: np.ndarray,
         running: bool,
         failed: bool,
+        schedule_origin_s: float = math.nan,
     ) -> None:
         fields = self._loop.fields
         self._loop.begin_write()
@@ -347,6 +355,7 @@ class HapticChannel:
         fields["applied_force_n"][...] = applied_force_n
         fields["running"][...] = running
         fields["failed"][...] = failed
+        fields["schedule_origin_s"][...] = schedule_origin_s
         self._loop.end_write()
 
     def read_loop_stats(self) -> DeviceLoopStats | None:
@@ -364,6 +373,7 @@ class HapticChannel:
             applied_force_n=np.array(s["applied_force_n"]),
             running=bool(s["running"]),
             failed=bool(s["failed"]),
+            schedule_origin_s=float(s["schedule_origin_s"]),
         )
 
     def counters(self) -> ChannelCounters:

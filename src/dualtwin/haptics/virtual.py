@@ -145,7 +145,8 @@ class ScriptedStylus:
         self._path = scripted_path(self._config)
         self._path.setflags(write=False)
         self._s = arc_lengths(self._path).tolist()  # a list: bisect on it is cheaper than numpy per tick
-        self._orientation = np.asarray(self._config.orientation, dtype=float)
+        q = np.asarray(self._config.orientation, dtype=float)
+        self._orientation = q / np.linalg.norm(q)  # unit, as a HapticState holds it
         self._t0: float | None = None
         self._forces = AppliedForceLog()
 
@@ -209,12 +210,10 @@ class ScriptedStylus:
         """Return the scripted sample at the clock's present time."""
         if self._t0 is None:
             raise DeviceError("ScriptedStylus.read() before connect(): call connect() or use it as a context")
-        now = self._clock()
-        return HapticState(
-            position_m=self.position_at(now - self._t0),
-            orientation=self._orientation,
-            buttons=self._config.buttons,
-            timestamp_s=now,
+        now = float(self._clock())
+        # The script's positions, orientation and buttons were checked with its config: this runs at 1 kHz.
+        return HapticState.trusted(
+            self.position_at(now - self._t0), self._orientation, self._config.buttons, now
         )
 
     def apply_force(self, force_n: np.ndarray) -> None:

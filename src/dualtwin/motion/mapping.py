@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Self
 
 import numpy as np
 
 from dualtwin.errors import ConfigError, DualTwinError
-from dualtwin.haptics.device import HapticState
+from dualtwin.haptics.device import HapticState, frozen_copy
 from dualtwin.spatial import Pose, quat_conjugate, quat_multiply, quat_normalize, quat_to_matrix
 
 # Stylus metres per robot metre (paper, "Motion Scaling": ±30 % around an expert's normal speed).
@@ -121,6 +122,23 @@ class ToolTarget:
                 raise ValueError(f"ToolTarget.{name} must be {size} finite numbers, got {value!r}")
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+
+    @classmethod
+    def trusted(
+        cls, position_m: np.ndarray, orientation: np.ndarray, gripper: int, clutch: bool, timestamp_s: float
+    ) -> Self:
+        """Return a target from checked inputs (finite position, unit quaternion) without checking again.
+
+        For loop 1, where the mapper builds one a tick from a checked sample; the arrays are copied
+        read-only, as the constructor's are.
+        """
+        target = object.__new__(cls)
+        object.__setattr__(target, "position_m", frozen_copy(position_m))
+        object.__setattr__(target, "orientation", frozen_copy(orientation))
+        object.__setattr__(target, "gripper", gripper)
+        object.__setattr__(target, "clutch", clutch)
+        object.__setattr__(target, "timestamp_s", timestamp_s)
+        return target
 
     @property
     def pose(self) -> Pose:
@@ -216,13 +234,7 @@ class MotionMapper:
             target = Pose.trusted(position, orientation)  # from checked inputs: finite and unit
         self._clutched = clutch
         self._last_stylus, self._last_target = stylus, target
-        return ToolTarget(
-            position_m=target.position,
-            orientation=target.quaternion,
-            gripper=self.gripper,
-            clutch=clutch,
-            timestamp_s=state.timestamp_s,
-        )
+        return ToolTarget.trusted(target.position, target.quaternion, self.gripper, clutch, state.timestamp_s)
 
     def force_to_stylus(self, force_table_n: np.ndarray) -> np.ndarray:
         """Return a table-frame force (3,) rotated into the stylus frame (R_alignᵀ·f); no scaling here."""

@@ -16,6 +16,7 @@ clutch) and the operator is in control again.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -48,6 +49,12 @@ from dualtwin.twin.twin import DigitalTwin
 
 DISPLAY_VOXEL_M = 0.01  # DT1 shows the foreign cloud as spheres of this size
 LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
+# Loop 1 ticks this long after each of the device loop's deadlines (when both run at the same rate), by
+# which time the device has woken and written its sample: measured wake-up + write ≈ 0.1 ms here.
+SAMPLE_READ_OFFSET_S = 0.2e-3
+# ...and if the device is late (a busy machine), waits for its sample this long at most, polling.
+SAMPLE_WAIT_S = 0.5e-3
+SAMPLE_POLL_S = 50e-6
 _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, normal 1, macro 2; 3 custom
 
 
@@ -274,17 +281,34 @@ class OperatorSide:
     ) -> OperatorStats:
         """Run loop 1 in real time for duration_s (or until stop.is_set()); report progress lines."""
         loop = DeadlineLoop(self.config.loop_rate_hz)
+        device = self.channel.read_loop_stats()
+        wait_for_sample_s = 0.0  # off the device's grid (another rate): take the newest sample as it is
+        if (
+            device is not None
+            and device.rate_hz == self.config.loop_rate_hz
+            and math.isfinite(device.schedule_origin_s)
+        ):
+            loop.phase_lock(device.schedule_origin_s + SAMPLE_READ_OFFSET_S)
+            wait_for_sample_s = SAMPLE_WAIT_S
         end = time.monotonic() + duration_s
         with no_gc_pauses():
             next_report = time.monotonic()
             while time.monotonic() < end and not (stop is not None and stop.is_set()):
                 loop.wait()
+                if wait_for_sample_s:
+                    self._await_new_sample(wait_for_sample_s)
                 self.tick()
                 if progress is not None and time.monotonic() >= next_report:
                     progress(self.progress_line(duration_s - (end - time.monotonic())))
                     next_report += progress_every_s
         self.stats.missed_ticks = loop.missed
         return self.stats
+
+    def _await_new_sample(self, limit_s: float) -> None:
+        """Sleep in short steps until the device loop wrote a sample loop 1 has not read (limit_s at most)."""
+        give_up = time.monotonic() + limit_s
+        while not self.channel.has_new_state() and time.monotonic() < give_up:
+            time.sleep(SAMPLE_POLL_S)
 
     def progress_line(self, elapsed_s: float) -> str:
         """One status line: what the operator side sees right now."""

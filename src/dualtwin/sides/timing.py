@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -43,6 +44,19 @@ class DeadlineLoop:
         self.max_lateness_s = max(self.max_lateness_s, lateness)
         self.ticks += 1
         return lateness
+
+    def phase_lock(self, origin_s: float) -> None:
+        """Put the schedule on another loop's grid: from the next wait(), ticks are due at origin_s + k·T.
+
+        For a loop at the same rate that reads what another writes (loop 1 after the device loop): with
+        origin_s just after the writer's deadlines, each tick finds a sample written a moment before,
+        instead of one up to a period old.
+        """
+        if not math.isfinite(origin_s):
+            raise ValueError(f"phase_lock needs a finite origin (s), got {origin_s}")
+        now = self._clock()
+        due = origin_s + math.ceil((now - origin_s) / self.period_s) * self.period_s
+        self._next_s = due - self.period_s  # wait() adds a period
 
     @property
     def missed_ratio(self) -> float:

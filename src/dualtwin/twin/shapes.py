@@ -23,9 +23,7 @@ def geom_size_from_dimensions(shape: str, size_m: tuple[float, ...] | np.ndarray
         raise ValueError(f"unknown shape {shape!r}; use one of {sorted(expected)}")
     if size.shape != (expected[shape],) or not np.all(np.isfinite(size)) or np.any(size <= 0):
         raise ValueError(
-            f"{shape} size must be {expected[shape]} positive number(s) in metres "
-            f"{layout}, "
-            f"got {size_m!r}"
+            f"{shape} size must be {expected[shape]} positive number(s) in metres {layout}, got {size_m!r}"
         )
     if shape == "sphere":
         return np.array([size[0] / 2, 0.0, 0.0])
