@@ -14,7 +14,7 @@ EXAMPLE = Path(__file__).parents[2] / "examples" / "scenes" / "foreign_objects.t
 def test_foreign_objects_on_the_table_are_found_where_they_are():
     figures = run_foreign_eval(load_scene_file(EXAMPLE), ForeignEvalConfig(frames=12, seed=1))
     assert figures["foreign_objects"] == 3
-    assert figures["mask_iou_mean"] >= 0.8, figures
+    assert figures["mask_iou_min"] >= 0.8, figures  # every object, not just on average
     assert figures["centroid_error_mm_median"] <= 5.0, figures
     assert figures["false_positive_clusters"] == 0, figures
     assert 0 < figures["cloud_bytes_per_update"] < 20_000

@@ -179,3 +179,40 @@ def test_voxel_downsample_keeps_one_centroid_per_voxel():
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ConfigError, match=field):
         DiscrepancyConfig(**{field: value})
+
+
+def test_a_flat_faced_box_of_the_tables_colour_is_found_whole_by_its_depth():
+    # Colour SSIM is near 1 over the box's flat faces (same colour as the table, no texture) and depth
+    # SSIM only marks its outline: the seed-sized depth gap is what makes its inside a candidate.
+    from dualtwin.twin.twin import DigitalTwin
+
+    with DigitalTwin() as twin:
+        table_rgba = list(twin.model.geom_rgba[twin.model.geom("table_top").id])
+        synth = twin.render("d415", segmentation=True, segmentation_scale=4)
+        box = twin.add_object("box", [0.05, 0.05, 0.03], (-0.12, 0.16, 0.015), rgba=table_rgba)
+        real = twin.render("d415", segmentation=True)
+        cam = twin.model.camera("d415").id
+        pose = np.eye(4)
+        pose[:3, :3] = twin.data.cam_xmat[cam].reshape(3, 3)
+        pose[:3, 3] = twin.data.cam_xpos[cam]
+        ignore = twin.robot_geom_ids.copy()
+    truth = real.segmentation == box.geom_id
+    assert truth.sum() > 1500
+    results = {}
+    for with_depth_candidates in (True, False):
+        detector = DiscrepancyDetector(
+            DiscrepancyConfig(camera_frame="mujoco", seeds_are_candidates=with_depth_candidates)
+        )
+        found = detector.detect_with_debug(
+            real.rgb,
+            real.depth,
+            synth.rgb,
+            synth.depth,
+            synth.segmentation,  # at 1/4 size: the detector scales the robot's mask up
+            intrinsics=synth.intrinsics,
+            camera_pose=pose,
+            ignore_geom_ids=ignore,
+        ).mask
+        results[with_depth_candidates] = (found & truth).sum() / (found | truth).sum()
+    assert results[True] >= 0.85, results
+    assert results[False] < results[True] - 0.1, results  # SSIM alone leaves the faces' insides out

@@ -71,6 +71,19 @@ def test_ssim_matches_skimage_on_twin_renders(twin_frames, gaussian):
     assert depth.min() < 0.5  # the moved robot and the cylinder do show
 
 
+def test_depth_in_float32_with_an_offset_matches_float64_and_skimage(twin_frames):
+    before, after = twin_frames
+    exact = ssim_map(after.depth, before.depth, data_range=0.25, dtype=np.float64)
+    ws = SsimWorkspace(*after.depth.shape)  # float32
+    offset = float(before.depth.mean())
+    shifted = ws.plane(after.depth, before.depth, data_range=0.25, offset=offset)
+    assert shifted.dtype == np.float32
+    assert np.abs(shifted - exact).max() < 5e-3  # the worst pixels: far background, 2 m from the offset
+    _assert_matches_skimage(shifted, after.depth, before.depth, data_range=0.25, gaussian=False)
+    plain = ws.plane(after.depth, before.depth, data_range=0.25)  # float32 metres, no offset: worse
+    assert np.abs(plain - exact).max() > np.abs(shifted - exact).max()
+
+
 def test_identical_images_have_ssim_one_everywhere():
     rng = np.random.default_rng(2)
     a = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)

@@ -120,6 +120,31 @@ def test_render_sizes_and_segmentation(twin):
         twin.render("nope")
 
 
+def test_a_smaller_segmentation_render_agrees_with_the_full_one(twin):
+    full = twin.render("d415", segmentation=True).segmentation
+    for scale in (2, 4):
+        small = twin.render("d415", rgb=False, depth=False, segmentation=True, segmentation_scale=scale)
+        assert small.segmentation.shape == (480 // scale, 640 // scale)
+        # Each small pixel covers scale×scale full ones: at its centre they show the same geom, bar edges.
+        centres = full[scale // 2 :: scale, scale // 2 :: scale]
+        assert (small.segmentation == centres).mean() > 0.97
+    with pytest.raises(ValueError, match="segmentation_scale"):
+        twin.render("d415", segmentation=True, segmentation_scale=3)
+
+
+def test_unused_object_slots_are_not_drawn_and_a_placed_object_is(twin):
+    from dualtwin.twin.scene import HIDDEN_GEOM_GROUP
+
+    assert not twin.render_option.geomgroup[HIDDEN_GEOM_GROUP]  # no view draws the waiting slots
+    handle = twin.add_object("box", [0.04, 0.04, 0.04], [0.05, 0.05, 0.02])
+    try:
+        assert twin.model.geom_group[handle.geom_id] != HIDDEN_GEOM_GROUP
+        assert handle.geom_id in set(np.unique(twin.render("d415", segmentation=True).segmentation))
+    finally:
+        twin.remove_object(handle)
+    assert twin.model.geom_group[handle.geom_id] == HIDDEN_GEOM_GROUP
+
+
 def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
     frame = twin.render("d415")
     k = frame.intrinsics

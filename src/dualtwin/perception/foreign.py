@@ -98,6 +98,8 @@ class DiscrepancyConfig:
     grow_depth_gap_m: float = 0.003
     grow_gap_sigmas: float = 2.0
     min_component_area_px: int = 60
+    # Pixels with a seed-sized depth gap are candidates even where SSIM is high (flat faces).
+    seeds_are_candidates: bool = True
     max_depth_m: float = 3.0  # beyond this the sensor is not trusted: depth clipped, all "far" equal
     voxel_size_m: float = 0.005
     quantisation_step_m: float = 0.001  # points are rounded to this for the wire (mm: int16 holds ±32 m)
@@ -245,7 +247,7 @@ class DiscrepancyDetector:
             c = self.config
             win = {"win_size": c.ssim_win_size_px, "gaussian_sigma_px": c.gaussian_sigma_px}
             self._workspace = SsimWorkspace(height, width, **win)
-            self._depth_workspace = SsimWorkspace(height, width, dtype=np.float64, **win)
+            self._depth_workspace = SsimWorkspace(height, width, **win)  # float32, with an offset
         return self._workspace, self._depth_workspace
 
     def detect(
@@ -263,8 +265,9 @@ class DiscrepancyDetector:
         """Return the foreign objects, largest first (see the module docstring for the steps).
 
         rgb H×W×3 uint8, depth H×W metres along the optical axis (0 = invalid), segmentation H×W geom
-        ids of the twin's render (−1 background; None: nothing is ignored); `ignore_geom_ids` are the
-        twin's geoms that are not foreign (the robot, recognised objects).
+        ids of the twin's render, or H/2×W/2 or H/4×W/4 from a smaller segmentation render (−1
+        background; None: nothing is ignored); `ignore_geom_ids` are the twin's geoms that are not
+        foreign (the robot, recognised objects).
         """
         return self.detect_with_debug(
             real_rgb,
@@ -300,8 +303,13 @@ class DiscrepancyDetector:
         ):
             if image.shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {image.shape}")
-        if synth_segmentation is not None and synth_segmentation.shape != (h, w):
-            raise ValueError(f"synth_segmentation must have shape {(h, w)}, got {synth_segmentation.shape}")
+        if synth_segmentation is not None and synth_segmentation.shape not in {
+            (h // f, w // f) for f in (1, 2, 4) if h % f == 0 and w % f == 0
+        }:
+            raise ValueError(
+                f"synth_segmentation must have shape {(h, w)} (or 1/2, 1/4 of it), got "
+                f"{synth_segmentation.shape}"
+            )
         camera_to_world = camera_to_world_matrix(camera_pose, c.camera_frame)
         real_depth, synth_depth, real_valid = fill_invalid_depth(
             real_depth_m, synth_depth_m, max_depth_m=c.max_depth_m
@@ -318,23 +326,10 @@ class DiscrepancyDetector:
             rgb_ssim = cv2.resize(rgb_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
             depth_ssim = cv2.resize(depth_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
         fused_ssim = np.minimum(rgb_ssim, depth_ssim)
-        candidate = ((rgb_ssim < c.rgb_ssim_threshold) | (depth_ssim < c.depth_ssim_threshold)).view(np.uint8)
 
-        # 3. Opening against speckle.
-        if c.erode_iterations:
-            candidate = cv2.erode(candidate, self._erode_kernel, iterations=c.erode_iterations)
-        if c.dilate_iterations:
-            candidate = cv2.dilate(candidate, self._dilate_kernel, iterations=c.dilate_iterations)
-        candidate_mask = candidate.view(bool)
-
-        # 4. Known geoms (robot, recognised objects) of the twin, dilated.
-        ignored_mask = _geom_mask(synth_segmentation, ignore_geom_ids, (h, w))
-        if self._ignore_kernel is not None and ignored_mask.any():
-            ignored_mask = cv2.dilate(ignored_mask.view(np.uint8), self._ignore_kernel).view(bool)
-
-        # 5. A real geometric difference: the real surface nearer than the twin's beyond the noise.
-        # gap > max(floor, n·σ(z)) as two comparisons, in place: fresh full-frame temporaries each cost
-        # ~0.3 ms of page faults, more than the arithmetic.
+        # 5 (first, for step 2). A real geometric difference: the real surface nearer than the twin's
+        # beyond the noise. gap > max(floor, n·σ(z)) as two comparisons, in place: fresh full-frame
+        # temporaries each cost ~0.3 ms of page faults, more than the arithmetic.
         gap_m = np.subtract(synth_depth, real_depth)
         sigma_m = np.multiply(real_depth, real_depth)
         sigma_m *= np.float32(c.depth_noise_per_m)
@@ -346,6 +341,30 @@ class DiscrepancyDetector:
         grow_mask = np.greater(gap_m, np.float32(c.grow_depth_gap_m))
         grow_mask &= gap_m > scaled_m
         grow_mask |= ~real_valid
+
+        # 2. Candidates: low colour or depth SSIM, or (with seeds_are_candidates) a seed-sized depth gap:
+        # SSIM compares local structure, so the flat inside of a face whose colour is close to the
+        # table's in one channel keeps a high SSIM, while its depth is plainly nearer.
+        candidate = (rgb_ssim < c.rgb_ssim_threshold) | (depth_ssim < c.depth_ssim_threshold)
+        if c.seeds_are_candidates:
+            candidate |= seed_mask
+        candidate = candidate.view(np.uint8)
+
+        # 3. Opening against speckle.
+        if c.erode_iterations:
+            candidate = cv2.erode(candidate, self._erode_kernel, iterations=c.erode_iterations)
+        if c.dilate_iterations:
+            candidate = cv2.dilate(candidate, self._dilate_kernel, iterations=c.dilate_iterations)
+        candidate_mask = candidate.view(bool)
+
+        # 4. Known geoms (robot, recognised objects) of the twin, dilated.
+        ignored_mask = _geom_mask(synth_segmentation, ignore_geom_ids, (h, w))
+        if ignored_mask.shape != (h, w):  # a smaller segmentation render: each id pixel covers f×f
+            ignored_mask = cv2.resize(
+                ignored_mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST
+            ).view(bool)
+        if self._ignore_kernel is not None and ignored_mask.any():
+            ignored_mask = cv2.dilate(ignored_mask.view(np.uint8), self._ignore_kernel).view(bool)
 
         allowed = candidate_mask & ~ignored_mask
         objects = self._components(
@@ -381,8 +400,10 @@ class DiscrepancyDetector:
                 rgb_ssim += channel
         if c.rgb_reduce == "mean":
             rgb_ssim /= np.float32(3)
-        depth_ssim = depth_ws.plane(real_depth, synth_depth, data_range=c.depth_data_range_m)
-        return rgb_ssim, depth_ssim.astype(np.float32)
+        # float32 with the twin's mean depth as offset: 2× faster than float64, equal within 1e-4.
+        offset = float(synth_depth.mean(dtype=np.float64))
+        depth_ssim = depth_ws.plane(real_depth, synth_depth, data_range=c.depth_data_range_m, offset=offset)
+        return rgb_ssim, depth_ssim
 
     def _components(
         self,

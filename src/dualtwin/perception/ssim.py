@@ -68,14 +68,41 @@ class SsimWorkspace:
             self._kernel = cv2.getGaussianKernel(n, gaussian_sigma_px, cv2.CV_64F).ravel().astype(self.dtype)
         self._ddepth = cv2.CV_32F if self.dtype == np.float32 else cv2.CV_64F
         self._cov_norm = n * n / (n * n - 1) if sample_covariance else 1.0
-        names = ("x", "y", "mu_x", "mu_y", "e_sq", "e_xy", "mu_xy", "mu_sq", "num", "den", "tmp", "tmp2")
+        names = (
+            "x",
+            "y",
+            "mu_x",
+            "mu_y",
+            "e_sq",
+            "e_xy",
+            "mu_xy",
+            "mu_sq",
+            "mu_sum",
+            "num",
+            "den",
+            "tmp",
+            "tmp2",
+        )
         self._buf = {name: np.empty(self.shape, self.dtype) for name in names}
 
     def _local_mean(self, src: np.ndarray, dst: np.ndarray) -> None:
         cv2.sepFilter2D(src, self._ddepth, self._kernel, self._kernel, dst=dst, borderType=_BORDER)
 
-    def plane(self, a: np.ndarray, b: np.ndarray, *, data_range: float, out: np.ndarray | None = None):
-        """Return the SSIM map of two H×W planes (any real dtype) into `out` (new when None)."""
+    def plane(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        *,
+        data_range: float,
+        offset: float = 0.0,
+        out: np.ndarray | None = None,
+    ):
+        """Return the SSIM map of two H×W planes (any real dtype) into `out` (new when None).
+
+        `offset` is subtracted from both planes before the second moments are taken, and added back
+        to the means in the luminance term: the same SSIM, but the variances cancel far less. With the
+        offset near the values (a depth image's mean), metric depth is exact enough in float32.
+        """
         if a.shape != self.shape or b.shape != self.shape:
             raise ValueError(f"planes must be {self.shape}, got {a.shape} and {b.shape}")
         if not data_range > 0:
@@ -84,12 +111,17 @@ class SsimWorkspace:
         x, y, tmp = buf["x"], buf["y"], buf["tmp"]
         np.copyto(x, a, casting="unsafe")
         np.copyto(y, b, casting="unsafe")
+        if offset:
+            o = self.dtype.type(offset)
+            np.subtract(x, o, out=x)
+            np.subtract(y, o, out=y)
         mu_x, mu_y, mu_xy, mu_sq = buf["mu_x"], buf["mu_y"], buf["mu_xy"], buf["mu_sq"]
         self._local_mean(x, mu_x)
         self._local_mean(y, mu_y)
         # Second moments minus squared means: in float32 the cancellation error is ~1e-7 of the squared
         # values, far below C2 for 8-bit images (C2 = 58.5 ≫ 255²·1e-7) but not for metres of depth
-        # compared at L = 0.25 m (C2 = 5.6e-5 vs 3²·1e-7): depth needs float64.
+        # compared at L = 0.25 m (C2 = 5.6e-5 vs 3²·1e-7): depth needs float64, or an offset near its
+        # values (then ~0.3²·1e-7 for depths within 0.3 m of it).
         # σx² and σy² only appear summed, so one filter of x² + y² serves both (4 filters, not 5).
         cv2.add(cv2.multiply(x, x, dst=tmp), cv2.multiply(y, y, dst=buf["tmp2"]), dst=tmp)
         self._local_mean(tmp, buf["e_sq"])
@@ -100,13 +132,23 @@ class SsimWorkspace:
         n = self._cov_norm
         c1 = (K1 * data_range) ** 2
         c2 = (K2 * data_range) ** 2
-        # S = (2 μx μy + C1)(2 σxy + C2) / ((μx² + μy² + C1)(σx² + σy² + C2)), σ scaled by n.
+        # S = (2 μx μy + C1)(2 σxy + C2) / ((μx² + μy² + C1)(σx² + σy² + C2)), σ scaled by n. The σ are
+        # the same for shifted planes; with the offset o the means are μ' + o, so
+        # 2 μx μy = 2 μx'μy' + 2o(μx' + μy') + 2o² and μx² + μy² = μx'² + μy'² + 2o(μx' + μy') + 2o².
         num, den = buf["num"], buf["den"]
-        cv2.addWeighted(mu_xy, 2.0, mu_xy, 0.0, c1, dst=num)
+        lum = c1 + 2.0 * offset * offset
+        if offset:
+            mu_sum = cv2.add(mu_x, mu_y, dst=buf["mu_sum"])
+            cv2.addWeighted(mu_xy, 2.0, mu_sum, 2.0 * offset, lum, dst=num)
+        else:
+            cv2.addWeighted(mu_xy, 2.0, mu_xy, 0.0, c1, dst=num)
         cv2.addWeighted(buf["e_xy"], 2.0 * n, mu_xy, -2.0 * n, c2, dst=tmp)
         cv2.multiply(num, tmp, dst=num)
         cv2.addWeighted(buf["e_sq"], n, mu_sq, -n, c2, dst=den)
-        cv2.addWeighted(mu_sq, 1.0, mu_sq, 0.0, c1, dst=tmp)
+        if offset:
+            cv2.addWeighted(mu_sq, 1.0, mu_sum, 2.0 * offset, lum, dst=tmp)
+        else:
+            cv2.addWeighted(mu_sq, 1.0, mu_sq, 0.0, c1, dst=tmp)
         cv2.multiply(den, tmp, dst=den)
         if out is None:
             return cv2.divide(num, den)

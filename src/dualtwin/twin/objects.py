@@ -1,7 +1,8 @@
 """Objects added to a running world (known tools, obstacle spheres from point clouds) without recompiling.
 
-The scene pre-allocates mocap bodies per shape ("slots", hidden far below the floor); adding an object
-takes a free slot, sets its geom's size, pose and colour and turns its collisions on. Changing a
+The scene pre-allocates mocap bodies per shape ("slots", hidden far below the floor, in a geom group
+no view draws); adding an object takes a free slot, sets its geom's size, pose and colour, makes it
+visible and turns its collisions on. Changing a
 primitive's size at run time is safe as long as its bounding sphere and box are updated too.
 """
 
@@ -12,7 +13,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dualtwin.twin.scene import HIDDEN_Z_M, SLOT_SHAPES, WORLD_CONAFFINITY, WORLD_CONTYPE
+from dualtwin.twin.scene import (
+    HIDDEN_GEOM_GROUP,
+    HIDDEN_Z_M,
+    SLOT_SHAPES,
+    VISIBLE_GEOM_GROUP,
+    WORLD_CONAFFINITY,
+    WORLD_CONTYPE,
+)
 from dualtwin.twin.shapes import geom_size_from_dimensions
 
 
@@ -78,6 +86,7 @@ class ObjectSlots:
         m.geom_rbound[g] = rbound
         m.geom_aabb[g] = np.concatenate([np.zeros(3), half])
         m.geom_rgba[g] = rgba if rgba is not None else (0.55, 0.55, 0.58, 1.0)
+        m.geom_group[g] = VISIBLE_GEOM_GROUP
         if m.body_bvhnum[handle.body_id] > 0:  # the body's bounding-volume tree holds the one geom
             m.bvh_aabb[m.body_bvhadr[handle.body_id]] = m.geom_aabb[g]
         self._set_collision(handle, collide)
@@ -110,6 +119,7 @@ class ObjectSlots:
         if self._used.pop((handle.shape, handle.slot), None) is None:
             raise ValueError(f"{handle} is not in the world (removed already?)")
         self._set_collision(handle, False)
+        self._model.geom_group[handle.geom_id] = HIDDEN_GEOM_GROUP
         self._data.mocap_pos[handle.mocap_id] = (0.0, 0.0, HIDDEN_Z_M)
         self._data.mocap_quat[handle.mocap_id] = (1.0, 0.0, 0.0, 0.0)
         self._free[handle.shape].append(handle)

@@ -16,6 +16,7 @@ import numpy as np
 from dualtwin.errors import DeviceError
 
 BACKENDS = ("egl", "osmesa")
+SEGMENTATION_SCALES = (1, 2, 4)
 
 
 def select_gl_backend() -> str:
@@ -95,7 +96,7 @@ class SceneRenderer:
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._rgb = np.empty((height, width, 3), np.uint8)
         self._depth = np.empty((height, width), np.float32)
-        self._seg_rgb = np.empty((height, width, 3), np.uint8)
+        self._seg_buffers: dict[int, tuple[mujoco.MjrRect, np.ndarray]] = {}  # by segmentation_scale
 
     def _update(self, data: mujoco.MjData, camera: str | int, option: mujoco.MjvOption | None) -> None:
         cam_id = (
@@ -139,12 +140,24 @@ class SceneRenderer:
         rgb: bool = True,
         depth: bool = True,
         segmentation: bool = False,
+        segmentation_scale: int = 1,
         option: mujoco.MjvOption | None = None,
     ) -> RenderedFrame:
         """Return the view of `camera` for the state in `data` (new arrays, safe to keep).
 
         `option` picks what is drawn (e.g. `option.sitegroup[4] = 1` shows RMPflow's collision spheres).
+        `segmentation_scale` 2 or 4 renders the segmentation at 1/2 or 1/4 of the size (each id pixel
+        covers 2×2 or 4×4 image pixels): for masks that are dilated anyway, it saves most of that pass.
         """
+        if (
+            segmentation_scale not in SEGMENTATION_SCALES
+            or self.width % segmentation_scale
+            or (self.height % segmentation_scale)
+        ):
+            raise ValueError(
+                f"segmentation_scale must be one of {SEGMENTATION_SCALES} and divide the "
+                f"{self.width}×{self.height} image, got {segmentation_scale!r}"
+            )
         self._gl.make_current()
         self._update(data, camera, option)
         rgb_out = depth_out = seg_out = None
@@ -158,7 +171,7 @@ class SceneRenderer:
             if depth:
                 depth_out = np.flipud(self._metric_depth(self._depth)).copy()
         if segmentation:
-            seg_out = self._segmentation()
+            seg_out = self._segmentation(segmentation_scale)
         return RenderedFrame(
             rgb_out,
             depth_out,
@@ -166,20 +179,24 @@ class SceneRenderer:
             camera_intrinsics(self.model, self._camera.fixedcamid, self.width, self.height),
         )
 
-    def _segmentation(self) -> np.ndarray:
+    def _segmentation(self, scale: int) -> np.ndarray:
+        if scale not in self._seg_buffers:
+            w, h = self.width // scale, self.height // scale
+            self._seg_buffers[scale] = (mujoco.MjrRect(0, 0, w, h), np.empty((h, w, 3), np.uint8))
+        rect, seg_rgb = self._seg_buffers[scale]
         flags = self._scene.flags
         saved = flags.copy()
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
         try:
-            mujoco.mjr_render(self._rect, self._scene, self._context)
-            mujoco.mjr_readPixels(self._seg_rgb, None, self._rect, self._context)
+            mujoco.mjr_render(rect, self._scene, self._context)
+            mujoco.mjr_readPixels(seg_rgb, None, rect, self._context)
         finally:
             np.copyto(flags, saved)
         ids = (
-            self._seg_rgb[..., 0].astype(np.int32)
-            | (self._seg_rgb[..., 1].astype(np.int32) << 8)
-            | (self._seg_rgb[..., 2].astype(np.int32) << 16)
+            seg_rgb[..., 0].astype(np.int32)
+            | (seg_rgb[..., 1].astype(np.int32) << 8)
+            | (seg_rgb[..., 2].astype(np.int32) << 16)
         )
         lookup = np.full(self._scene.ngeom + 1, -1, np.int32)
         for i in range(self._scene.ngeom):

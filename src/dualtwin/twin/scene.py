@@ -25,6 +25,10 @@ SHEET_THICKNESS_M = 0.0002
 # the sheet from above (a 0.2 mm box would let the tip pass through and flip the contact normal).
 SHEET_EMBED_M = 0.01
 HIDDEN_Z_M = -20.0  # where unused object slots wait, far below the floor and out of every view
+# ...and in a geom group no view draws (MuJoCo draws groups 0–2 by default): a renderer skips them
+# instead of transforming each one's triangles only to clip them (≈ 3 ms a 640×480 frame on llvmpipe).
+HIDDEN_GEOM_GROUP = 5
+VISIBLE_GEOM_GROUP = 0
 SLOT_SHAPES = SHAPE_GEOM_TYPES
 
 
@@ -133,6 +137,7 @@ def _add_object_slots(spec: mujoco.MjSpec, config: SceneConfig) -> None:
             geom.type = SLOT_SHAPES[shape]
             geom.size = [0.01, 0.01, 0.01]
             geom.rgba = [0.5, 0.5, 0.5, 1.0]
+            geom.group = HIDDEN_GEOM_GROUP
             geom.contype, geom.conaffinity = 0, 0
 
 

@@ -248,8 +248,12 @@ class DigitalTwin:
         rgb: bool = True,
         depth: bool = True,
         segmentation: bool = False,
+        segmentation_scale: int = 1,
     ) -> RenderedFrame:
-        """Render a camera of this world (size from the scene's camera config unless given)."""
+        """Render a camera of this world (size from the scene's camera config unless given).
+
+        `segmentation_scale` > 1 renders the segmentation smaller (see `SceneRenderer.render`).
+        """
         cam = next((c for c in self.config.cameras if c.name == camera), None)
         width = width or (cam.width_px if cam else 640)
         height = height or (cam.height_px if cam else 480)
@@ -257,7 +261,13 @@ class DigitalTwin:
         if key not in self._renderers:
             self._renderers[key] = SceneRenderer(self.model, width, height)
         return self._renderers[key].render(
-            self.data, camera, rgb=rgb, depth=depth, segmentation=segmentation, option=self.render_option
+            self.data,
+            camera,
+            rgb=rgb,
+            depth=depth,
+            segmentation=segmentation,
+            segmentation_scale=segmentation_scale,
+            option=self.render_option,
         )
 
     def close(self) -> None:
