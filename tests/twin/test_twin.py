@@ -145,6 +145,12 @@ def test_unused_object_slots_are_not_drawn_and_a_placed_object_is(twin):
     assert twin.model.geom_group[handle.geom_id] == HIDDEN_GEOM_GROUP
 
 
+ROUND_GEOMS = {
+    int(g)
+    for g in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER)
+}
+
+
 def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
     frame = twin.render("d415")
     k = frame.intrinsics
@@ -166,6 +172,11 @@ def test_depth_agrees_with_a_mujoco_ray_cast_to_1_mm(twin):
         patch = frame.depth[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
         if patch.max() - patch.min() > 0.004:
             continue
-        assert abs(frame.depth[v, u] - z_expected) < 1e-3, (u, v, frame.depth[v, u], z_expected)
+        # Round geoms are drawn as 16-sided prisms (twin.scene): a chord sits up to 2 % of the radius
+        # inside the circle, more along a grazing ray, where mj_ray sees the true surface.
+        tolerance = 1e-3
+        if int(twin.model.geom_type[geom_id[0]]) in ROUND_GEOMS:
+            tolerance += 0.05 * twin.model.geom_size[geom_id[0], 0]
+        assert abs(frame.depth[v, u] - z_expected) < tolerance, (u, v, frame.depth[v, u], z_expected)
         checked += 1
     assert checked > 200

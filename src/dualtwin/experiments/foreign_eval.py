@@ -29,8 +29,10 @@ from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
 MATCH_IOU = 0.1  # a detected cluster overlapping a true object less than this is a false positive
-# DT2's segmentation (for the robot and known objects, whose masks are dilated 8 px) at 1/4 size.
-SEGMENTATION_SCALE = 4
+# DT2 renders at the detector's SSIM size (1/2: see perception.foreign), its segmentation (the robot and
+# known objects, whose masks are dilated 8 px anyway) at 1/4.
+SYNTH_SCALE = 2
+SEGMENTATION_SCALE = 2  # of the synthetic render
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,7 +98,13 @@ def run_foreign_eval(
         t0 = time.perf_counter()
         joints = robot.read_joints()
         dt2.sync_joints(joints.position_rad, gripper=joints.gripper)
-        synth = dt2.render("d415", segmentation=True, segmentation_scale=SEGMENTATION_SCALE)
+        synth = dt2.render(
+            "d415",
+            width=frame.intrinsics.width // SYNTH_SCALE,
+            height=frame.intrinsics.height // SYNTH_SCALE,
+            segmentation=True,
+            segmentation_scale=SEGMENTATION_SCALE,
+        )
         found = detector.detect(
             frame.rgb,
             frame.depth_m,

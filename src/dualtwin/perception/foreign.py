@@ -17,7 +17,10 @@ Per frame, from a real RGB-D image and the twin's render of the same camera:
    a world-frame point cloud, voxel-downsampled and quantised for the link.
 
 SSIM runs on images area-averaged by `ssim_downsample_factor` (2 by default, for speed); everything
-else is at full resolution.
+else is at full resolution. The twin can be rendered at that smaller size directly (its RGB then goes to
+SSIM as it is, its depth is interpolated up for the depth gap, and its segmentation may be smaller
+still): half the render's cost, since nothing of the twin is compared at full resolution but its depth,
+which is smooth wherever it is compared.
 
 Camera conventions: `camera_pose` is the camera-to-world transform (4×4 or `Pose`) of the optical frame,
 OpenCV / librealsense style (x right in the image, y down, z forward), as `camera.source` uses; set
@@ -295,14 +298,25 @@ class DiscrepancyDetector:
         """Return the objects with every intermediate image of `detect`."""
         c = self.config
         h, w = real_depth_m.shape[:2]
+        factor = c.ssim_downsample_factor
+        # The twin may be rendered at the SSIM's size already (1/factor): see the module docstring.
+        small_synth = (
+            factor > 1
+            and synth_depth_m.shape == (h // factor, w // factor)
+            and (h % factor == 0 and w % factor == 0)
+        )
+        sh, sw = (h // factor, w // factor) if small_synth else (h, w)
         for name, image, shape in (
             ("real_rgb", real_rgb, (h, w, 3)),
             ("real_depth_m", real_depth_m, (h, w)),
-            ("synth_rgb", synth_rgb, (h, w, 3)),
-            ("synth_depth_m", synth_depth_m, (h, w)),
+            ("synth_rgb", synth_rgb, (sh, sw, 3)),
+            ("synth_depth_m", synth_depth_m, (sh, sw)),
         ):
             if image.shape != shape:
-                raise ValueError(f"{name} must have shape {shape}, got {image.shape}")
+                raise ValueError(
+                    f"{name} must have shape {shape} (the synthetic images may also be 1/"
+                    f"ssim_downsample_factor of the real ones), got {image.shape}"
+                )
         if synth_segmentation is not None and synth_segmentation.shape not in {
             (h // f, w // f) for f in (1, 2, 4) if h % f == 0 and w % f == 0
         }:
@@ -311,14 +325,28 @@ class DiscrepancyDetector:
                 f"{synth_segmentation.shape}"
             )
         camera_to_world = camera_to_world_matrix(camera_pose, c.camera_frame)
+        if small_synth:
+            # "Nothing on the ray" becomes far before interpolating; the twin's depth is smooth (planes)
+            # wherever it is compared: its edges are the robot's and known objects', masked out.
+            synth_small_depth = fill_invalid_depth(synth_depth_m, synth_depth_m, max_depth_m=c.max_depth_m)[1]
+            synth_full_depth = cv2.resize(synth_small_depth, (w, h), interpolation=cv2.INTER_LINEAR)
+        else:
+            synth_full_depth = synth_depth_m
         real_depth, synth_depth, real_valid = fill_invalid_depth(
-            real_depth_m, synth_depth_m, max_depth_m=c.max_depth_m
+            real_depth_m, synth_full_depth, max_depth_m=c.max_depth_m
         )
 
         # 1–2. SSIM of colour and depth, fused by minimum and thresholded.
-        factor = c.ssim_downsample_factor
         ssim_inputs = (real_rgb, synth_rgb, real_depth, synth_depth)
-        if factor > 1:
+        if small_synth:
+            small = (sw, sh)
+            ssim_inputs = (
+                cv2.resize(real_rgb, small, interpolation=cv2.INTER_AREA),
+                synth_rgb,
+                cv2.resize(real_depth, small, interpolation=cv2.INTER_AREA),
+                synth_small_depth,
+            )
+        elif factor > 1:
             small = (max(w // factor, c.ssim_win_size_px), max(h // factor, c.ssim_win_size_px))
             ssim_inputs = tuple(cv2.resize(im, small, interpolation=cv2.INTER_AREA) for im in ssim_inputs)
         rgb_ssim, depth_ssim = self._ssim_maps(*ssim_inputs)

@@ -158,6 +158,11 @@ def _add_scene_objects(spec: mujoco.MjSpec, config: SceneConfig) -> None:
 def _add_lights_and_look(spec: mujoco.MjSpec) -> None:
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
+    # Round geoms with 16 sides, 8 rings (MuJoCo: 28, 16): on software GL each geom's triangles are the
+    # cost (≈ 0.12 ms a geom at 28/16), so this takes a third off every render. A 16-gon departs from
+    # its circle by 2 % of the radius: under 1 mm for the UR3's links, about a pixel to the D415.
+    spec.visual.quality.numslices = 16
+    spec.visual.quality.numstacks = 8
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
     spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
