@@ -29,6 +29,7 @@ def scene():
         q[1] += 0.1
         twin.sync_joints(q)
         synth = twin.render("d415", segmentation=True)
+        synth_half = twin.render("d415", width=320, height=240, segmentation=True, segmentation_scale=2)
         box = twin.add_object("box", [BOX_SIZE_M] * 3, BOX_POS_M, rgba=[0.8, 0.2, 0.2, 1])
         real = twin.render("d415", segmentation=True)
         q_lag = q.copy()
@@ -43,6 +44,7 @@ def scene():
         pose_mujoco[:3, 3] = twin.data.cam_xpos[cam]
         return {
             "synth": synth,
+            "synth_half": synth_half,
             "real": real,
             "real_lagging": real_lagging,
             "box_geom": box.geom_id,
@@ -216,3 +218,35 @@ def test_a_flat_faced_box_of_the_tables_colour_is_found_whole_by_its_depth():
         results[with_depth_candidates] = (found & truth).sum() / (found | truth).sum()
     assert results[True] >= 0.85, results
     assert results[False] < results[True] - 0.1, results  # SSIM alone leaves the faces' insides out
+
+
+def test_a_twin_rendered_at_the_ssims_half_size_finds_the_same_box(scene):
+    real_rgb, real_depth = _noisy(scene["real"])
+    full = _detect(scene, real_rgb, real_depth).objects
+    half = scene["synth_half"]
+    detector = DiscrepancyDetector(DiscrepancyConfig(camera_frame="mujoco"))
+    objects = detector.detect(
+        real_rgb,
+        real_depth,
+        half.rgb,
+        half.depth,
+        half.segmentation,  # 160×120: a quarter of the camera's size
+        intrinsics=scene["synth"].intrinsics,  # the camera's: the real depth is deprojected
+        camera_pose=scene["pose_mujoco"],
+        ignore_geom_ids=scene["robot_geoms"],
+    )
+    assert len(objects) == len(full) == 1
+    truth = scene["real"].segmentation == scene["box_geom"]
+    iou = (objects[0].mask & truth).sum() / (objects[0].mask | truth).sum()
+    assert iou >= 0.8
+    assert np.linalg.norm(objects[0].centroid_m - full[0].centroid_m) < 0.002
+    with pytest.raises(ValueError, match="1/ssim_downsample_factor"):
+        detector.detect(
+            real_rgb,
+            real_depth,
+            half.rgb[:100],
+            half.depth[:100],
+            None,
+            intrinsics=scene["synth"].intrinsics,
+            camera_pose=scene["pose_mujoco"],
+        )
