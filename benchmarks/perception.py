@@ -1,6 +1,7 @@
 """Perception benchmark: the foreign-object pipeline at 640×480 (frames per second from a received frame
 to its clouds, DT2's render included), bytes per cloud update, and the 500 Hz servo loop's missed ticks
-while perception runs beside it in another process, against a run without perception.
+while perception runs beside it in another process (at SCHED_IDLE, as the remote side runs it), against
+a run without perception.
 
 Run: .venv/bin/python benchmarks/perception.py   →   benchmarks/results/perception.json (about 40 s)
 """
@@ -19,13 +20,15 @@ from _common import print_table, write_results  # noqa: E402
 from dualtwin.experiments.foreign_eval import ForeignEvalConfig, run_foreign_eval  # noqa: E402
 from dualtwin.link.udp import UdpConfig  # noqa: E402
 from dualtwin.robot.simulated import SimulatedUR3Config  # noqa: E402
+from dualtwin.sides.perception_loop import lower_priority  # noqa: E402
 from dualtwin.sides.remote import RemoteConfig  # noqa: E402
 from dualtwin.sides.session import LinkOptions, run_remote  # noqa: E402
 from dualtwin.twin.scene_file import load_scene_file  # noqa: E402
 
 SCENE = Path(__file__).parents[1] / "examples" / "scenes" / "foreign_objects.toml"
-FRAMES = 150
-SERVO_S = 12.0
+FRAMES = 300
+SERVO_S = 14.0
+PERCEPTION_NICENESS = 10
 
 
 def _servo(out) -> None:
@@ -41,7 +44,11 @@ def servo_missed_ratio(with_perception: bool) -> tuple[float, dict | None]:
     servo.start()
     figures = None
     if with_perception:
+        # As the remote side runs it (sides/perception_loop.py): below the servo loop's priority. This
+        # process ends after the benchmark, so its priority is not restored.
+        priority = lower_priority(PERCEPTION_NICENESS)
         figures = run_foreign_eval(load_scene_file(SCENE), ForeignEvalConfig(frames=FRAMES))
+        figures["priority"] = priority
     missed = out.get(timeout=SERVO_S + 120)
     servo.join(timeout=10)
     return missed, figures
@@ -56,6 +63,7 @@ def main() -> None:
         "mask_iou_mean": figures["mask_iou_mean"],
         "servo_missed_ratio_alone": round(alone, 5),
         "servo_missed_ratio_with_perception": round(beside, 5),
+        "perception_priority": figures["priority"],
         "frames": FRAMES,
     }
     print_table(

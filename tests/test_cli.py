@@ -84,6 +84,10 @@ DEMO_KEYS = [
     "stylus_force_max_n",
     "stylus_force_mean_n",
     "contact_time_s",
+    "perception_fps",
+    "foreign_objects_seen",
+    "clouds_sent",
+    "clouds_received",
 ]
 
 
@@ -114,6 +118,9 @@ def test_demo_runs_both_sides_and_writes_the_summary_json(tmp_path):
         assert key in summary, key
     assert summary["pose_frame_bytes"] <= 46 and summary["rtt_ms"] == 20
     assert summary["pose_frames_applied"] > 0
+    # The default scene has no foreign object: perception is off, and the table says so.
+    assert summary["perception"] is False and summary["perception_fps"] is None
+    assert "off" in result.stdout
 
 
 def test_demo_rejects_bad_flags_with_what_to_do():
@@ -145,6 +152,19 @@ def test_a_recorded_stylus_stream_replays_through_the_demo(tmp_path):
     assert replayed["contact_time_s"] > 0.5 and recorded["contact_time_s"] > 0.5
     assert abs(replayed["lag_ms"] - recorded["lag_ms"]) < 15
     assert replayed["stylus_force_max_n"] == pytest.approx(recorded["stylus_force_max_n"], rel=0.2)
+
+
+def test_perception_flags_are_explained_and_bad_ones_say_what_to_do():
+    result = runner.invoke(app, ["demo", "--help"])
+    assert "--no-perception" in result.output and "foreign objects" in result.output
+    result = runner.invoke(app, ["remote", "--help"])
+    assert "--camera" in result.output and "realsense" in result.output
+    result = runner.invoke(app, ["remote", "--camera", "realsense"])
+    assert result.exit_code == 2 and "not wired" in result.output and "--camera sim" in result.output
+    result = runner.invoke(app, ["remote", "--camera", "kinect"])
+    assert result.exit_code == 2 and "auto, sim, none, realsense" in result.output
+    result = runner.invoke(app, ["demo", "--perception", "--perception-rate-hz", "0"])
+    assert result.exit_code == 2 and "rate_hz" in result.output
 
 
 def test_demo_with_a_touch_but_no_sdk_fails_at_once_naming_the_virtual_devices():

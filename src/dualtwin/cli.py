@@ -168,7 +168,9 @@ def _write_report(report, arrays: dict, json_out: Path | None, log_out: Path | N
 
     if json_out is not None:
         fields = {k: v for k, v in dataclasses.asdict(report).items() if not isinstance(v, np.ndarray)}
-        json_out.write_text(json.dumps(fields, indent=2, default=float) + "\n")
+        # Arrays nested in the report (the perception's last clouds) as lists; other numbers as floats.
+        as_json = lambda v: v.tolist() if isinstance(v, np.ndarray) else float(v)  # noqa: E731
+        json_out.write_text(json.dumps(fields, indent=2, default=as_json) + "\n")
         typer.echo(f"wrote {json_out}")
     if log_out is not None:
         np.savez(log_out, **arrays)
@@ -211,6 +213,51 @@ def _address(text: str, flag: str, any_port: bool = False) -> tuple[str, int]:
     return host, int(port)
 
 
+PerceptionRate = Annotated[
+    float,
+    typer.Option(
+        "--perception-rate-hz",
+        help="At most this many perception frames a second (fewer when a frame takes longer).",
+    ),
+]
+CAMERA_CHOICES = ("auto", "sim", "none", "realsense")
+
+
+def _has_foreign_objects(scene_config) -> bool:
+    return any(not obj.known for obj in scene_config.objects)
+
+
+def _perception_options(enabled: bool | None, scene_config, rate_hz: float):
+    """Return the perception options, or None for off; enabled None: on when the scene has foreign objects."""
+    from dualtwin.sides.perception_process import PerceptionOptions
+
+    if enabled is None:
+        enabled = _has_foreign_objects(scene_config)
+    return PerceptionOptions(rate_hz=rate_hz) if enabled else None
+
+
+def _camera_perception(camera: str, scene_config, rate_hz: float):
+    """Return the perception options for `remote --camera CAMERA`, or None for none."""
+    if camera not in CAMERA_CHOICES:
+        raise ValueError(f"--camera must be one of {', '.join(CAMERA_CHOICES)}, got {camera!r}")
+    if camera == "realsense":
+        raise ValueError(
+            "--camera realsense is not wired into the remote side yet: it drives the simulated UR3, whose "
+            "world only the simulated camera sees. Use --camera sim (or none)."
+        )
+    return _perception_options({"auto": None, "sim": True, "none": False}[camera], scene_config, rate_hz)
+
+
+def _perception_line(perception) -> str:
+    if perception is None:
+        return "perception off"
+    return (
+        f"perception: {perception.frames} frames at {perception.fps:g} fps "
+        f"({perception.frame_ms_median:g} ms median), {perception.objects_last_seen} foreign object(s) in "
+        f"the last frame, {perception.clouds_applied} cloud update(s) sent"
+    )
+
+
 @app.command()
 def demo(
     rtt_ms: Rtt = 0.0,
@@ -235,12 +282,25 @@ def demo(
         Path | None, typer.Option("--drawing", help="Write a PNG of the sheet with the robot's ink.")
     ] = None,
     scene: SceneOption = None,
+    perception: Annotated[
+        bool | None,
+        typer.Option(
+            "--perception/--no-perception",
+            help="Run foreign-object perception (the simulated D415 against DT2's render) in its own "
+            "process beside the servo loop; its clouds become DT2's obstacles and go to DT1. "
+            "Default: on when the scene file has foreign objects ([[object]] with known = false).",
+            show_default=False,
+        ),
+    ] = None,
+    perception_rate_hz: PerceptionRate = 15.0,
 ) -> None:
     """The whole system on this machine: operator and remote sides as two processes on 127.0.0.1.
 
     A scripted operator traces the spiral with the stylus; DT1 follows at 1 kHz and streams its pose over
     UDP through the network emulator; the remote side's DT2 and RMPflow drive the simulated UR3 at
-    500 Hz and stream its state back. Prints progress, then a summary of tracking, timing and bandwidth.
+    500 Hz and stream its state back. With a scene file's foreign objects, perception finds them with
+    the simulated camera in a third process. Prints progress, then a summary of tracking, timing,
+    bandwidth and perception.
     """
     import json
 
@@ -261,13 +321,19 @@ def demo(
             duration_s=duration_s,
             device=device,
             record_stylus=None if record_stylus is None else str(record_stylus),
+            perception=_perception_options(perception, scene_config, perception_rate_hz),
         )
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
+    looking = (
+        f", perception at ≤ {perception_rate_hz:g} fps"
+        if config.perception is not None
+        else ", perception off"
+    )
     typer.echo(
         f"DualTwin demo: operator and remote sides on 127.0.0.1, RTT {rtt_ms:g} ms, loss {loss:g}, "
-        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}. Starting: building the twins (the first run "
-        "also compiles the RMPflow kernel, ~20 s)…"
+        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}{looking}. Starting: building the twins (the "
+        "first run also compiles the RMPflow kernel, ~20 s)…"
     )
     try:
         summary, ink = run_demo(config, report=None if headless else typer.echo)
@@ -363,11 +429,23 @@ def remote(
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
+    camera: Annotated[
+        str,
+        typer.Option(
+            "--camera",
+            help="The camera of foreign-object perception, which runs in its own process beside the "
+            "servo loop: sim (the simulated D415 of the simulated robot's world), none (no "
+            "perception), auto (sim when the scene file has foreign objects, else none) or realsense "
+            "(not wired yet).",
+        ),
+    ] = "auto",
+    perception_rate_hz: PerceptionRate = 15.0,
 ) -> None:
     """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
 
     Binds 127.0.0.1 unless told otherwise: give the machine's address (or 0.0.0.0) to accept operators
-    from the network. Ctrl-C (or SIGTERM) stops it and still writes --json and --log.
+    from the network. With a camera, foreign-object perception runs beside it (it is up before the side
+    listens). Ctrl-C (or SIGTERM) stops it and still writes --json and --log.
     """
     from dualtwin.link.udp import UdpConfig
     from dualtwin.robot.simulated import SimulatedUR3Config
@@ -379,22 +457,27 @@ def remote(
         host, port = _address(listen, "--listen")
         scene_config = _load_scene(scene)
         link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
+        perception = _camera_perception(camera, scene_config, perception_rate_hz)
     except (DualTwinError, ValueError) as exc:
         _fail(exc)
 
     def listening(address: tuple[str, int]) -> None:
         typer.echo(f"remote side listening on {address[0]}:{address[1]} for {duration_s:g} s (Ctrl-C stops)")
 
-    with stop_on_signals() as stop:
-        report = run_remote(
-            RemoteConfig(scene=scene_config),
-            SimulatedUR3Config(scene=scene_config),
-            UdpConfig(bind_host=host, bind_port=port),
-            link,
-            duration_s,
-            stop=stop,
-            ready=listening,
-        )
+    try:
+        with stop_on_signals() as stop:
+            report = run_remote(
+                RemoteConfig(scene=scene_config),
+                SimulatedUR3Config(scene=scene_config),
+                UdpConfig(bind_host=host, bind_port=port),
+                link,
+                duration_s,
+                stop=stop,
+                ready=listening,
+                perception=perception,
+            )
+    except DualTwinError as exc:
+        _fail(exc)
     if stop.is_set():
         typer.echo("stopped: writing what was measured")
     stats = report.stats
@@ -403,7 +486,8 @@ def remote(
     )
     typer.echo(
         f"done: {stats['pose_frames_applied']} poses applied of {stats['pose_frames_received']} received, "
-        f"servo at {report.servo_rate_hz:.0f} Hz, {stats['watchdog_holds']} watchdog holds"
+        f"servo at {report.servo_rate_hz:.0f} Hz, {stats['watchdog_holds']} watchdog holds; "
+        + _perception_line(report.perception)
     )
 
 

@@ -24,15 +24,12 @@ from dualtwin.camera.simulated import SimulatedD415, SimulatedD415Config
 from dualtwin.link.chunks import split_point_cloud
 from dualtwin.link.messages import encode
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
+from dualtwin.perception.twin_view import detect_against_twin, place_known_objects
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
 MATCH_IOU = 0.1  # a detected cluster overlapping a true object less than this is a false positive
-# DT2 renders at the detector's SSIM size (1/2: see perception.foreign), its segmentation (the robot and
-# known objects, whose masks are dilated 8 px anyway) at 1/4.
-SYNTH_SCALE = 2
-SEGMENTATION_SCALE = 2  # of the synthetic render
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,14 +67,7 @@ def run_foreign_eval(
     camera = SimulatedD415(robot, SimulatedD415Config(seed=config.seed))
     camera.connect()
     dt2 = DigitalTwin(scene, name="DT2")
-    for obj in scene.objects:
-        if obj.known:  # as a perfect known-object detector would report them
-            from dualtwin.spatial import quat_from_euler_xyz
-
-            dt2.add_object(
-                obj.shape, obj.size_m, obj.pos_m, quat_from_euler_xyz(np.radians(obj.euler_deg)), obj.rgba
-            )
-    ignore = np.concatenate([dt2.robot_geom_ids, [h.geom_id for h in dt2.objects.placed]]).astype(int)
+    ignore = place_known_objects(dt2, scene)  # as a perfect known-object detector would report them
     detector = DiscrepancyDetector(detector_config or DiscrepancyConfig())
     foreign_geoms = {
         robot.model.geom(f"{obj.name or f'scene_object_{k}'}_geom").id: k
@@ -98,23 +88,7 @@ def run_foreign_eval(
         t0 = time.perf_counter()
         joints = robot.read_joints()
         dt2.sync_joints(joints.position_rad, gripper=joints.gripper)
-        synth = dt2.render(
-            "d415",
-            width=frame.intrinsics.width // SYNTH_SCALE,
-            height=frame.intrinsics.height // SYNTH_SCALE,
-            segmentation=True,
-            segmentation_scale=SEGMENTATION_SCALE,
-        )
-        found = detector.detect(
-            frame.rgb,
-            frame.depth_m,
-            synth.rgb,
-            synth.depth,
-            synth.segmentation,
-            intrinsics=frame.intrinsics,
-            camera_pose=frame.camera_pose,
-            ignore_geom_ids=ignore,
-        )
+        found = detect_against_twin(detector, frame, dt2, ignore)
         pipeline_s.append(time.perf_counter() - t0)
         truth_view = camera.ground_truth_view()  # evaluation only
         clean_depth, true_seg = truth_view.depth_m, truth_view.segmentation

@@ -91,7 +91,7 @@ DEFAULT_MAX_RETRIES = 32  # ~1 µs a try: a 1 kHz reader gives up after tens of 
 _tracker_lock = threading.Lock()
 
 
-def _attach_untracked(name: str) -> SharedMemory:
+def attach_untracked(name: str) -> SharedMemory:
     """Return the existing segment `name`, without registering it with this process's resource tracker."""
     if sys.version_info >= (3, 13):
         return SharedMemory(name=name, track=False)
@@ -106,8 +106,12 @@ def _attach_untracked(name: str) -> SharedMemory:
             resource_tracker.register = register
 
 
-class _SeqlockRecord:
-    """One seqlocked record of the buffer: field views for the writer, a private scratch copy for readers."""
+class SeqlockRecord:
+    """One seqlocked record of the buffer: field views for the writer, a private scratch copy for readers.
+
+    The protocol is the module docstring's; `dtype` must start with a u8 field `seq`. Other shared-memory
+    records (sides/robot_state_shm.py) reuse it.
+    """
 
     def __init__(self, buffer: memoryview, offset: int, dtype: np.dtype, max_retries: int):
         self.view = np.ndarray((), dtype=dtype, buffer=buffer, offset=offset)
@@ -197,9 +201,9 @@ class HapticChannel:
         self._owner = owner
         buffer = shm.buf
         self._header = np.ndarray((), dtype=_HEADER_DTYPE, buffer=buffer, offset=HEADER_OFFSET)
-        self._state = _SeqlockRecord(buffer, STATE_OFFSET, _STATE_DTYPE, max_retries)
-        self._force = _SeqlockRecord(buffer, FORCE_OFFSET, _FORCE_DTYPE, max_retries)
-        self._loop = _SeqlockRecord(buffer, LOOP_OFFSET, _LOOP_DTYPE, max_retries)
+        self._state = SeqlockRecord(buffer, STATE_OFFSET, _STATE_DTYPE, max_retries)
+        self._force = SeqlockRecord(buffer, FORCE_OFFSET, _FORCE_DTYPE, max_retries)
+        self._loop = SeqlockRecord(buffer, LOOP_OFFSET, _LOOP_DTYPE, max_retries)
         self._last_state: HapticState | None = None
         self._last_state_seq = 0
         self._last_force_n = np.zeros(3)
@@ -222,7 +226,7 @@ class HapticChannel:
     def attach(cls, name: str, max_retries: int = DEFAULT_MAX_RETRIES) -> HapticChannel:
         """Return a non-owning handle on the existing channel `name`; DeviceError if it is not one."""
         try:
-            shm = _attach_untracked(name)
+            shm = attach_untracked(name)
         except FileNotFoundError:
             raise DeviceError(
                 f"no haptic channel {name!r} in shared memory: start the side that creates it first"

@@ -241,6 +241,19 @@ class SimulatedUR3:
         """The physical world's state, for sensors that live in it (the simulated camera); not for control."""
         return self._require_connected()
 
+    def follow_world_state(self, qpos: np.ndarray, time_s: float) -> None:
+        """SIMULATION ONLY: put this world in another instance's published state, kinematics only.
+
+        For a mirror of the physical world in another process (the perception process's simulated
+        camera): an instance of the same config, whose world is posed from the original's `data.qpos`
+        and clock instead of running its own physics. Nothing here steps or controls.
+        """
+        data = self._require_connected()
+        data.qpos[:] = qpos
+        data.time = time_s
+        mujoco.mj_kinematics(self._model, data)
+        mujoco.mj_camlight(self._model, data)
+
     # --- simulation ------------------------------------------------------------------------------
     def _check_dt(self, dt_s: float) -> None:
         if not (np.isfinite(dt_s) and 0.0 < dt_s <= MAX_SERVO_DT_S):

@@ -15,8 +15,10 @@ from dualtwin.errors import DualTwinError
 from dualtwin.experiments.tracking import best_lag_tracking
 from dualtwin.link.messages import POSE_FRAME_BYTES
 from dualtwin.link.udp import UdpConfig
+from dualtwin.perception.cloud_updates import cloud_centroids
 from dualtwin.robot.simulated import SimulatedUR3Config
 from dualtwin.sides.operator import OperatorConfig
+from dualtwin.sides.perception_process import PerceptionOptions
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.session import (
     LinkOptions,
@@ -43,6 +45,7 @@ class DemoConfig:
     duration_s: float | None = None  # None: the whole scripted spiral (or recording)
     device: str = "spiral"  # spiral, touch or replay:FILE
     record_stylus: str | None = None  # write the stylus stream loop 1 used here
+    perception: PerceptionOptions | None = None  # foreign-object perception beside the servo loop; None: off
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:
@@ -61,6 +64,7 @@ def _remote_process(config: DemoConfig, duration_s: float, out, stop) -> None:
             duration_s,
             stop=stop,
             ready=lambda address: out.put(("ready", address)),
+            perception=config.perception,
         )
         out.put(("remote", report))
     except BaseException as exc:  # report it to the parent, which prints and fails
@@ -192,6 +196,25 @@ def summarise(config: DemoConfig, op: OperatorReport, rem: RemoteReport) -> dict
         "dropped_duplicate_or_old": rstats["dropped_duplicate_or_old"],
         "hold_delays_ms": [round(d * 1000, 2) for d in rstats["hold_delays_s"]],
         "reengaged": stats["reengaged"],
+        **_perception_summary(rem, stats),
+    }
+
+
+def _perception_summary(rem: RemoteReport, operator_stats: dict) -> dict:
+    """Return the perception keys of the summary (None where perception was off)."""
+    p = rem.perception
+    return {
+        "perception": p is not None,
+        "perception_fps": p.fps if p else None,
+        "perception_frames": p.frames if p else 0,
+        "perception_frame_ms_median": p.frame_ms_median if p else None,
+        "foreign_objects_seen": p.objects_last_seen if p else None,
+        # The clouds last sent to the operator (world frame, mm-rounded centroids), JSON only.
+        "foreign_object_centroids_m": (
+            [[round(float(v), 3) for v in c] for c in cloud_centroids(p.last_clouds)] if p else []
+        ),
+        "clouds_sent": p.clouds_applied if p else 0,
+        "clouds_received": operator_stats["clouds_received"],
     }
 
 
@@ -215,6 +238,11 @@ SUMMARY_LABELS = [
     ("contact_time_s", "DT1's pen on the paper", "s"),
     ("stylus_force_mean_n", "stylus force while in contact, mean", "N"),
     ("stylus_force_max_n", "stylus force, max", "N"),
+    ("perception_fps", "perception frames per second", "fps"),
+    ("perception_frame_ms_median", "perception frame (camera + pipeline), median", "ms"),
+    ("foreign_objects_seen", "foreign objects seen (last frame)", ""),
+    ("clouds_sent", "foreign-object clouds sent (remote)", ""),
+    ("clouds_received", "foreign-object clouds received (operator)", ""),
 ]
 
 
@@ -224,6 +252,9 @@ def format_summary(summary: dict) -> str:
     lines = ["Summary"]
     for key, label, unit in SUMMARY_LABELS:
         value = summary[key]
-        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        if value is None:  # a figure of a part that did not run (perception off)
+            text, unit = "off", ""
+        else:
+            text = f"{value:.4g}" if isinstance(value, float) else str(value)
         lines.append(f"  {label:<{width}}  {text} {unit}".rstrip())
     return "\n".join(lines)

@@ -23,7 +23,7 @@ from dualtwin.link.chunks import split_point_cloud
 from dualtwin.link.messages import PoseFrame, RobotState, decode, encode, now_us, seq_is_newer
 from dualtwin.link.transport import Transport
 from dualtwin.motion.rmpflow import Obstacles, RmpFlow
-from dualtwin.robot.driver import RobotDriver
+from dualtwin.robot.driver import JointState, RobotDriver
 from dualtwin.sides.timing import DeadlineLoop, no_gc_pauses
 from dualtwin.spatial import quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
@@ -107,6 +107,7 @@ class RemoteSide:
         self._gripper = 0
         self._tip_site = self.twin.model.site("pen_tip").id
         self.last_pose_applied_at_s: float | None = None
+        self.last_joints: JointState | None = None  # what the last tick measured (perception reads it)
         self._cloud_m = np.zeros((0, 3))
         self._cloud_id = 0
         self._cloud_queue: list = []
@@ -119,7 +120,7 @@ class RemoteSide:
     def start(self) -> None:
         """Connect the robot and start from where it is: DT2 and RMPflow take its measured joints."""
         self.robot.connect()
-        joints = self.robot.read_joints()
+        joints = self.last_joints = self.robot.read_joints()
         self.twin.sync_joints(joints.position_rad, gripper=joints.gripper)
         self.rmp.reset(joints.position_rad)
         self._q_command = np.array(joints.position_rad, dtype=float)
@@ -177,7 +178,7 @@ class RemoteSide:
                 self.pose_to_servo_s[self.pose_to_servo_count] = time.monotonic() - self._pose_rx_s
                 self.pose_to_servo_count += 1
             self._pose_rx_s = None
-        joints = self.robot.read_joints()
+        joints = self.last_joints = self.robot.read_joints()
         self.twin.sync_joints(joints.position_rad, joints.velocity_rad_s, gripper=joints.gripper)
         # The state goes to whoever sends us poses: nothing to send before the first datagram.
         if stats.ticks % self._state_every == 0 and stats.bytes_received:

@@ -7,6 +7,7 @@ demo can run them in separate processes and compute the summary from both.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import time
@@ -27,7 +28,9 @@ from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpTransport
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
 from dualtwin.sides.operator import OperatorConfig, OperatorSide
+from dualtwin.sides.perception_process import PerceptionOptions, PerceptionProcess, PerceptionReport
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
+from dualtwin.sides.robot_state_shm import RobotStateRecord
 from dualtwin.twin.scene import SHEET_THICKNESS_M
 
 STYLUS_HOME_M = (0.0, 0.0, 0.045)  # in the Touch's workspace (±60 mm high): room to go down 100 mm
@@ -150,6 +153,7 @@ class RemoteReport:
     holding: np.ndarray  # per tick: whether the watchdog held the robot
     netem: dict | None
     ink_xy_m: np.ndarray  # evaluation only: where the simulated pen touched the paper
+    perception: PerceptionReport | None = None  # None: perception was off
 
 
 def _percentile_ms(samples_s: np.ndarray, q: float) -> float:
@@ -228,48 +232,93 @@ def run_remote(
     duration_s: float,
     stop=None,
     ready: Callable[[tuple[str, int]], None] | None = None,
+    perception: PerceptionOptions | None = None,
 ) -> RemoteReport:
-    """Run the remote side with the simulated UR3 until duration_s passes or stop is set."""
-    capacity = int(duration_s * config.servo_rate_hz) + 1
+    """Run the remote side with the simulated UR3 until duration_s passes or stop is set.
+
+    With `perception`, the foreign-object pipeline runs in its own process (sides/perception_process.py)
+    on the simulated D415 of the robot's world: each tick publishes the measured joints to it and applies
+    the clouds it sends. It is up before `ready` is called; if it fails, the run ends with a DeviceError.
+    """
+    with contextlib.ExitStack() as resources:
+        transport = resources.enter_context(open_transport(udp, link))
+        robot = resources.enter_context(SimulatedUR3(robot_config))
+        world = robot.data  # SIMULATION ONLY: the physical world's state, mirrored for the camera
+        state_record: RobotStateRecord | None = None
+        perception_process: PerceptionProcess | None = None
+        if perception is not None:
+            # Started first, so that it builds its worlds while DT2 and RMPflow load here.
+            state_record = resources.enter_context(RobotStateRecord.create(sim_world_nq=robot.model.nq))
+            perception_process = resources.enter_context(
+                PerceptionProcess(perception, config.scene, robot_config, state_record.name)
+            )
+        side = RemoteSide(config, transport, robot)
+        side.start()
+        if perception_process is not None and state_record is not None and side.last_joints is not None:
+            state_record.publish(side.last_joints, world.qpos, world.time)  # its first frame's pose
+            perception_process.wait_ready()
+        report = _run_remote_side(
+            side, transport, robot, duration_s, stop, ready, state_record, perception_process
+        )
+        if perception_process is not None:
+            report.perception = perception_process.stop()
+        return report
+
+
+def _run_remote_side(
+    side: RemoteSide,
+    transport: Transport,
+    robot: SimulatedUR3,
+    duration_s: float,
+    stop,
+    ready: Callable[[tuple[str, int]], None] | None,
+    state_record: RobotStateRecord | None,
+    perception: PerceptionProcess | None,
+) -> RemoteReport:
+    """Run the servo loop for duration_s, logging the (ground-truth) tool tip; return the report."""
+    capacity = int(duration_s * side.config.servo_rate_hz) + 1
     log_t = np.zeros(capacity)
     log_tip = np.zeros((capacity, 3))
     log_hold = np.zeros(capacity, dtype=bool)
     count = 0
-    with open_transport(udp, link) as transport, SimulatedUR3(robot_config) as robot:
-        side = RemoteSide(config, transport, robot)
-        side.start()
-        truth = robot.ground_truth  # evaluation only: logged, never used for control
+    truth = robot.ground_truth  # evaluation only: logged, never used for control
+    world = robot.data  # SIMULATION ONLY: published for the perception process's camera
 
-        def record(s: RemoteSide) -> None:
-            nonlocal count
-            if count < capacity:
-                log_t[count] = time.time()
-                log_tip[count] = truth.tool_tip_pose().position
-                log_hold[count] = s.stats.holding
-                count += 1
+    def record(s: RemoteSide) -> None:
+        nonlocal count
+        if count < capacity:
+            log_t[count] = time.time()
+            log_tip[count] = truth.tool_tip_pose().position
+            log_hold[count] = s.stats.holding
+            count += 1
+        if perception is not None and state_record is not None and s.last_joints is not None:
+            state_record.publish(s.last_joints, world.qpos, world.time)
+            clouds = perception.poll()
+            if clouds is not None:
+                s.set_foreign_clouds(clouds)
 
-        if ready is not None:
-            inner = transport.inner if isinstance(transport, NetworkEmulator) else transport
-            ready(inner.local_address)
-        t0 = time.monotonic()
-        stats = side.run(duration_s, stop=stop, on_tick=record)
-        elapsed = time.monotonic() - t0
-        # Rate and misses while teleoperating (from the first pose); the whole run when no pose came.
-        ticks, missed, seconds = (
-            (stats.teleop_ticks, stats.teleop_missed_ticks, stats.teleop_s)
-            if stats.teleop_ticks
-            else (stats.ticks, stats.missed_ticks, elapsed)
-        )
-        return RemoteReport(
-            stats=dataclasses.asdict(stats),
-            duration_s=elapsed,
-            servo_rate_hz=ticks / seconds if seconds else 0.0,
-            missed_ratio=missed / (ticks + missed) if ticks + missed else 0.0,
-            pose_to_servo_p50_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 50),
-            pose_to_servo_p99_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 99),
-            time_s=log_t[:count].copy(),
-            physical_tip_m=log_tip[:count].copy(),
-            holding=log_hold[:count].copy(),
-            netem=_netem_counters(transport),
-            ink_xy_m=truth.marks().position_m[:, :2].copy(),
-        )
+    if ready is not None:
+        inner = transport.inner if isinstance(transport, NetworkEmulator) else transport
+        ready(inner.local_address)
+    t0 = time.monotonic()
+    stats = side.run(duration_s, stop=stop, on_tick=record)
+    elapsed = time.monotonic() - t0
+    # Rate and misses while teleoperating (from the first pose); the whole run when no pose came.
+    ticks, missed, seconds = (
+        (stats.teleop_ticks, stats.teleop_missed_ticks, stats.teleop_s)
+        if stats.teleop_ticks
+        else (stats.ticks, stats.missed_ticks, elapsed)
+    )
+    return RemoteReport(
+        stats=dataclasses.asdict(stats),
+        duration_s=elapsed,
+        servo_rate_hz=ticks / seconds if seconds else 0.0,
+        missed_ratio=missed / (ticks + missed) if ticks + missed else 0.0,
+        pose_to_servo_p50_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 50),
+        pose_to_servo_p99_ms=_percentile_ms(side.pose_to_servo_s[: side.pose_to_servo_count], 99),
+        time_s=log_t[:count].copy(),
+        physical_tip_m=log_tip[:count].copy(),
+        holding=log_hold[:count].copy(),
+        netem=_netem_counters(transport),
+        ink_xy_m=truth.marks().position_m[:, :2].copy(),
+    )

@@ -1,0 +1,238 @@
+"""The perception process's side of live perception: its options, its frame loop, its messages.
+
+The loop (in a spawned process, see sides/perception_process.py for the remote side's handle and why a
+process): each frame, at most `rate_hz`, pose the mirror of the physical world from the published robot
+state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera,
+sync the perception's copy of DT2 to the measured joints, render it, run the `DiscrepancyDetector`, and
+put one message on the bounded result queue. Known objects (`known = true`) are placed in that DT2 copy
+as the known-object detector would report them (that detector is not live yet), so they are masked like
+the robot; foreign ones are what is left.
+
+The queue holds at most `QUEUE_FRAMES` messages, with a shared count of the messages put in it (the
+remote side's poll each tick is then one memory read, and touches the queue, a lock and a syscall of
+~10-40 µs on the 2-core VM, only when something came). When the remote side does not drain it (a
+stalled loop), a frame's message is dropped (counted), and clouds that were due are carried to the next
+frame that fits: the newest clouds always get through and the queue never grows.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import queue as queue_module
+import signal
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dualtwin.camera.simulated import SimulatedD415, SimulatedD415Config
+from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.perception.cloud_updates import CloudUpdateConfig, CloudUpdates
+from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
+from dualtwin.robot.simulated_config import SimulatedUR3Config
+from dualtwin.twin.scene_config import SceneConfig
+
+QUEUE_FRAMES = 2
+FIRST_SAMPLE_POLL_S = 0.01
+
+
+@dataclass(frozen=True, kw_only=True)
+class PerceptionOptions:
+    """How the perception process runs: its rate, priority, camera, detector and update policy.
+
+    The camera is the simulated D415 of the simulated robot's world (a RealSense is not wired yet).
+    """
+
+    rate_hz: float = 15.0  # at most this many frames a second; fewer when a frame takes longer
+    # The servo loop must win the CPU: SCHED_IDLE where the OS has it, else nice + niceness (see
+    # lower_priority for why nice alone is not enough).
+    sched_idle: bool = True
+    niceness: int = 10
+    camera: SimulatedD415Config = field(default_factory=SimulatedD415Config)
+    detector: DiscrepancyConfig = field(default_factory=DiscrepancyConfig)
+    updates: CloudUpdateConfig = field(default_factory=CloudUpdateConfig)
+    start_timeout_s: float = 120.0  # spawning, building the worlds and the GL contexts
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 60.0):
+            raise ConfigError(f"perception rate_hz must be in [0.1, 60] Hz, got {self.rate_hz!r}")
+        if not (isinstance(self.niceness, int) and 0 <= self.niceness <= 19):
+            raise ConfigError(f"perception niceness must be an integer in [0, 19], got {self.niceness!r}")
+        if not (np.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
+            raise ConfigError(f"perception start_timeout_s must be positive, got {self.start_timeout_s!r}")
+
+
+@dataclass(frozen=True)
+class PerceptionFrame:
+    """The perception process's message for one frame (counters are cumulative since its start)."""
+
+    frames: int
+    results_dropped: int
+    loop_s: float  # since the first frame began
+    objects: int  # foreign objects seen in this frame
+    clouds: list[np.ndarray] | None  # world-frame N×3 clouds to send on; None: nothing new to send
+    camera_s: float  # posing the world mirror and reading the (simulated) camera
+    pipeline_s: float  # DT2 sync and render, the detector, the update policy
+    joints_age_s: float  # how old the robot state was that posed DT2
+
+
+def lower_priority(niceness: int, idle: bool = True) -> str:
+    """Lower the scheduling priority of every thread of this process; return what was applied.
+
+    SCHED_IDLE when `idle` and the OS has it (Linux): the process then runs only on CPU time that no
+    normal task wants, and a waking servo loop preempts it at once. Plain nice is not enough on a busy
+    2-core machine: on Linux's EEVDF scheduler a niced task still runs out its slice before a woken task
+    gets the CPU (measured on the 2-core VM, the remote side alone: 3.2 % missed servo ticks at nice +10,
+    0.25-0.5 % with SCHED_IDLE, 0 without perception). Otherwise the
+    nice value goes up by `niceness`. Linux schedules threads, not processes, so every existing thread
+    is set; threads started afterwards (a GL driver's, the queue's feeder) inherit their creator's.
+    """
+    tasks = Path("/proc/self/task")
+    threads = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    if idle and hasattr(os, "SCHED_IDLE"):
+        for tid in threads:
+            with contextlib.suppress(ProcessLookupError):  # the thread has ended meanwhile
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    if niceness <= 0:
+        return "unchanged"
+    target = min(19, os.getpriority(os.PRIO_PROCESS, 0) + niceness)
+    for tid in threads:
+        with contextlib.suppress(ProcessLookupError):
+            os.setpriority(os.PRIO_PROCESS, tid, max(target, os.getpriority(os.PRIO_PROCESS, tid)))
+    return f"nice {target}"
+
+
+class ResultChannel:
+    """The bounded result queue, and a shared count of the messages put in it (one writer: the child)."""
+
+    def __init__(self, context):
+        self.queue = context.Queue(maxsize=QUEUE_FRAMES)
+        self.sent = context.RawValue("Q", 0)  # no lock: one writer, and an aligned u8 is read whole
+        self.dropped = 0  # the child's: frames whose message did not fit
+        self.received = 0  # the parent's
+
+    # --- the child's end ---
+    def put(self, kind: str, payload, timeout_s: float | None = None) -> None:
+        """Put a message that must arrive (ready, error), waiting for room."""
+        self.queue.put((kind, payload), timeout=timeout_s)
+        self.sent.value += 1
+
+    def offer(self, frame: PerceptionFrame) -> bool:
+        """Put a frame's message if there is room; return whether it went in (else count it dropped)."""
+        try:
+            self.queue.put_nowait(("frame", frame))
+        except queue_module.Full:
+            self.dropped += 1
+            return False
+        self.sent.value += 1
+        return True
+
+    # --- the parent's end ---
+    def pending(self) -> bool:
+        """Return whether a message was put that this end has not taken yet (one memory read)."""
+        return self.sent.value != self.received
+
+    def get(self, timeout_s: float | None = None) -> tuple[str, object]:
+        """Take the next message (block up to timeout_s; 0: not at all); queue.Empty if none."""
+        message = self.queue.get(timeout=timeout_s) if timeout_s else self.queue.get_nowait()
+        self.received += 1
+        return message
+
+
+def run_perception_loop(
+    options: PerceptionOptions,
+    scene: SceneConfig,
+    robot_config: SimulatedUR3Config,
+    record_name: str,
+    results: ResultChannel,
+    stop,
+    priority: str = "unchanged",
+) -> None:
+    """The perception process's body: build the worlds, say ready, run frames until `stop` is set.
+
+    Ends as well when the parent process is gone. `priority` (what lower_priority applied) goes to the
+    parent with the ready message.
+    """
+    from dualtwin.perception.twin_view import detect_against_twin, place_known_objects
+    from dualtwin.robot.simulated import SimulatedUR3
+    from dualtwin.sides.robot_state_shm import RobotStateRecord
+    from dualtwin.sides.timing import DeadlineLoop
+    from dualtwin.twin.twin import DigitalTwin
+
+    record = RobotStateRecord.attach(record_name)
+    world = SimulatedUR3(robot_config)  # the physical world's mirror: posed, never stepped
+    world.connect()
+    if world.model.nq != record.sim_world_nq:
+        raise DeviceError(
+            f"the robot-state record carries {record.sim_world_nq} world qpos entries, the mirror of the "
+            f"physical world has {world.model.nq}: both sides must build the same robot config"
+        )
+    twin = DigitalTwin(scene, name="DT2 (perception)")
+    camera = SimulatedD415(world, options.camera)
+    try:
+        camera.connect()
+        ignore = place_known_objects(twin, scene)
+        detector = DiscrepancyDetector(options.detector)
+        updates = CloudUpdates(options.updates)
+        parent = multiprocessing.parent_process()
+        results.put("ready", priority)
+        loop = DeadlineLoop(options.rate_hz)
+        frames, first_s, pending = 0, None, None
+        while not stop.is_set() and (parent is None or parent.is_alive()):
+            sample = record.read()
+            if sample is None:  # the servo loop has not published yet
+                time.sleep(FIRST_SAMPLE_POLL_S)
+                continue
+            loop.wait()
+            start_s = time.monotonic()
+            first_s = start_s if first_s is None else first_s
+            world.follow_world_state(sample.sim_world_qpos, sample.sim_world_time_s)
+            frame = camera.read()
+            camera_done_s = time.monotonic()
+            twin.sync_joints(sample.joint_position_rad, gripper=sample.gripper)
+            found = detect_against_twin(detector, frame, twin, ignore, options.camera.camera)
+            clouds = [obj.points_m for obj in found]
+            due = updates.update(clouds, start_s)
+            pending = due if due is not None else pending
+            frames += 1
+            end_s = time.monotonic()
+            message = PerceptionFrame(
+                frames=frames,
+                results_dropped=results.dropped,
+                loop_s=end_s - first_s,
+                objects=len(found),
+                clouds=pending,
+                camera_s=camera_done_s - start_s,
+                pipeline_s=end_s - camera_done_s,
+                joints_age_s=start_s - sample.published_s,
+            )
+            if results.offer(message):
+                pending = None  # sent; a dropped message keeps its clouds for the next frame
+        if parent is not None and not parent.is_alive():
+            results.queue.cancel_join_thread()  # nobody will read: do not wait on the queue at exit
+    finally:
+        camera.close()
+        twin.close()
+        world.close()
+        record.close()
+
+
+def perception_process_main(options, scene, robot_config, record_name, results, stop) -> None:
+    """The spawned process's entry: lower its priority, run the loop, report an error to the parent."""
+    # Ctrl-C reaches the whole process group: the owner, which handles it, stops this through `stop`.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    priority = lower_priority(options.niceness, options.sched_idle)  # first: later threads inherit it
+    try:
+        run_perception_loop(options, scene, robot_config, record_name, results, stop, priority)
+    except BaseException as exc:
+        traceback.print_exc()
+        where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
+        at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
+        with contextlib.suppress(queue_module.Full):  # if nobody drains it, the exit code still tells
+            results.put("error", f"{type(exc).__name__}: {exc}{at}", timeout_s=5.0)
+        raise SystemExit(1) from None

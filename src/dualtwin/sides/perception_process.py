@@ -1,0 +1,241 @@
+"""Foreign-object perception live, in its own process beside the remote side's servo loop.
+
+Perception is ~100 ms of Python and numpy per frame; in the remote process it would hold the GIL for
+milliseconds at a time and delay 500 Hz servo ticks. So it runs in a spawned process at the lowest
+priority (SCHED_IDLE, see `lower_priority`), and the two talk only through:
+
+- a `RobotStateRecord` (shared memory, seqlock): the servo loop publishes the measured joints and
+  gripper every tick (and, SIMULATION ONLY, the physical world's qpos); the perception process reads the
+  newest once a frame and never blocks the writer;
+- a bounded result queue: one message per frame (counters, timing, and the clouds when they are to be
+  sent on, see perception/cloud_updates.py); the servo loop polls it without blocking each tick.
+
+This module is the remote side's handle (`PerceptionProcess`) and what it reports; the process's own
+loop is sides/perception_loop.py.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import queue as queue_module
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from dualtwin.errors import DeviceError
+from dualtwin.robot.simulated_config import SimulatedUR3Config
+from dualtwin.sides.perception_loop import (
+    PerceptionFrame,
+    PerceptionOptions,
+    ResultChannel,
+    lower_priority,
+    perception_process_main,
+)
+from dualtwin.twin.scene_config import SceneConfig
+
+__all__ = ["PerceptionOptions", "PerceptionProcess", "PerceptionReport", "lower_priority"]
+
+STOP_TIMEOUT_S = 10.0
+LIVENESS_CHECK_POLLS = 250  # the servo loop checks the process is alive every this many polls (0.5 s)
+
+
+@dataclass
+class PerceptionReport:
+    """What the remote side saw of its perception process (plain numbers, to travel between processes).
+
+    fps is frames over the process's own running time; the medians are over the frames whose messages
+    arrived. `last_clouds` are the clouds last applied to the remote side (world frame, m).
+    """
+
+    frames: int = 0
+    fps: float = 0.0
+    frame_ms_median: float = float("nan")
+    camera_ms_median: float = float("nan")
+    pipeline_ms_median: float = float("nan")
+    joints_age_ms_median: float = float("nan")
+    objects_last_seen: int = 0
+    clouds_applied: int = 0
+    results_dropped: int = 0
+    priority: str = ""  # how the process was lowered: SCHED_IDLE, or its nice value
+    last_clouds: list = field(default_factory=list)
+
+
+def _median_ms(samples_s: list[float]) -> float:
+    return round(1000 * float(np.median(samples_s)), 2) if samples_s else float("nan")
+
+
+class PerceptionProcess:
+    """The remote side's handle on its perception process (spawned): start, poll each tick, stop.
+
+    Usage::
+
+        with RobotStateRecord.create(nq) as record:
+            with PerceptionProcess(options, scene, robot_config, record.name) as perception:
+                perception.wait_ready()
+                ...  # each tick: record.publish(...); if (clouds := perception.poll()) is not None: apply
+                report = perception.stop()
+
+    `poll()` raises DeviceError with the child's message when the process failed or died.
+    """
+
+    def __init__(
+        self,
+        options: PerceptionOptions,
+        scene: SceneConfig,
+        robot_config: SimulatedUR3Config,
+        record_name: str,
+    ):
+        self.options = options
+        context = multiprocessing.get_context("spawn")
+        self._stop = context.Event()
+        self._results = ResultChannel(context)
+        self._process = context.Process(
+            target=perception_process_main,
+            args=(options, scene, robot_config, record_name, self._results, self._stop),
+            name="dualtwin-perception",
+            daemon=True,  # never outlives the remote side
+        )
+        self.report = PerceptionReport()
+        self._frame_s: list[float] = []
+        self._camera_s: list[float] = []
+        self._pipeline_s: list[float] = []
+        self._joints_age_s: list[float] = []
+        self._polls = 0
+        self._failure: str | None = None
+        self._stopped = False
+
+    def start(self) -> None:
+        """Start the process (it builds its worlds; `wait_ready` waits for that)."""
+        self._process.start()
+
+    def is_alive(self) -> bool:
+        """Return whether the process is running."""
+        return self._process.is_alive()
+
+    def wait_ready(self) -> None:
+        """Block until the process has built its worlds; DeviceError if it fails or takes too long."""
+        deadline = time.monotonic() + self.options.start_timeout_s
+        while time.monotonic() < deadline:
+            try:
+                kind, payload = self._results.get(timeout_s=0.2)
+            except queue_module.Empty:
+                if not self._process.is_alive():
+                    self._fail(f"it exited with code {self._process.exitcode} while starting")
+                continue
+            if kind == "ready":
+                self.report.priority = str(payload)
+                return
+            self._take(kind, payload)
+        self._fail(f"it was not ready within {self.options.start_timeout_s:g} s")
+
+    def poll(self) -> list[np.ndarray] | None:
+        """Drain the result queue without blocking; return the newest clouds to apply, or None.
+
+        One shared-memory read when nothing came, so a servo tick may call it every tick. The caller
+        applies what it returns: it counts as applied.
+        """
+        clouds = self._drain()
+        self._polls += 1
+        if self._polls % LIVENESS_CHECK_POLLS == 0 and not self._process.is_alive():
+            self._fail(f"it exited with code {self._process.exitcode}")
+        if clouds is not None:
+            self.report.clouds_applied += 1
+            self.report.last_clouds = clouds
+        return clouds
+
+    def _drain(self) -> list[np.ndarray] | None:
+        clouds = None
+        while self._results.pending():
+            try:
+                kind, payload = self._results.get()
+            except queue_module.Empty:  # put, but not yet through the pipe: next time
+                return clouds
+            new = self._take(kind, payload)
+            clouds = new if new is not None else clouds
+        return clouds
+
+    def _take(self, kind: str, payload) -> list[np.ndarray] | None:
+        if kind == "error":
+            self._fail(payload)
+        if kind != "frame":
+            return None
+        frame: PerceptionFrame = payload
+        report = self.report
+        report.frames = frame.frames
+        report.results_dropped = frame.results_dropped
+        report.objects_last_seen = frame.objects
+        report.fps = round(frame.frames / frame.loop_s, 2) if frame.loop_s > 0 else 0.0
+        self._frame_s.append(frame.camera_s + frame.pipeline_s)
+        self._camera_s.append(frame.camera_s)
+        self._pipeline_s.append(frame.pipeline_s)
+        self._joints_age_s.append(frame.joints_age_s)
+        return frame.clouds
+
+    def _fail(self, reason: str) -> None:
+        self._failure = reason
+        raise DeviceError(
+            f"the perception process failed: {reason}. Run without it (--camera none, or demo "
+            "--no-perception) to teleoperate meanwhile."
+        )
+
+    def stop(self) -> PerceptionReport:
+        """Stop the process and wait for it (draining the queue meanwhile); return the report.
+
+        DeviceError if it failed (and that was not raised yet) or did not stop in time (then it is
+        killed). Clouds still in the queue are not applied. Safe to call twice.
+        """
+        if self._stopped:
+            return self.report
+        self._stopped = True
+        self._stop.set()
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        error = None
+        while True:
+            alive = self._process.is_alive()
+            try:
+                self._drain()  # the child's queue feeder flushes before it exits: keep the pipe moving
+            except DeviceError as exc:
+                error = error or exc
+            if not alive or time.monotonic() > deadline:
+                break
+            self._process.join(0.05)
+        self._finish_report()
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+            raise DeviceError(
+                f"the perception process did not stop within {STOP_TIMEOUT_S:g} s and was killed"
+            )
+        if error is not None:
+            raise error
+        if self._process.exitcode != 0 and self._failure is None:
+            self._fail(f"it exited with code {self._process.exitcode}: see its traceback above")
+        return self.report
+
+    def _finish_report(self) -> None:
+        report = self.report
+        report.frame_ms_median = _median_ms(self._frame_s)
+        report.camera_ms_median = _median_ms(self._camera_s)
+        report.pipeline_ms_median = _median_ms(self._pipeline_s)
+        report.joints_age_ms_median = _median_ms(self._joints_age_s)
+
+    def __enter__(self) -> Self:
+        """Start the process and return self."""
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        """Stop the process; its own errors are raised only when the block did not already raise."""
+        try:
+            self.stop()
+        except DeviceError:
+            if exc_type is None:
+                raise

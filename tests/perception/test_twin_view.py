@@ -1,0 +1,32 @@
+"""DT2's side of the check: known objects placed and masked, the view rendered at the detector's size."""
+
+import numpy as np
+
+from dualtwin.camera.simulated import SimulatedD415
+from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
+from dualtwin.perception.twin_view import detect_against_twin, place_known_objects
+from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.scene_objects import SceneObject
+from dualtwin.twin.twin import DigitalTwin
+
+
+def test_a_known_tool_is_masked_and_an_unknown_box_is_found():
+    known = SceneObject(
+        shape="capsule", size_m=(0.015, 0.08), pos_m=(0.0, -0.14, 0.0075), euler_deg=(0, 90, 0), known=True
+    )
+    unknown = SceneObject(shape="box", size_m=(0.04, 0.04, 0.04), pos_m=(0.09, -0.05, 0.02))
+    scene = SceneConfig(objects=(known, unknown))
+    with SimulatedUR3(SimulatedUR3Config(scene=scene)) as robot, SimulatedD415(robot) as camera:
+        frame = camera.read()
+        with DigitalTwin(scene, name="DT2") as dt2:
+            ignore = place_known_objects(dt2, scene)
+            assert len(dt2.objects.placed) == 1 and dt2.objects.placed[0].geom_id in ignore
+            assert set(dt2.robot_geom_ids) <= set(ignore.tolist())
+            joints = robot.read_joints()
+            dt2.sync_joints(joints.position_rad, gripper=joints.gripper)
+            for factor in (2, 1):  # the twin rendered at the SSIM's size, or at the camera's
+                detector = DiscrepancyDetector(DiscrepancyConfig(ssim_downsample_factor=factor))
+                found = detect_against_twin(detector, frame, dt2, ignore)
+                assert len(found) == 1, factor  # the box; the known capsule is masked
+                assert np.linalg.norm(found[0].centroid_m[:2] - [0.09, -0.05]) < 0.02

@@ -1,0 +1,100 @@
+"""Foreign-object perception live in its own process: it finds an unknown box from the published robot
+state and hands its cloud to the remote side; in the demo the cloud reaches the operator while the servo
+loop runs; a failing process says why. Behaviour only: no frame rate is asserted."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from dualtwin.camera.simulated import SimulatedD415
+from dualtwin.errors import DeviceError
+from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
+from dualtwin.sides.demo import DemoConfig, run_demo
+from dualtwin.sides.operator import OperatorConfig
+from dualtwin.sides.perception_process import PerceptionOptions, PerceptionProcess
+from dualtwin.sides.remote import RemoteConfig
+from dualtwin.sides.robot_state_shm import RobotStateRecord
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.scene_objects import SceneObject
+
+BOX_CENTRE = np.array([0.09, -0.10, 0.02])  # on the table, in the D415's view, clear of the spiral
+BOX_HALF_M = 0.02
+SCENE = SceneConfig(
+    objects=(
+        SceneObject(
+            shape="box", size_m=(0.04, 0.04, 0.04), pos_m=tuple(BOX_CENTRE), rgba=(0.75, 0.2, 0.15, 1.0)
+        ),
+    )
+)
+FIND_TIMEOUT_S = 30.0  # an upper bound for a loaded machine; a frame takes ~0.15 s here
+
+
+def visible_surface_centroid(robot: SimulatedUR3) -> np.ndarray:
+    """EVALUATION ONLY: the mean world point of the box's surface the D415 sees (noise-free depth)."""
+    with SimulatedD415(robot) as camera:
+        frame = camera.read()
+        truth = camera.ground_truth_view()
+    box = truth.segmentation == robot.model.geom("scene_object_0_geom").id
+    v, u = np.nonzero(box & (truth.depth_m > 0))
+    return frame.deproject(u, v, truth.depth_m[v, u]).mean(axis=0)
+
+
+def test_the_perception_process_finds_an_unknown_box_and_hands_its_cloud_over():
+    robot_config = SimulatedUR3Config(scene=SCENE)
+    with SimulatedUR3(robot_config) as robot, RobotStateRecord.create(robot.model.nq) as record:
+        world = robot.data
+        with PerceptionProcess(PerceptionOptions(), SCENE, robot_config, record.name) as perception:
+            record.publish(robot.read_joints(), world.qpos, world.time)
+            perception.wait_ready()
+            clouds, deadline = None, time.monotonic() + FIND_TIMEOUT_S
+            while clouds is None and time.monotonic() < deadline:
+                robot.advance(0.01)  # the world's clock goes on; the arm holds still
+                record.publish(robot.read_joints(), world.qpos, world.time)
+                clouds = perception.poll()
+                time.sleep(0.01)
+            report = perception.stop()
+        assert not perception.is_alive()
+        surface = visible_surface_centroid(robot)
+    assert clouds is not None, "no cloud within the timeout"
+    assert len(clouds) == 1, [len(c) for c in clouds]
+    points = clouds[0]
+    assert len(points) > 20
+    # The points on the box's surface (within the depth noise and a voxel; a few strays from depth holes
+    # at its silhouette grow onto the table), their centroid on its visible side.
+    outside = np.linalg.norm(np.maximum(np.abs(points - BOX_CENTRE) - BOX_HALF_M, 0.0), axis=1)
+    assert np.mean(outside < 0.005) > 0.95
+    assert np.linalg.norm(points.mean(axis=0) - surface) < 0.02
+    assert report.frames >= 1 and report.clouds_applied == 1 and report.objects_last_seen == 1
+    assert report.results_dropped == 0
+
+
+def test_a_perception_process_that_fails_says_why_and_does_not_linger():
+    perception = PerceptionProcess(
+        PerceptionOptions(), SCENE, SimulatedUR3Config(scene=SCENE), "dualtwin-no-such-record"
+    )
+    with pytest.raises(DeviceError, match="perception process failed.*no robot-state record"), perception:
+        perception.wait_ready()
+    assert not perception.is_alive()
+
+
+@pytest.mark.slow
+def test_in_the_demo_the_unknown_box_reaches_the_operator_while_the_servo_loop_runs():
+    config = DemoConfig(
+        operator=OperatorConfig(scene=SCENE),
+        remote=RemoteConfig(scene=SCENE),
+        robot=SimulatedUR3Config(scene=SCENE),
+        duration_s=7.0,
+        perception=PerceptionOptions(),
+    )
+    summary, _ = run_demo(config)
+    assert summary["pose_frames_applied"] > 0 and summary["servo_rate_hz"] > 0  # the servo loop ran
+    assert summary["perception"] and summary["perception_frames"] >= 1
+    assert summary["foreign_objects_seen"] == 1, summary
+    assert summary["clouds_sent"] >= 1 and summary["clouds_received"] >= 1
+    with SimulatedUR3(config.robot) as robot:
+        surface = visible_surface_centroid(robot)  # at home; the arm traced the spiral, clear of the box
+    (centroid,) = summary["foreign_object_centroids_m"]
+    assert np.linalg.norm(np.array(centroid) - surface) < 0.02, (centroid, surface)
