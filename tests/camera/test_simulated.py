@@ -8,6 +8,7 @@ import pytest
 
 from dualtwin.camera import RgbdSource, SimulatedD415, SimulatedD415Config
 from dualtwin.camera.simulated import edge_mask
+from dualtwin.camera.source import project_points
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.twin.objects import ObjectSlots
@@ -237,3 +238,20 @@ def test_unknown_camera_name_is_refused(robot):
 def test_config_rejects_invalid_values(field, value):
     with pytest.raises(ConfigError, match=field):
         dataclasses.replace(SimulatedD415Config(), **{field: value})
+
+
+def test_the_d415_sees_the_central_40_by_30_cm_of_the_table_top(camera):
+    # The scene-file contract: objects anywhere in the middle 40 × 30 cm of the table are in view.
+    k = camera.intrinsics
+    world_to_optical = np.linalg.inv(camera.camera_pose.matrix())
+    xs, ys = np.meshgrid(np.linspace(-0.20, 0.20, 9), np.linspace(-0.15, 0.15, 7))
+    table = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size), np.ones(xs.size)], axis=1)
+    optical = (table @ world_to_optical.T)[:, :3]
+    assert np.all(optical[:, 2] > 0.16)  # in front of the camera, beyond the D415's minimum range
+    u, v = project_points(k, optical).T
+    assert np.all((u >= 0) & (u <= k.width - 1) & (v >= 0) & (v <= k.height - 1)), (
+        u.min(),
+        u.max(),
+        v.min(),
+        v.max(),
+    )
