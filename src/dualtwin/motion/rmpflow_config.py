@@ -18,9 +18,12 @@ class RmpFlowConfig:
 
     Values start from Isaac Sim's `ur3_rmpflow_config.yaml`. Where ours differ, and why:
 
-    - `collision_metric_modulation_radius_m` 0.5 → 0.15: Lula's UR3 file reuses UR5 lengths. Our cell is
+    - `collision_metric_modulation_radius_m` 0.5 → 0.05: Lula's UR3 file reuses UR5 lengths. Our cell is
       small (targets within 0.15 m of the sheet centre, robot 0.3 m away); at 0.5 m every sphere is always
-      in range of the table and the obstacles and stiffens the whole arm.
+      in range of the table and the obstacles and stiffens the whole arm. At 0.15 m, objects 13 cm from
+      the spiral (examples/scenes/foreign_objects.toml) made DT2's arm lag DT1's by 0.77 mm RMS (0.13
+      without them); at 0.05 m 0.15 mm, and the pen still stops 43 mm short of a box on its path
+      (53 mm at 0.15 m; tests/sides/test_foreign_objects.py).
     - `collision_damping_robustness_eps` 0.01 → 0.1: with ℓ_d = 0.04 Lula's damping reaches k_d/ε_d =
       5000 s⁻¹ at contact, which explicit Euler at 1 kHz cannot integrate (needs k·dt < 2); 500 s⁻¹ can.
     - `collision_repulsion_std_dev_m` 0.01 → 0.02 and `collision_metric_max` 1e5 (the notes): the
@@ -66,7 +69,7 @@ class RmpFlowConfig:
     collision_damping_velocity_gate_length_scale_m_s: float = 0.01
     collision_repulsion_gain_m_s2: float = 1200.0
     collision_repulsion_std_dev_m: float = 0.02
-    collision_metric_modulation_radius_m: float = 0.15
+    collision_metric_modulation_radius_m: float = 0.05
     collision_metric_scalar: float = 1e4
     collision_metric_exploder_std_dev_m: float = 0.02
     collision_metric_exploder_eps: float = 1e-3
