@@ -217,3 +217,30 @@ def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
     assert "stopped" in output
     assert json.loads(out.read_text())["stats"]["ticks"] > 0
     assert len(np.load(tmp_path / "remote.npz")["time_s"]) > 0
+
+
+def test_ctrl_c_stops_the_demo_early_and_it_still_prints_and_writes_its_summary(tmp_path):
+    import os
+    import signal
+
+    out = tmp_path / "demo.json"
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "dualtwin", "demo", "--duration", "60", "--json", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal's Ctrl-C reaches every process
+    )
+    try:
+        for line in demo.stdout:  # wait until the operator side runs
+            if line.startswith("t=  2."):
+                break
+        os.killpg(demo.pid, signal.SIGINT)
+        output = demo.communicate(timeout=90)[0]
+    finally:
+        if demo.poll() is None:
+            os.killpg(demo.pid, signal.SIGKILL)
+    assert demo.returncode == 0, output
+    assert "stopped early" in output and "Summary" in output
+    summary = json.loads(out.read_text())
+    assert 2.0 < summary["duration_s"] < 30.0 and summary["pose_frames_applied"] > 100

@@ -309,6 +309,7 @@ def demo(
     from dualtwin.sides.demo import DemoConfig, format_summary, run_demo
     from dualtwin.sides.operator import OperatorConfig
     from dualtwin.sides.remote import RemoteConfig
+    from dualtwin.sides.signals import stop_on_signals
 
     try:
         scene_config = _load_scene(scene)
@@ -336,10 +337,13 @@ def demo(
         "first run also compiles the RMPflow kernel, ~20 s)…"
     )
     try:
-        summary, ink = run_demo(config, report=None if headless else typer.echo)
+        with stop_on_signals() as stop:
+            summary, ink = run_demo(config, report=None if headless else typer.echo, stop=stop)
     except DualTwinError as exc:
         _fail(exc)
     typer.echo("")
+    if stop.is_set():
+        typer.echo(f"stopped early: the summary covers the {summary['duration_s']:.1f} s that ran")
     typer.echo(format_summary(summary))
     if record_stylus is not None:
         typer.echo(f"wrote {record_stylus}: the stylus stream (replay: --device replay:{record_stylus})")

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import multiprocessing
 import queue as queue_module
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,6 +33,7 @@ from dualtwin.sides.session import (
 
 SETTLE_S = 2.0  # tracking is judged after this much of the run
 START_TIMEOUT_S = 120.0  # building the worlds and loading the RMPflow kernel; the first run compiles it
+STOP_POLL_S = 0.1  # how often the parent looks at its stop flag while it waits for the sides
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,6 +58,7 @@ class DemoConfig:
 
 
 def _remote_process(config: DemoConfig, duration_s: float, out, stop) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this through `stop`
     try:
         report = run_remote(
             config.remote,
@@ -71,7 +75,8 @@ def _remote_process(config: DemoConfig, duration_s: float, out, stop) -> None:
         out.put(("error", f"remote side: {type(exc).__name__}: {exc}"))
 
 
-def _operator_process(config: DemoConfig, address, duration_s: float, out) -> None:
+def _operator_process(config: DemoConfig, address, duration_s: float, out, stop) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this through `stop`
     try:
         factory, _ = stylus_device(config.device, config.operator, config.speed_m_s)
         udp = UdpConfig(remote_host=address[0], remote_port=address[1])
@@ -83,6 +88,7 @@ def _operator_process(config: DemoConfig, address, duration_s: float, out) -> No
             duration_s,
             progress=lambda line: out.put(("progress", line)),
             record_stylus=config.record_stylus,
+            stop=stop,
         )
         out.put(("operator", report))
     except BaseException as exc:
@@ -102,15 +108,22 @@ def natural_duration_s(config: DemoConfig) -> float:
     return duration
 
 
-def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) -> tuple[dict, np.ndarray]:
-    """Run the demo; return its summary (the keys of `--json`) and where the robot's pen inked the paper."""
+def run_demo(
+    config: DemoConfig, report: Callable[[str], None] | None = None, stop=None
+) -> tuple[dict, np.ndarray]:
+    """Run the demo; return its summary (the keys of `--json`) and where the robot's pen inked the paper.
+
+    A set `stop` (e.g. from `sides.signals.stop_on_signals`) ends the run early: the operator side stops
+    at its next tick and the summary covers what ran; before the operator side has started, it aborts.
+    """
     duration_s = natural_duration_s(config)
     context = multiprocessing.get_context("spawn")
     out = context.Queue()
-    stop = context.Event()
+    stop = stop if stop is not None else threading.Event()
+    stop_remote, stop_operator = context.Event(), context.Event()
     remote = context.Process(
         target=_remote_process,
-        args=(config, duration_s + 60.0, out, stop),
+        args=(config, duration_s + 60.0, out, stop_remote),
         name="dualtwin-remote",
         daemon=False,
     )
@@ -120,16 +133,22 @@ def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) ->
     try:
         deadline = time.monotonic() + START_TIMEOUT_S + duration_s
         while "operator" not in results:
+            if stop.is_set():
+                if operator is None:
+                    raise DualTwinError("stopped before the operator side had started: nothing to report")
+                stop_operator.set()
+            if time.monotonic() > deadline:
+                raise DualTwinError("the demo's sides did not finish in time")
             try:
-                kind, payload = out.get(timeout=max(0.1, deadline - time.monotonic()))
+                kind, payload = out.get(timeout=STOP_POLL_S)
             except queue_module.Empty:
-                raise DualTwinError("the demo's sides did not finish in time") from None
+                continue
             if kind == "error":
                 raise DualTwinError(payload)
             if kind == "ready":
                 operator = context.Process(
                     target=_operator_process,
-                    args=(config, payload, duration_s, out),
+                    args=(config, payload, duration_s, out, stop_operator),
                     name="dualtwin-operator",
                     daemon=False,
                 )
@@ -138,7 +157,7 @@ def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) ->
                 report(payload)
             else:
                 results[kind] = payload
-        stop.set()
+        stop_remote.set()
         while "remote" not in results:
             kind, payload = out.get(timeout=30.0)
             if kind == "error":
@@ -146,7 +165,8 @@ def run_demo(config: DemoConfig, report: Callable[[str], None] | None = None) ->
             if kind == "remote":
                 results[kind] = payload
     finally:
-        stop.set()
+        stop_operator.set()
+        stop_remote.set()
         for process in (operator, remote):
             if process is not None:
                 process.join(timeout=10.0)
