@@ -128,8 +128,9 @@ def _assert_robot_follows_across_the_veth(ns_remote, ns_operator, tmp_path, emul
     )
     stats = json.loads((tmp_path / "operator.json").read_text())["stats"]
     assert stats["robot_states_received"] > 0.9 * stats["pose_frames_sent"]
-    # The same behaviour as test_two_processes: one-way 50 ms + servoj lookahead 50 ms + half a pose period.
-    assert abs(tracking.lag_s * 1000 - 105.0) < 15.0
+    # The same behaviour as test_two_processes: one-way 50 ms + servoj lookahead 50 ms + half a pose
+    # period, never much less, and up to 30 ms more on a loaded machine.
+    assert 95.0 < tracking.lag_s * 1000 < 135.0, tracking
     assert tracking.rms_m < 1e-3
 
 

@@ -115,3 +115,20 @@ def test_robot_waits_for_the_first_pose(link):
     assert np.linalg.norm(side.robot.ground_truth.tool_tip_pose().position - start) < 1e-4  # sag only
     time.sleep(0)  # nothing was sent: no peer to answer
     assert side.stats.robot_states_sent == 0
+
+
+def test_a_simulated_robots_time_keeps_to_the_wall_clock_when_servo_ticks_are_missed(link):
+    side, _ = link
+    robot = side.robot
+    marks = []  # (wall, simulated) time after each tick
+
+    def stall(s):  # every 50th tick takes 10 ms: four or five servo periods skipped each time
+        marks.append((time.monotonic(), robot.time_s))
+        if s.stats.ticks % 50 == 0:
+            time.sleep(0.010)
+
+    stats = side.run(1.0, on_tick=stall)
+    assert stats.missed_ticks >= 4 * (stats.ticks // 50) > 0
+    (wall_0, sim_0), (wall_1, sim_1) = marks[0], marks[-1]
+    # A real robot's time goes on while the loop is late; so does the simulation's (within a few ticks).
+    assert abs((sim_1 - sim_0) - (wall_1 - wall_0)) < 0.01, (sim_1 - sim_0, wall_1 - wall_0)

@@ -13,6 +13,11 @@ from dualtwin.sides.session import LinkOptions
 pytestmark = pytest.mark.slow
 
 SERVO_TICK_MS = 2.0
+# The measured lag is the one-way delay plus the controller's lag, within a servo tick or two of
+# sampling; never much less (causality), but a loaded machine delivers late: with one extra busy process
+# on the 2-core VM it measured +18 ms.
+LAG_EARLY_MS = 10.0
+LAG_LATE_MS = 30.0
 
 
 def controller_lag_ms(config: DemoConfig) -> float:
@@ -25,7 +30,7 @@ def test_at_100_ms_rtt_the_robot_follows_dt1_one_way_delay_plus_controller_lag_b
     config = DemoConfig(link=LinkOptions(rtt_ms=100.0), duration_s=9.0, robot=SimulatedUR3Config())
     summary, ink = run_demo(config)
     expected = 50.0 + controller_lag_ms(config)
-    assert abs(summary["lag_ms"] - expected) < 15.0, summary
+    assert expected - LAG_EARLY_MS < summary["lag_ms"] < expected + LAG_LATE_MS, summary
     assert summary["tracking_rms_mm"] < 1.0, summary
     # Every pose arrives and is applied, but for the few still in flight (50 ms) when the run ends.
     assert summary["pose_frames_sent"] - 10 <= summary["pose_frames_applied"] <= summary["pose_frames_sent"]

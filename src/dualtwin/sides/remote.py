@@ -260,9 +260,16 @@ class RemoteSide:
         loop = DeadlineLoop(self.config.servo_rate_hz)
         end = time.monotonic() + duration_s
         start = None  # (monotonic time, ticks, missed) at the first applied pose
+        # A lock-step simulated robot advances only when it is served; a real one's time goes on while
+        # this loop is late. So when ticks were skipped, the simulation lets that time pass (the last
+        # target held, as servoj does), and the simulated world keeps to the wall clock under load.
+        catch_up = getattr(self.robot, "advance", None)
         with no_gc_pauses():
             while time.monotonic() < end and not (stop is not None and stop.is_set()):
+                missed = loop.missed
                 loop.wait()
+                if catch_up is not None and loop.missed > missed:
+                    catch_up((loop.missed - missed) * self._dt_s)
                 self.tick()
                 if start is None and self.stats.pose_frames_applied:
                     start = (time.monotonic(), loop.ticks, loop.missed)
