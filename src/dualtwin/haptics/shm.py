@@ -187,18 +187,77 @@ class DeviceLoopStats:
     schedule_origin_s: float = math.nan
 
 
-class HapticChannel:
+class SharedSegment:
+    """A handle on a named shared-memory segment: its name, who owns it, closing and unlinking it.
+
+    The creator owns the segment and alone may `unlink()` it; used as a context manager, a handle is
+    closed on exit and, if it owns the segment, unlinks it. Subclasses name what they hold in `KIND`
+    and drop their views into the buffer in `_release_views` (a mapping cannot close while views exist).
+    """
+
+    KIND = "shared-memory segment"
+
+    def __init__(self, shm: SharedMemory, owner: bool):
+        self._shm = shm
+        self._owner = owner
+        self._closed = False
+
+    @property
+    def name(self) -> str:
+        """Return the segment's name, to hand to `attach` in another process."""
+        return self._shm.name
+
+    @property
+    def owner(self) -> bool:
+        """Return whether this handle created the segment (and so unlinks it)."""
+        return self._owner
+
+    def _release_views(self) -> None:
+        """Drop every numpy view into the buffer (subclasses)."""
+
+    def close(self) -> None:
+        """Release this handle's mapping (the segment lives on until its owner unlinks it); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._release_views()
+        self._shm.close()
+
+    def unlink(self) -> None:
+        """Remove the segment from the system (owner only); handles still attached keep their mapping."""
+        if not self._owner:
+            raise DualTwinError(f"{self.KIND} {self.name!r}: only the handle that created it may unlink it")
+        self._shm.unlink()
+
+    def __enter__(self) -> Self:
+        """Return the handle."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        """Close the handle, and unlink the segment if this handle owns it."""
+        self.close()
+        if self._owner:
+            self.unlink()
+
+
+class HapticChannel(SharedSegment):
     """A handle on the shared-memory haptic channel (layout and seqlock protocol in the module docstring).
 
     The creator (`create`) owns the segment and alone may `unlink()` it; `attach` handles only `close()`.
     Each record has one writer: the state and loop records the device loop's, the force record DT1's.
     """
 
+    KIND = "haptic channel"
+
     def __init__(self, shm: SharedMemory, owner: bool, max_retries: int = DEFAULT_MAX_RETRIES):
         if max_retries < 0:
             raise ConfigError(f"HapticChannel max_retries must be ≥ 0, got {max_retries}")
-        self._shm = shm
-        self._owner = owner
+        super().__init__(shm, owner)
         buffer = shm.buf
         self._header = np.ndarray((), dtype=_HEADER_DTYPE, buffer=buffer, offset=HEADER_OFFSET)
         self._state = SeqlockRecord(buffer, STATE_OFFSET, _STATE_DTYPE, max_retries)
@@ -209,7 +268,6 @@ class HapticChannel:
         self._last_force_n = np.zeros(3)
         self._last_force_time_s = -math.inf
         self._last_force_seq = 0
-        self._closed = False
 
     @classmethod
     def create(cls, name: str | None = None, max_retries: int = DEFAULT_MAX_RETRIES) -> HapticChannel:
@@ -249,16 +307,6 @@ class HapticChannel:
                 f"(magic, version, size = {found}): check the name, or update both sides"
             )
         return cls(shm, owner=False, max_retries=max_retries)
-
-    @property
-    def name(self) -> str:
-        """Return the segment's name, to hand to `attach` in another process."""
-        return self._shm.name
-
-    @property
-    def owner(self) -> bool:
-        """Return whether this handle created the segment (and so unlinks it)."""
-        return self._owner
 
     # --- stylus samples: device loop → DT1 ---------------------------------------------------------
 
@@ -389,37 +437,9 @@ class HapticChannel:
             stale_reads=self._state.stale_reads + self._force.stale_reads + self._loop.stale_reads,
         )
 
-    # --- lifecycle ---------------------------------------------------------------------------------
+    # --- lifecycle (close, unlink, the context manager: SharedSegment) -----------------------------
 
-    def close(self) -> None:
-        """Release this handle's mapping (the segment lives on until its owner unlinks it); idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+    def _release_views(self) -> None:
         for record in (self._state, self._force, self._loop):
             record.release()
         self._header = None
-        self._shm.close()
-
-    def unlink(self) -> None:
-        """Remove the segment from the system (owner only); handles still attached keep their mapping."""
-        if not self._owner:
-            raise DualTwinError(
-                f"haptic channel {self.name!r}: only the handle that created it may unlink it"
-            )
-        self._shm.unlink()
-
-    def __enter__(self) -> Self:
-        """Return the handle."""
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        """Close the handle, and unlink the segment if this handle owns it."""
-        self.close()
-        if self._owner:
-            self.unlink()

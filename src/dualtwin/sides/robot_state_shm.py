@@ -23,13 +23,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from multiprocessing.shared_memory import SharedMemory
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 
-from dualtwin.errors import ConfigError, DeviceError, DualTwinError
-from dualtwin.haptics.shm import DEFAULT_MAX_RETRIES, SeqlockRecord, attach_untracked
+from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.haptics.shm import DEFAULT_MAX_RETRIES, SeqlockRecord, SharedSegment, attach_untracked
 from dualtwin.robot.driver import ARM_DOF, JointState
 
 MAGIC = 0x53525444  # b"DTRS" read as a little-endian u4
@@ -78,16 +76,17 @@ class RobotStateSample:
     sim_world_qpos: np.ndarray
 
 
-class RobotStateRecord:
+class RobotStateRecord(SharedSegment):
     """A handle on the shared robot-state record (layout and protocol in the module docstring).
 
     The creator (`create`) owns the segment and alone may `unlink()` it; the servo loop publishes
     through it (one writer), the perception process `attach`es a handle to read.
     """
 
+    KIND = "robot-state record"
+
     def __init__(self, shm: SharedMemory, owner: bool, sim_world_nq: int, max_retries: int):
-        self._shm = shm
-        self._owner = owner
+        super().__init__(shm, owner)
         self.sim_world_nq = sim_world_nq
         self._record = SeqlockRecord(shm.buf, SAMPLE_OFFSET, _sample_dtype(sim_world_nq), max_retries)
         fields = self._record.fields
@@ -100,7 +99,6 @@ class RobotStateRecord:
         self._world_qpos = fields["sim_world_qpos"]
         self._last: RobotStateSample | None = None
         self._last_seq = 0
-        self._closed = False
 
     @classmethod
     def create(
@@ -148,11 +146,6 @@ class RobotStateRecord:
                 f"(magic, version, size, nq = {found}): check the name, or update both processes"
             )
         return cls(shm, owner=False, sim_world_nq=nq, max_retries=max_retries)
-
-    @property
-    def name(self) -> str:
-        """Return the segment's name, to hand to `attach` in another process."""
-        return self._shm.name
 
     @property
     def samples_written(self) -> int:
@@ -211,37 +204,9 @@ class RobotStateRecord:
         self._last_seq = seq
         return self._last
 
-    # --- lifecycle -------------------------------------------------------------------------------
+    # --- lifecycle (close, unlink, the context manager: SharedSegment) ---------------------------
 
-    def close(self) -> None:
-        """Release this handle's mapping (the segment lives on until its owner unlinks it); idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+    def _release_views(self) -> None:
         self._record.release()
         self._published_s = self._robot_time_s = self._joints = None
         self._gripper = self._world_time_s = self._world_qpos = None
-        self._shm.close()
-
-    def unlink(self) -> None:
-        """Remove the segment from the system (owner only)."""
-        if not self._owner:
-            raise DualTwinError(
-                f"robot-state record {self.name!r}: only the handle that created it may unlink it"
-            )
-        self._shm.unlink()
-
-    def __enter__(self) -> Self:
-        """Return the handle."""
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        """Close the handle, and unlink the segment if this handle owns it."""
-        self.close()
-        if self._owner:
-            self.unlink()
