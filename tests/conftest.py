@@ -1,10 +1,21 @@
-"""Shared test setup: headless rendering, and the `hardware` marker skipped unless --hardware is given."""
+"""Shared test setup: headless rendering, the `hardware` marker skipped unless --hardware is given, and
+Hypothesis's profiles.
+
+Property tests run derandomized by default (the same examples every run), so that a landing run on a clean
+clone is red only for a change, never for a draw; `HYPOTHESIS_PROFILE=explore pytest` searches afresh
+(new examples each run, more of them), which is how new falsifying examples are found.
+"""
 
 import os
 
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+settings.register_profile("deterministic", derandomize=True)
+settings.register_profile("explore", max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 
 def pytest_addoption(parser):
