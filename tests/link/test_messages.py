@@ -162,10 +162,11 @@ def one_of_each():
 # --- sizes and layout ---------------------------------------------------------------------------------
 
 
-def test_pose_frame_fits_46_byte_frame_with_a_12_byte_tag():
-    assert m.POSE_FRAME_BYTES == 34
+def test_pose_frame_sealed_by_the_secure_link_fits_the_46_byte_datagram():
+    assert m.POSE_FRAME_BYTES == 33
     assert len(m.encode(a_pose())) == m.POSE_FRAME_BYTES
-    assert m.POSE_FRAME_BYTES + m.AUTH_TAG_BYTES <= 46
+    assert m.POSE_FRAME_BYTES + m.LINK_OVERHEAD_BYTES == 46
+    assert m.AUTH_TAG_BYTES == m.LINK_OVERHEAD_BYTES  # the older name still reads
 
 
 @pytest.mark.parametrize(
@@ -181,25 +182,27 @@ def test_pose_frame_fits_46_byte_frame_with_a_12_byte_tag():
 )
 def test_fixed_size_messages_have_their_documented_size(msg, size):
     assert len(m.encode(msg)) == size
-    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (86, 50, 27)
+    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (85, 49, 26)
 
 
-def test_full_chunks_leave_room_for_the_tag_in_a_1200_byte_datagram():
+def test_full_chunks_sealed_fit_a_1200_byte_datagram():
     cloud = ch.split_point_cloud(np.zeros((m.MAX_POINTS_PER_CHUNK, 3)), cloud_id=1)
     assert len(cloud) == 1
-    assert len(m.encode(cloud[0])) + m.AUTH_TAG_BYTES <= m.MAX_DATAGRAM_BYTES
+    assert len(m.encode(cloud[0])) + m.LINK_OVERHEAD_BYTES <= m.MAX_DATAGRAM_BYTES
     video = ch.split_video_frame(b"x" * m.MAX_VIDEO_CHUNK_BYTES, frame_id=1, codec=m.VideoCodec.H264)
     assert len(video) == 1
-    assert len(m.encode(video[0])) + m.AUTH_TAG_BYTES == m.MAX_DATAGRAM_BYTES
+    assert len(m.encode(video[0])) + m.LINK_OVERHEAD_BYTES == m.MAX_DATAGRAM_BYTES
 
 
-def test_header_is_version_type_seq_time_little_endian():
+def test_header_is_version_and_type_nibbles_seq_time_little_endian():
     data = m.encode(a_pose(seq=0x01020304, send_time_us=0x1122334455667788))
-    assert data[:14] == bytes([2, 1, 4, 3, 2, 1, 0x88, 0x77, 0x66, 0x55, 0x44, 0x33, 0x22, 0x11])
+    assert m.HEADER_BYTES == 13
+    assert data[:13] == bytes([0x31, 4, 3, 2, 1, 0x88, 0x77, 0x66, 0x55, 0x44, 0x33, 0x22, 0x11])
 
 
-def test_every_message_type_has_a_distinct_type_byte():
-    types = [m.encode(msg)[1] for msg in one_of_each()]
+def test_every_message_type_has_a_distinct_type_nibble():
+    assert max(m.MessageType) <= 0x0F and m.WIRE_VERSION <= 0x0F
+    types = [m.encode(msg)[0] & 0x0F for msg in one_of_each()]
     assert sorted(types) == sorted(set(types)) == [t.value for t in m.MessageType]
 
 
@@ -300,9 +303,9 @@ def test_other_messages_reject_bad_values():
 def test_wrong_version_unknown_type_and_short_datagrams_raise_link_error():
     good = m.encode(a_pose())
     with pytest.raises(LinkError, match="version"):
-        m.decode(bytes([m.WIRE_VERSION + 1]) + good[1:])
+        m.decode(bytes([(m.WIRE_VERSION + 1) << 4 | m.MessageType.POSE_FRAME]) + good[1:])
     with pytest.raises(LinkError, match="unknown message type"):
-        m.decode(good[:1] + b"\x63" + good[2:])
+        m.decode(bytes([m.WIRE_VERSION << 4 | 0x0F]) + good[1:])
     with pytest.raises(LinkError, match="header"):
         m.decode(b"")
     with pytest.raises(LinkError, match="bytes"):
@@ -364,7 +367,7 @@ def test_random_bytes_only_ever_raise_link_error(data):
 
 @given(st.sampled_from(list(m.MessageType)), st.binary(max_size=1300))
 def test_random_bodies_behind_a_valid_header_only_ever_raise_link_error(mtype, body):
-    decodes_or_raises_link_error(bytes([m.WIRE_VERSION, mtype]) + b"\x00" * 12 + body)
+    decodes_or_raises_link_error(bytes([m.WIRE_VERSION << 4 | mtype]) + b"\x00" * 12 + body)
 
 
 def test_bit_flips_and_byte_noise_only_ever_raise_link_error():

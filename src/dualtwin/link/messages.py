@@ -1,8 +1,9 @@
 """Every message that crosses the link, as frozen typed dataclasses with fixed little-endian layouts.
 
-Each datagram holds one message: a 14-byte header, then the body of its type.
+Each datagram holds one message: a 13-byte header, then the body of its type.
 
-    header  <BBIQ  version (u8, WIRE_VERSION), type (u8, MessageType), seq (u32), send_time_us (u64)
+    header  <BIQ  version and type (u8: WIRE_VERSION in the high nibble, MessageType in the low one),
+                  seq (u32), send_time_us (u64)
 
 `send_time_us` is the sender's `now_us(clock)`: microseconds of its clock's wall time since the Unix
 epoch (the real clock's `time.time()`, or a simulated clock's fixed epoch plus its time). A one-way delay
@@ -36,15 +37,19 @@ import numpy as np
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 
-WIRE_VERSION = 2
-"""2: PoseFrame's deadman and fault bits, RobotState's hold reason and safety fields, SafetyLimits."""
+WIRE_VERSION = 3
+"""3: version and type share the header's first byte (13-byte header), so a sealed PoseFrame fits 46 B."""
 MAX_DATAGRAM_BYTES = 1200
 """Largest datagram any message may need, safely below a 1280-byte IPv6 minimum MTU."""
-AUTH_TAG_BYTES = 12
-"""Room kept free in every bounded message for the authentication tag that a later layer appends."""
+LINK_OVERHEAD_BYTES = 13
+"""Room kept free in every bounded message for what `link.secure` adds to a sealed datagram (a 5-byte
+header and an 8-byte tag), so every sealed datagram stays within MAX_DATAGRAM_BYTES."""
+AUTH_TAG_BYTES = LINK_OVERHEAD_BYTES
+"""The older name of LINK_OVERHEAD_BYTES."""
 
-_HEADER = struct.Struct("<BBIQ")
+_HEADER = struct.Struct("<BIQ")
 HEADER_BYTES = _HEADER.size
+_TYPE_MASK = 0x0F  # the low nibble of the header's first byte; the version is the high one
 
 U32_MASK = 0xFFFF_FFFF
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -249,7 +254,7 @@ class PoseFrame(_Message):
 
 
 POSE_FRAME_BYTES = HEADER_BYTES + _POSE.size
-"""34: a 12-byte tag still fits the paper's 46-byte pose datagram."""
+"""33: sealed with the secure link's 13 bytes, the pose datagram is the paper's 46 bytes."""
 
 _ROBOT = struct.Struct("<6f6fB3fBIIH")
 _ROBOT_BITS = ("in_contact", "watchdog_holding", "fault", "safety_limited")
@@ -417,8 +422,8 @@ OBJECT_UPDATE_BYTES = HEADER_BYTES + _OBJECT.size
 
 _CLOUD = struct.Struct("<IHH3ffH")
 POINT_CLOUD_CHUNK_HEADER_BYTES = HEADER_BYTES + _CLOUD.size
-MAX_POINTS_PER_CHUNK = (MAX_DATAGRAM_BYTES - AUTH_TAG_BYTES - POINT_CLOUD_CHUNK_HEADER_BYTES) // 6
-"""191 points: a full chunk plus an authentication tag fits one 1200-byte datagram."""
+MAX_POINTS_PER_CHUNK = (MAX_DATAGRAM_BYTES - LINK_OVERHEAD_BYTES - POINT_CLOUD_CHUNK_HEADER_BYTES) // 6
+"""191 points: a full chunk, sealed, fits one 1200-byte datagram."""
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -511,8 +516,8 @@ class PointCloudChunk(_Message):
 
 _VIDEO = struct.Struct("<IHHB")
 VIDEO_CHUNK_HEADER_BYTES = HEADER_BYTES + _VIDEO.size
-MAX_VIDEO_CHUNK_BYTES = MAX_DATAGRAM_BYTES - AUTH_TAG_BYTES - VIDEO_CHUNK_HEADER_BYTES
-"""1165 bytes of encoded video per datagram."""
+MAX_VIDEO_CHUNK_BYTES = MAX_DATAGRAM_BYTES - LINK_OVERHEAD_BYTES - VIDEO_CHUNK_HEADER_BYTES
+"""1165 bytes of encoded video per datagram (sealed, exactly MAX_DATAGRAM_BYTES)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -716,7 +721,7 @@ _BODY_BYTES: dict[int, tuple[int, int]] = {
 
 def encode(msg: Message) -> bytes:
     """Return the datagram payload of msg."""
-    return _HEADER.pack(WIRE_VERSION, msg.TYPE, msg.seq, msg.send_time_us) + msg._encode_body()
+    return _HEADER.pack(WIRE_VERSION << 4 | msg.TYPE, msg.seq, msg.send_time_us) + msg._encode_body()
 
 
 def decode(data: bytes | bytearray | memoryview) -> Message:
@@ -724,7 +729,8 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     view = memoryview(data).cast("B")
     if len(view) < HEADER_BYTES:
         raise LinkError(f"datagram of {len(view)} bytes is shorter than the {HEADER_BYTES}-byte header")
-    version, mtype, seq, send_time_us = _HEADER.unpack_from(view)
+    version_and_type, seq, send_time_us = _HEADER.unpack_from(view)
+    version, mtype = version_and_type >> 4, version_and_type & _TYPE_MASK
     if version != WIRE_VERSION:
         raise LinkError(f"wire version {version} is not supported (this side speaks {WIRE_VERSION})")
     cls = _BY_TYPE.get(mtype)
