@@ -1,7 +1,8 @@
 """The network link between the operator and remote sides: wire messages, transports, an emulator.
 
 `messages` defines every datagram; `Transport` is the interface that `UdpTransport`, the in-memory
-`loopback_pair` and the impairing `NetworkEmulator` share.
+`loopback_pair` and the impairing `NetworkEmulator` share; `SecureTransport` seals the datagrams of any
+of them from a pre-shared `LinkKey` (`keys`, `handshake`, `session`, `replay_window`).
 """
 
 from dualtwin.link.chunks import (
@@ -10,7 +11,9 @@ from dualtwin.link.chunks import (
     split_point_cloud,
     split_video_frame,
 )
+from dualtwin.link.keys import KeyRole, LinkKey, generate_key, load_key_file, observer_key, write_key_file
 from dualtwin.link.messages import (
+    LINK_OVERHEAD_BYTES,
     MAX_DATAGRAM_BYTES,
     MAX_POINTS_PER_CHUNK,
     MAX_VIDEO_CHUNK_BYTES,
@@ -41,21 +44,35 @@ from dualtwin.link.netem import (
     NetworkEmulator,
     loopback_pair,
 )
+from dualtwin.link.secure import (
+    SECURE_OVERHEAD_BYTES,
+    DatagramEndpoint,
+    LinkRole,
+    SecureConfig,
+    SecureCounters,
+    SecureTransport,
+)
 from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpCounters, UdpTransport
 
 __all__ = [
+    "LINK_OVERHEAD_BYTES",
     "MAX_DATAGRAM_BYTES",
     "MAX_POINTS_PER_CHUNK",
     "MAX_VIDEO_CHUNK_BYTES",
     "POSE_FRAME_BYTES",
+    "SECURE_OVERHEAD_BYTES",
     "WIRE_VERSION",
+    "DatagramEndpoint",
     "Heartbeat",
     "HoldReason",
     "ImpairmentModel",
     "InMemoryTransport",
+    "KeyRole",
     "LinkCounters",
     "LinkImpairment",
+    "LinkKey",
+    "LinkRole",
     "Message",
     "MessageType",
     "NetemConfig",
@@ -67,6 +84,9 @@ __all__ = [
     "RobotState",
     "Role",
     "SafetyLimits",
+    "SecureConfig",
+    "SecureCounters",
+    "SecureTransport",
     "Transport",
     "UdpConfig",
     "UdpCounters",
@@ -76,8 +96,12 @@ __all__ = [
     "VideoFrameAssembler",
     "decode",
     "encode",
+    "generate_key",
+    "load_key_file",
     "loopback_pair",
     "now_us",
+    "observer_key",
     "split_point_cloud",
     "split_video_frame",
+    "write_key_file",
 ]

@@ -242,8 +242,10 @@ class NetworkEmulator:
         self._out_model = ImpairmentModel(self.config.outgoing, origin_s)
         self._in_model = ImpairmentModel(self.config.incoming, origin_s)
         self._order = itertools.count()  # ties in due time keep sending order
-        self._out_heap: list[tuple[float, int, bytes]] = []
-        self._in_heap: list[tuple[float, int, bytes]] = []
+        # (due time, order, datagram, address): the destination of a send_to (None: the inner's own
+        # peer, a plain send) or the source an incoming datagram came from (None: the inner names none).
+        self._out_heap: list[tuple[float, int, bytes, tuple | None]] = []
+        self._in_heap: list[tuple[float, int, bytes, tuple | None]] = []
         self._out_cond = threading.Condition()
         self._in_cond = threading.Condition()
         self._closed = False
@@ -269,6 +271,13 @@ class NetworkEmulator:
 
     def send(self, data: bytes) -> None:
         """Queue data through the outgoing impairment; returns at once."""
+        self._queue_outgoing(data, None)
+
+    def send_to(self, data: bytes, address: tuple) -> None:
+        """Queue data for address through the outgoing impairment (the inner's `send_to` delivers it)."""
+        self._queue_outgoing(data, address)
+
+    def _queue_outgoing(self, data: bytes, address: tuple | None) -> None:
         with self._out_cond:
             if self._closed:
                 raise LinkError("send on a closed NetworkEmulator")
@@ -277,7 +286,7 @@ class NetworkEmulator:
                 raise error
             data = bytes(data)
             for due_s in self._out_model.admit(len(data), self._clock.now(), len(self._out_heap)):
-                heapq.heappush(self._out_heap, (due_s, next(self._order), data))
+                heapq.heappush(self._out_heap, (due_s, next(self._order), data, address))
             if self._threaded:
                 self._out_cond.notify()
             else:
@@ -298,21 +307,36 @@ class NetworkEmulator:
         """Hand every outgoing packet that is due to the inner transport (under _out_cond)."""
         counters, now_s = self._out_model.counters, self._clock.now()
         while self._out_heap and self._out_heap[0][0] <= now_s:
-            _, _, data = heapq.heappop(self._out_heap)
+            _, _, data, address = heapq.heappop(self._out_heap)
             try:
-                self.inner.send(data)
+                self._inner_send(data, address)
             except LinkError:
                 counters.errors += 1
                 raise
             counters.delivered += 1
             counters.bytes_delivered += len(data)
 
+    def _inner_send(self, data: bytes, address: tuple | None) -> None:
+        if address is None:
+            self.inner.send(data)
+        else:
+            self.inner.send_to(data, address)  # type: ignore[attr-defined]
+
+    def _inner_recv(self, timeout_s: float | None) -> tuple[bytes, tuple | None] | None:
+        """The inner's next datagram and its source (None where the inner transport names none)."""
+        recv_from = getattr(self.inner, "recv_from", None)
+        if recv_from is not None:
+            return recv_from(timeout_s)
+        data = self.inner.recv(timeout_s)
+        return None if data is None else (data, None)
+
     def _take_incoming(self) -> None:
         """Admit every packet the inner transport holds, at the clock's time (under _in_cond)."""
         now_s = self._clock.now()
-        while (data := self.inner.recv(0.0)) is not None:
+        while (got := self._inner_recv(0.0)) is not None:
+            data, source = got
             for due_s in self._in_model.admit(len(data), now_s, len(self._in_heap)):
-                heapq.heappush(self._in_heap, (due_s, next(self._order), data))
+                heapq.heappush(self._in_heap, (due_s, next(self._order), data, source))
 
     def _release_outgoing(self) -> None:
         counters = self._out_model.counters
@@ -325,10 +349,10 @@ class NetworkEmulator:
                 if wait_s > 0:
                     self._out_cond.wait(wait_s)
                     continue
-                _, _, data = heapq.heappop(self._out_heap)
+                _, _, data, address = heapq.heappop(self._out_heap)
                 # Sending under the lock keeps the inner transport's order the heap's order.
                 try:
-                    self.inner.send(data)
+                    self._inner_send(data, address)
                 except LinkError as exc:
                     counters.errors += 1
                     self._send_error = exc
@@ -339,7 +363,7 @@ class NetworkEmulator:
     def _pull_incoming(self) -> None:
         while not self._closed:
             try:
-                data = self.inner.recv(_INNER_POLL_S)
+                got = self._inner_recv(_INNER_POLL_S)
             except LinkError as exc:
                 with self._in_cond:
                     if not self._closed:
@@ -347,18 +371,19 @@ class NetworkEmulator:
                         self._recv_error = exc
                     self._in_cond.notify_all()
                 return
-            if data is None:
+            if got is None:
                 continue
+            data, source = got
             with self._in_cond:
                 for due_s in self._in_model.admit(len(data), self._clock.now(), len(self._in_heap)):
-                    heapq.heappush(self._in_heap, (due_s, next(self._order), data))
+                    heapq.heappush(self._in_heap, (due_s, next(self._order), data, source))
                 self._in_cond.notify_all()
 
-    def _pop_incoming(self) -> bytes:
-        _, _, data = heapq.heappop(self._in_heap)
+    def _pop_incoming(self) -> tuple[bytes, tuple | None]:
+        _, _, data, source = heapq.heappop(self._in_heap)
         self._in_model.counters.delivered += 1
         self._in_model.counters.bytes_delivered += len(data)
-        return data
+        return data, source
 
     def recv(self, timeout_s: float | None) -> bytes | None:
         """Return the next incoming packet that is due, or None after timeout_s.
@@ -367,6 +392,12 @@ class NetworkEmulator:
         timeout_s, the clock sleeps until then and it is returned; otherwise the clock sleeps timeout_s
         (none when it is None: nothing else can arrive while this caller waits) and None is returned.
         """
+        got = self.recv_from(timeout_s)
+        return None if got is None else got[0]
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, tuple | None] | None:
+        """Return the next incoming packet that is due and the address it came from (kept through the
+        delay queue; None if the inner transport names none), or None after timeout_s, as `recv`."""
         if not self._threaded:
             return self._recv_simulated(timeout_s)
         deadline_s = None if timeout_s is None else self._clock.now() + max(0.0, timeout_s)
@@ -389,7 +420,7 @@ class NetworkEmulator:
                     return None
                 self._in_cond.wait(min(waits) if waits else None)
 
-    def _recv_simulated(self, timeout_s: float | None) -> bytes | None:
+    def _recv_simulated(self, timeout_s: float | None) -> tuple[bytes, tuple | None] | None:
         clock = self._clock
         deadline_s = None if timeout_s is None else clock.now() + max(0.0, timeout_s)
         with self._in_cond:
@@ -433,27 +464,43 @@ class NetworkEmulator:
 
 
 class InMemoryTransport:
-    """One end of an in-process link made by `loopback_pair`: FIFO, no loss unless its queue is full."""
+    """One end of an in-process link made by `loopback_pair`: FIFO, no loss unless its queue is full.
+
+    Each end has a fixed pseudo-address, `address` (("in-memory", n)), which `recv_from` reports as the
+    source of what the other end sent, and which `send_to` takes: a datagram sent to any other address
+    goes nowhere (as UDP to a host that is not there). `inject` plays a third host on the path.
+    """
+
+    _addresses = itertools.count(1)
 
     def __init__(self, *, max_queued: int = 4096) -> None:
         if max_queued < 1:
             raise ConfigError(f"max_queued must be ≥ 1, got {max_queued}")
         self._max_queued = max_queued
-        self._queue: collections.deque[bytes] = collections.deque()
+        self._queue: collections.deque[tuple[bytes, tuple]] = collections.deque()
         self._cond = threading.Condition()
         self._closed = False
         self._peer: InMemoryTransport | None = None
+        self.address: tuple = ("in-memory", next(self._addresses))
+        """This end's pseudo-address: the source its datagrams carry to the other end."""
         self.datagrams_sent = 0
         self.datagrams_received = 0
         self.datagrams_dropped = 0
         """Arrived while this end's queue was full or it was closed (a full socket buffer drops too)."""
+        self.datagrams_unroutable = 0
+        """Sent with `send_to` to an address that is not the other end's."""
 
-    def _deliver(self, data: bytes) -> None:
+    @property
+    def local_address(self) -> tuple:
+        """This end's pseudo-address (what a socket's bound address is to `UdpTransport`)."""
+        return self.address
+
+    def _deliver(self, data: bytes, source: tuple) -> None:
         with self._cond:
             if self._closed or len(self._queue) >= self._max_queued:
                 self.datagrams_dropped += 1
                 return
-            self._queue.append(data)
+            self._queue.append((data, source))
             self._cond.notify()
 
     def send(self, data: bytes) -> None:
@@ -463,10 +510,30 @@ class InMemoryTransport:
         if self._peer is None:
             raise LinkError("InMemoryTransport has no peer: make pairs with loopback_pair()")
         self.datagrams_sent += 1
-        self._peer._deliver(bytes(data))
+        self._peer._deliver(bytes(data), self.address)
+
+    def send_to(self, data: bytes, address: tuple) -> None:
+        """Put data into the peer's queue if address is the peer's; otherwise it goes nowhere (counted)."""
+        if self._closed:
+            raise LinkError("send on a closed InMemoryTransport")
+        peer = self._peer
+        if peer is None or tuple(address) != peer.address:
+            self.datagrams_unroutable += 1
+            return
+        self.datagrams_sent += 1
+        peer._deliver(bytes(data), self.address)
+
+    def inject(self, data: bytes, source: tuple) -> None:
+        """Queue data at this end as if it came from source (a test's attacker or a third host)."""
+        self._deliver(bytes(data), tuple(source))
 
     def recv(self, timeout_s: float | None) -> bytes | None:
         """Return the oldest queued datagram, or None after timeout_s."""
+        got = self.recv_from(timeout_s)
+        return None if got is None else got[0]
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, tuple] | None:
+        """Return the oldest queued datagram and its source address, or None after timeout_s."""
         if timeout_s == 0 and not self._queue and not self._closed:
             return None  # a poll of an empty queue, every tick of a loop: no lock needed to see it empty
         with self._cond:

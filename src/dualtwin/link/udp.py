@@ -23,8 +23,8 @@ class UdpConfig:
     """Where a `UdpTransport` listens and where it sends.
 
     Without a remote, the transport replies to the address of the latest datagram it received (the
-    remote side's usual role: it learns the operator from the first pose frame). With a remote, it
-    sends there and, if `accept_only_remote`, ignores datagrams from anyone else.
+    remote side's role in --insecure mode: it learns the operator from the first pose frame). With a
+    remote, it sends there and, if `accept_only_remote`, ignores datagrams from anyone else.
     """
 
     bind_host: str = "127.0.0.1"
@@ -38,6 +38,9 @@ class UdpConfig:
     """Largest payload sent or accepted; 1472 fits a 1500-byte Ethernet MTU with IPv4 and UDP headers."""
     receive_buffer_bytes: int | None = None
     """SO_RCVBUF to ask for (None: the OS default)."""
+    learn_peer: bool = True
+    """Without a remote, `send` goes to the latest sender. False for a socket under a `SecureTransport`,
+    which names every destination itself (`send_to`) and binds its peer only once it authenticated."""
 
     def __post_init__(self) -> None:
         if not self.bind_host:
@@ -152,8 +155,33 @@ class UdpTransport:
             self._counters.datagrams_sent += 1
             self._counters.bytes_sent += len(data)
 
+    def send_to(self, data: bytes, address: tuple) -> None:
+        """Send one datagram to address (as recv_from reports addresses), whatever the peer is; LinkError
+        if it is too large or the OS fails. The peer `send` uses does not change."""
+        if self._closed:
+            raise LinkError("send on a closed UdpTransport")
+        if len(data) > self.config.max_datagram_bytes:
+            raise LinkError(
+                f"datagram of {len(data)} bytes exceeds max_datagram_bytes {self.config.max_datagram_bytes}"
+            )
+        try:
+            self._sock.sendto(data, address)
+        except (OSError, TypeError, ValueError) as exc:
+            raise LinkError(f"UDP send to {address!r} failed: {exc}") from exc
+        with self._lock:
+            self._counters.datagrams_sent += 1
+            self._counters.bytes_sent += len(data)
+
     def recv(self, timeout_s: float | None) -> bytes | None:
         """Return the next accepted datagram, or None when timeout_s passes (0: poll, None: block)."""
+        got = self.recv_from(timeout_s)
+        return None if got is None else got[0]
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, tuple] | None:
+        """Return the next accepted datagram and the address it came from, or None when timeout_s passes.
+
+        The same datagrams as `recv` (the same filter, the same peer learning): the two may be mixed.
+        """
         if self._closed:
             raise LinkError("recv on a closed UdpTransport")
         # A socket waits in real time: its timeouts are on the real clock.
@@ -186,10 +214,10 @@ class UdpTransport:
                     continue
                 self._counters.datagrams_received += 1
                 self._counters.bytes_received += len(data)
-            if self._remote is None and address != self._peer:
+            if self._remote is None and self.config.learn_peer and address != self._peer:
                 logger.info("UDP peer: %s:%d (replies go there)", address[0], address[1])
                 self._peer = address
-            return data
+            return data, address
 
     def close(self) -> None:
         """Close the socket; idempotent."""
