@@ -100,6 +100,43 @@ def doctor() -> None:
 
 
 @app.command()
+def keygen(
+    out: Annotated[Path, typer.Option("--out", help="Key file to write (mode 0600).", dir_okay=False)],
+    observer: Annotated[
+        bool,
+        typer.Option(
+            "--observer", help="Write the read-only observer key of the operator key given by --from."
+        ),
+    ] = False,
+    from_key: Annotated[
+        Path | None,
+        typer.Option("--from", help="The operator key file an observer key is derived from.", dir_okay=False),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace --out if it exists.")] = False,
+) -> None:
+    """Write a link key: the operator key both sides share, or (--observer) an observer's read-only key."""
+    from dualtwin.link.keys import generate_key, load_key_file, observer_key, write_key_file
+
+    if observer != (from_key is not None):
+        raise ConfigError(
+            "--observer and --from go together: `dualtwin keygen --observer --from OPERATOR_KEY`"
+        )
+    key = observer_key(load_key_file(from_key)) if from_key is not None else generate_key()
+    write_key_file(out, key, overwrite=force)
+    typer.echo(f"wrote {key.role.value} key {key.key_id.hex()} to {out} (mode 0600)")
+    if observer:
+        typer.echo(
+            f"give {out} to the observer (`--key {out}`): it reads the stream and cannot command; the remote "
+            "knows it from the operator key"
+        )
+    else:
+        typer.echo(
+            f"copy {out} to the operator and remote hosts over a secure channel (scp), keep it mode 0600, "
+            f"and run both with `--key {out}`"
+        )
+
+
+@app.command()
 def snapshot(
     out: Annotated[Path, typer.Option("--out", help="PNG file to write.")] = Path("snapshot.png"),
     scene: SceneOption = None,

@@ -37,6 +37,7 @@ from dualtwin.link.messages import (
 )
 from dualtwin.link.netem import (
     ImpairmentModel,
+    InMemoryNetwork,
     InMemoryTransport,
     LinkCounters,
     LinkImpairment,
@@ -67,6 +68,7 @@ __all__ = [
     "Heartbeat",
     "HoldReason",
     "ImpairmentModel",
+    "InMemoryNetwork",
     "InMemoryTransport",
     "KeyRole",
     "LinkCounters",

@@ -468,7 +468,8 @@ class InMemoryTransport:
 
     Each end has a fixed pseudo-address, `address` (("in-memory", n)), which `recv_from` reports as the
     source of what the other end sent, and which `send_to` takes: a datagram sent to any other address
-    goes nowhere (as UDP to a host that is not there). `inject` plays a third host on the path.
+    goes nowhere (as UDP to a host that is not there). An end of an `InMemoryNetwork` reaches every
+    other end of it by address instead. `inject` plays a host on the path that forges its source.
     """
 
     _addresses = itertools.count(1)
@@ -481,6 +482,7 @@ class InMemoryTransport:
         self._cond = threading.Condition()
         self._closed = False
         self._peer: InMemoryTransport | None = None
+        self._network: dict[tuple, InMemoryTransport] | None = None
         self.address: tuple = ("in-memory", next(self._addresses))
         """This end's pseudo-address: the source its datagrams carry to the other end."""
         self.datagrams_sent = 0
@@ -516,8 +518,12 @@ class InMemoryTransport:
         """Put data into the peer's queue if address is the peer's; otherwise it goes nowhere (counted)."""
         if self._closed:
             raise LinkError("send on a closed InMemoryTransport")
-        peer = self._peer
-        if peer is None or tuple(address) != peer.address:
+        address = tuple(address)
+        if self._network is not None:
+            peer = self._network.get(address)
+        else:
+            peer = self._peer if self._peer is not None and address == self._peer.address else None
+        if peer is None:
             self.datagrams_unroutable += 1
             return
         self.datagrams_sent += 1
@@ -561,6 +567,23 @@ class InMemoryTransport:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class InMemoryNetwork:
+    """In-memory ends that reach each other by address (`send_to`): an operator, a remote, an observer
+    and an attacker in one process. `send` needs a pair (`loopback_pair`); here every send names its
+    destination."""
+
+    def __init__(self, *, max_queued: int = 4096) -> None:
+        self._max_queued = max_queued
+        self._ends: dict[tuple, InMemoryTransport] = {}
+
+    def endpoint(self) -> InMemoryTransport:
+        """Return a new end on the network, with an address of its own."""
+        end = InMemoryTransport(max_queued=self._max_queued)
+        end._network = self._ends
+        self._ends[end.address] = end
+        return end
 
 
 def loopback_pair(*, max_queued: int = 4096) -> tuple[InMemoryTransport, InMemoryTransport]:

@@ -258,7 +258,9 @@ class SecureTransport:
         self._next_phase = 0
         self._timing: HandshakeTiming | None = None
         # Responder.
-        self._pending: Session | None = None
+        # The operator sessions of the newest Inits, unconfirmed: the initiator keeps as many Inits
+        # outstanding, and confirms whichever Response reached it first.
+        self._pending: collections.deque[Session] = collections.deque(maxlen=_MAX_OUTSTANDING_INITS)
         self._pending_observers: collections.OrderedDict[tuple, Session] = collections.OrderedDict()
         self._observers: collections.OrderedDict[tuple, Session] = collections.OrderedDict()
         self._newest_operator_init_us = -1
@@ -387,7 +389,8 @@ class SecureTransport:
             if self._closed:
                 return
             self._closed = True
-            self._session = self._previous = self._pending = None
+            self._session = self._previous = None
+            self._pending.clear()
             self._observers.clear()
             self._pending_observers.clear()
         self.inner.close()
@@ -419,8 +422,8 @@ class SecureTransport:
             logger.warning("link session from %s expired without a rekey", session.address)
             self._session = session = None
         if self.role is LinkRole.RESPONDER:
-            if self._pending is not None and now_s - self._pending.created_s >= config.pending_timeout_s:
-                self._pending = None
+            while self._pending and now_s - self._pending[0].created_s >= config.pending_timeout_s:
+                self._pending.popleft()
             for table, limit_s in (
                 (self._pending_observers, config.pending_timeout_s),
                 (self._observers, config.session_lifetime_s),
@@ -549,7 +552,7 @@ class SecureTransport:
             while len(self._pending_observers) > self.config.max_observers:
                 self._pending_observers.popitem(last=False)
         else:
-            self._pending = session  # a newer Init replaces an unconfirmed one
+            self._pending.append(session)  # the oldest unconfirmed one goes when there are too many
         t3_us = max(t2_us, round(self._clock.wall_time() * 1_000_000))
         response = Response(phase=init.phase, nonce=responder_nonce, init_received_us=t2_us, sent_us=t3_us)
         self._send_quietly(encode_response(response, data, entry[1]), address)
@@ -569,9 +572,10 @@ class SecureTransport:
             logger.info("observer session from %s", session.address)
             self._counters.handshakes_completed += 1
             return
-        self._pending = None
+        self._pending.clear()
         old = self._session
-        if old is not None and _address_key(old.address) != source:
+        moved = old is not None and _address_key(old.address) != source
+        if moved:
             logger.warning(
                 "operator session moved from %s to %s (a new session authenticated with the operator key)",
                 old.address,
@@ -580,6 +584,10 @@ class SecureTransport:
         elif old is None:
             logger.info("operator session from %s", session.address)
         self._install(session, now_s)
+        if moved:
+            self._previous = (
+                None  # the grace is for datagrams in flight across a rekey, not a second operator
+            )
 
     # --- receipt --------------------------------------------------------------------------------------
 
@@ -636,7 +644,7 @@ class SecureTransport:
             counters.rejected_replay += 1
             return None
         session.last_authenticated_s = now_s
-        if session is self._pending or self._pending_observers.get(source) is session:
+        if any(p is session for p in self._pending) or self._pending_observers.get(source) is session:
             self._confirm(session, source, now_s)
         if session.observer and self.role is LinkRole.RESPONDER:
             if kind is DatagramKind.DATA:
@@ -656,7 +664,7 @@ class SecureTransport:
             bound = [
                 s
                 for s in (
-                    self._pending,
+                    *reversed(self._pending),
                     self._session,
                     self._previous,
                     self._observers.get(source),
