@@ -13,6 +13,7 @@ from dualtwin.config import from_dict
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.link import (
     ImpairmentModel,
+    InMemoryNetwork,
     InMemoryTransport,
     LinkImpairment,
     NetemConfig,
@@ -430,3 +431,36 @@ def test_scheduled_outage_drops_everything_inside_its_window_only():
     assert model.counters.dropped_outage == 10 and model.counters.dropped == 10
     with pytest.raises(ConfigError, match="outages_s"):
         LinkImpairment(outages_s=((2.0, 1.0),))
+
+
+def test_the_emulator_keeps_each_datagrams_source_and_destination_through_its_delay_queue():
+    clock = SimulatedClock()
+    net = InMemoryNetwork()
+    here, there, elsewhere = net.endpoint(), net.endpoint(), net.endpoint()
+    config = NetemConfig(outgoing=LinkImpairment(delay_ms=10.0), incoming=LinkImpairment(delay_ms=5.0))
+    emulator = NetworkEmulator(here, config, clock)
+    emulator.send_to(b"to there", there.address)
+    emulator.send_to(b"to elsewhere", elsewhere.address)
+    assert there.recv_from(0) is None
+    clock.advance(0.01)
+    emulator.pump()
+    assert there.recv_from(0) == (b"to there", here.address)
+    assert elsewhere.recv_from(0) == (b"to elsewhere", here.address)
+    there.send_to(b"from there", here.address)
+    elsewhere.send_to(b"from elsewhere", here.address)
+    assert emulator.recv_from(1.0) == (b"from there", there.address)
+    assert clock.now() == pytest.approx(0.015)
+    assert emulator.recv(0) == b"from elsewhere"
+
+
+def test_an_in_memory_end_routes_send_to_only_to_its_peer_and_injects_a_forged_source():
+    a, b = loopback_pair()
+    a.send_to(b"to b", b.address)
+    a.send_to(b"to nowhere", ("in-memory", -1))
+    assert b.recv_from(0) == (b"to b", a.address)
+    assert b.recv_from(0) is None
+    assert a.datagrams_unroutable == 1
+    b.inject(b"forged", ("10.0.0.1", 5000))
+    assert b.recv_from(0) == (b"forged", ("10.0.0.1", 5000))
+    a.send(b"plain")
+    assert b.recv(0) == b"plain"

@@ -131,3 +131,32 @@ def test_messages_cross_the_socket_and_fuzzed_datagrams_only_raise_link_error(se
         except LinkError:
             outcomes["rejected"] += 1
     assert sum(outcomes.values()) == sent
+
+
+def test_send_to_and_recv_from_name_the_addresses_and_leave_the_peer_alone(server, client):
+    other = UdpTransport(UdpConfig())
+    try:
+        other.send_to(b"to the server", server.local_address)
+        data, source = server.recv_from(timeout_s=1.0)
+        assert (data, source[:2]) == (b"to the server", other.local_address)
+        server.send_to(b"back", source)
+        assert other.recv(timeout_s=1.0) == b"back"
+        assert client.peer_address == server.local_address  # send_to did not move the client's peer
+        client.send_to(b"via send_to", server.local_address)
+        assert server.recv(timeout_s=1.0) == b"via send_to"
+    finally:
+        other.close()
+
+
+def test_a_socket_that_does_not_learn_its_peer_keeps_none(client):
+    with UdpTransport(UdpConfig(learn_peer=False)) as quiet:
+        client.send_to(b"x", quiet.local_address)
+        assert quiet.recv_from(timeout_s=1.0)[0] == b"x"
+        assert quiet.peer_address is None
+
+
+def test_send_to_an_unusable_address_raises_link_error(server):
+    with pytest.raises(LinkError, match="failed"):
+        server.send_to(b"x", ("not an address", "port"))
+    with pytest.raises(LinkError, match="exceeds"):
+        server.send_to(bytes(2000), ("127.0.0.1", 9))
