@@ -285,7 +285,7 @@ def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
     scene.write_text("[physical]\nbase_offset_m = [0.003, 0.0, 0.0]\n")
     remote = subprocess.Popen(
         [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", "--duration", "120"]
-        + ["--json", str(out), "--log", str(tmp_path / "remote.npz"), "--scene", str(scene)],
+        + ["--json", str(out), "--log", str(tmp_path / "remote.npz"), "--scene", str(scene), "--insecure"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -297,7 +297,7 @@ def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
             before.append(line)
         # It says what it enforces, and that its link is not authenticated, before it listens.
         assert any("the remote enforces" in b for b in before) and any("geofence" in b for b in before)
-        assert any("does not authenticate" in b for b in before)
+        assert any("--insecure: the link is not authenticated" in b for b in before)
         time.sleep(1.0)  # let the servo loop run
         remote.send_signal(signal.SIGTERM)
         output = remote.communicate(timeout=60)[0]
@@ -349,7 +349,7 @@ def test_the_deadman_flag_is_explained_and_bad_forms_are_refused_naming_the_vali
     result = runner.invoke(app, ["demo", "--deadman", "pedal", "--duration", "2"])
     assert result.exit_code == 2 and "touch:clutch" in result.output and "evdev:" in result.output
     result = runner.invoke(
-        app, ["operator", "--remote", "127.0.0.1:47000", "--deadman", "evdev:/nonexistent"]
+        app, ["operator", "--remote", "127.0.0.1:47000", "--deadman", "evdev:/nonexistent", "--insecure"]
     )
     assert result.exit_code == 2 and "/nonexistent" in result.output
 
@@ -384,3 +384,69 @@ def test_a_demo_whose_robot_a_fatal_fault_stopped_writes_its_summary_and_exits_3
     assert result.exit_code == 3, result.output
     assert "fatal fault" in result.output and "non-finite" in result.output
     assert json.loads(out.read_text())["fault"] == "RMPflow returned a non-finite joint target"
+
+
+def test_operator_and_remote_refuse_to_start_without_a_key_or_insecure_and_say_how():
+    for args in (["operator", "--remote", "127.0.0.1:47000"], ["remote", "--duration", "1"]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        assert "dualtwin keygen --out" in result.output and "--insecure" in result.output, result.output
+    result = runner.invoke(app, ["remote", "--duration", "1", "--key", "k", "--insecure"])
+    assert result.exit_code == 2 and "contradict" in result.output
+
+
+def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(tmp_path):
+    import socket
+
+    key, other = tmp_path / "link.key", tmp_path / "other.key"
+    for path in (key, other):
+        result = runner.invoke(app, ["keygen", "--out", str(path)])
+        assert result.exit_code == 0, result.output
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    remote_json = tmp_path / "remote.json"
+    remote = subprocess.Popen(
+        [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", "--duration", "60"]
+        + ["--key", str(key), "--json", str(remote_json)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        before = []
+        while "listening on 127.0.0.1:" not in (line := remote.stdout.readline()):
+            assert line, "".join(before)
+            before.append(line)
+        assert any("authenticated and encrypted with key" in b for b in before), before
+        operator = [sys.executable, "-m", "dualtwin", "operator", "--remote", f"127.0.0.1:{port}"]
+        # First an operator with another key: refused at the handshake, it moves nothing.
+        stranger = subprocess.run(
+            [*operator, "--key", str(other), "--duration", "2", "--json", str(tmp_path / "stranger.json")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert stranger.returncode == 0, stranger.stdout + stranger.stderr
+        refused = json.loads((tmp_path / "stranger.json").read_text())
+        assert refused["link_security"]["handshakes_completed"] == 0
+        assert refused["stats"]["robot_states_received"] == 0
+        # Then the operator with the key: it drives.
+        driver = subprocess.run(
+            [*operator, "--key", str(key), "--duration", "3", "--json", str(tmp_path / "operator.json")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert driver.returncode == 0, driver.stdout + driver.stderr
+        remote.send_signal(__import__("signal").SIGTERM)
+        remote.communicate(timeout=60)
+    finally:
+        remote.kill()
+    op = json.loads((tmp_path / "operator.json").read_text())
+    rem = json.loads(remote_json.read_text())
+    assert op["link_security"]["handshakes_completed"] >= 1 and op["stats"]["robot_states_received"] > 50
+    assert rem["stats"]["pose_frames_applied"] > 50
+    assert rem["link_security"]["handshakes_refused"] >= 1  # the stranger's Inits
+    # Every message on the wire was sealed: what the operator's socket sent is its messages plus 13 B each.
+    assert op["link_sent"]["bytes"] >= op["stats"]["bytes_sent"] + 13 * op["link_security"]["sealed"]

@@ -312,21 +312,55 @@ Insecure = Annotated[
     bool,
     typer.Option(
         "--insecure",
-        help="Accept a peer this side cannot authenticate. The link has no authentication yet, so today "
-        "every peer is accepted with or without this flag (and a warning says so); once it has, only "
-        "this flag lets an unauthenticated peer in.",
+        help="Run the link unauthenticated and unencrypted: any sender that reaches the port can command "
+        "the robot, and anyone on the path reads the stream. Only on a network you control, for tests; "
+        "each side that uses it says so as it starts.",
+    ),
+]
+KeyOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--key",
+        help="The link's pre-shared key file (make one with `dualtwin keygen --out FILE`; the same file on "
+        "both machines, mode 0600). Every datagram is then authenticated and encrypted, and the remote "
+        "serves only the operator that holds the key.",
+        show_default=False,
     ),
 ]
 
 
-def _warn_unauthenticated(side: str, insecure: bool) -> None:
-    """Say, on every start, that the link does not authenticate its peer yet."""
-    flag = "" if insecure else " (--insecure will be needed for this once the link authenticates)"
-    typer.secho(
-        f"warning: {side}: the link does not authenticate its peer, any sender that reaches the port is "
-        f"accepted{flag}",
-        fg=typer.colors.YELLOW,
-        err=True,
+def _link_security(side: str, key: Path | None, insecure: bool, ephemeral: bool = False):
+    """Return the side's LinkSecurity from --key / --insecure; refuse neither (and both) with what to do.
+
+    With `ephemeral` (the demo, whose two processes are both here), no flag means a key made for the run.
+    """
+    from dualtwin.link.keys import load_key_file
+    from dualtwin.sides.runner import INSECURE, LinkSecurity
+
+    if key is not None and insecure:
+        raise ConfigError("--key and --insecure contradict each other: give one")
+    if key is not None:
+        security = LinkSecurity(key=load_key_file(key))
+        typer.echo(
+            f"{side}: the link is authenticated and encrypted with key {security.key.key_id.hex()} ({key})"
+        )
+        return security
+    if insecure:
+        typer.secho(
+            f"warning: {side}: --insecure: the link is not authenticated nor encrypted; any sender that "
+            "reaches the port can command the robot, and the stream can be read on the way",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
+        return INSECURE
+    if ephemeral:
+        from dualtwin.experiments.demo import ephemeral_security
+
+        return ephemeral_security()
+    raise ConfigError(
+        f"{side}: the link needs a key: make one with `dualtwin keygen --out link.key`, put the same file "
+        "on both machines (mode 0600) and give --key link.key to `operator` and `remote`; or --insecure "
+        "for an unauthenticated link on a network you control"
     )
 
 
@@ -489,6 +523,7 @@ def demo(
     ] = True,
     deadman: DeadmanOption = None,
     geofence: GeofenceOption = None,
+    key: KeyOption = None,
     insecure: Insecure = False,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
@@ -525,6 +560,7 @@ def demo(
         robot=SimulatedUR3Config(),
         physical=_load_physical(scene, seed),
         link=_link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed),
+        security=_link_security("demo", key, insecure, ephemeral=True),
         speed_m_s=speed_mm_s / 1000,
         duration_s=duration_s,
         device=device,
@@ -549,7 +585,12 @@ def demo(
     )
     typer.echo(f"the remote enforces a {config.remote.safety.describe().splitlines()[0]}")
     if not lockstep:
-        _warn_unauthenticated("demo (both sides on 127.0.0.1)", insecure)
+        how = "an ephemeral key" if key is None else f"the key {key}"
+        typer.echo(
+            "the link is authenticated and encrypted with " + how
+            if config.security.authenticated
+            else "the link is NOT authenticated (--insecure)"
+        )
     run = run_lockstep if lockstep else run_demo
     with stop_on_signals() as stop:
         summary, ink = run(config, report=None if headless else typer.echo, stop=stop)
@@ -593,6 +634,7 @@ def operator(
     log_out: LogOut = None,
     scene: SceneOption = None,
     deadman: DeadmanOption = None,
+    key: KeyOption = None,
     insecure: Insecure = False,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
@@ -622,14 +664,22 @@ def operator(
         raise ConfigError(f"--device {device} has no end of its own: give --duration SECONDS")
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
-    _warn_unauthenticated("operator side", insecure)
+    security = _link_security("operator side", key, insecure)
     typer.echo(
         f"operator side ({device}, deadman {config.deadman.to_text()}) → {host}:{port}, "
         f"running {duration:.1f} s"
     )
     with stop_on_signals() as stop:
         report = run_operator(
-            config, factory, udp, link, duration, typer.echo, record_stylus=record_stylus, stop=stop
+            config,
+            factory,
+            udp,
+            link,
+            security,
+            duration,
+            typer.echo,
+            record_stylus=record_stylus,
+            stop=stop,
         )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
@@ -672,6 +722,7 @@ def remote(
     ] = "auto",
     perception_rate_hz: PerceptionRate = 15.0,
     geofence: GeofenceOption = None,
+    key: KeyOption = None,
     insecure: Insecure = False,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
@@ -696,8 +747,8 @@ def remote(
     perception = _camera_perception(camera, scene_config, perception_rate_hz)
     remote_config = RemoteConfig(scene=scene_config, safety=_safety(scene, geofence))
     _print_safety(remote_config.safety)
-    _warn_unauthenticated("remote side", insecure)
-    if not host.startswith("127.") and host != "localhost":
+    security = _link_security("remote side", key, insecure)
+    if not security.authenticated and not host.startswith("127.") and host != "localhost":
         typer.secho(
             f"warning: listening on {host}, beyond this machine, with no authentication: any host that "
             "reaches it can command the robot. Use it only on a network you control.",
@@ -714,6 +765,7 @@ def remote(
             SimulatedUR3Config(),
             UdpConfig(bind_host=host, bind_port=port),
             link,
+            security,
             duration_s,
             stop=stop,
             ready=listening,

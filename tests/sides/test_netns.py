@@ -94,6 +94,9 @@ def test_two_machines_with_the_emulator_at_both_ends_follow_alike_across_a_veth_
 
 def _assert_robot_follows_across_the_veth(ns_remote, ns_operator, tmp_path, emulator):
     dualtwin = [sys.executable, "-m", "dualtwin"]
+    key = tmp_path / "link.key"
+    subprocess.run([*dualtwin, "keygen", "--out", str(key)], check=True, capture_output=True, timeout=60)
+    emulator = [*emulator, "--key", str(key)]  # both sides, as two machines would run them
     remote = subprocess.Popen(
         [
             "ip",

@@ -24,7 +24,7 @@ from dualtwin.robot.simulated import SimulatedUR3Config
 from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.sides.remote import RemoteConfig
-from dualtwin.sides.runner import LinkOptions, run_remote, with_physical_truth
+from dualtwin.sides.runner import INSECURE, LinkOptions, run_remote, with_physical_truth
 from dualtwin.sim.variant import PhysicalVariant
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -57,6 +57,7 @@ def test_poses_move_the_robot_process_and_the_run_ends_with_the_arm_stopped_on_p
                     SimulatedUR3Config(),
                     UdpConfig(),
                     LinkOptions(),
+                    INSECURE,  # this test's poses are plain datagrams from a bare socket
                     4.0,
                     ready=on_ready,
                     robot_process=robot.name,
@@ -95,11 +96,11 @@ REMOTE = """
     from dualtwin.link.udp import UdpConfig
     from dualtwin.robot.simulated import SimulatedUR3Config
     from dualtwin.sides.remote import RemoteConfig
-    from dualtwin.sides.runner import LinkOptions, run_remote
+    from dualtwin.sides.runner import INSECURE, LinkOptions, run_remote
 
     if __name__ == "__main__":
         run_remote(
-            RemoteConfig(), SimulatedUR3Config(), UdpConfig(), LinkOptions(), 60.0,
+            RemoteConfig(), SimulatedUR3Config(), UdpConfig(), LinkOptions(), INSECURE, 60.0,
             ready=lambda address: print(address[0], address[1], flush=True),
             robot_process=sys.argv[1],
         )
@@ -157,7 +158,7 @@ def test_the_remote_process_sigkilled_mid_motion_the_robot_process_stops_the_arm
 
 
 def test_perception_or_a_physical_variant_with_a_robot_process_is_a_config_error():
-    args = (RemoteConfig(), SimulatedUR3Config(), UdpConfig(), LinkOptions(), 1.0)
+    args = (RemoteConfig(), SimulatedUR3Config(), UdpConfig(), LinkOptions(), INSECURE, 1.0)
     with pytest.raises(ConfigError, match="perception with the robot in its own process"):
         run_remote(*args, perception=PerceptionOptions(), robot_process="dualtwin_unused")
     with pytest.raises(ConfigError, match=r"RobotProcessConfig\(physical=\.\.\.\)"):

@@ -24,13 +24,20 @@ from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
-from dualtwin.sides.runner import LinkOptions, run_operator, run_remote
+from dualtwin.sides.runner import LinkOptions, LinkSecurity, run_operator, run_remote
 from dualtwin.sim.variant import PhysicalVariant
 
 START_TIMEOUT_S = 120.0  # building the worlds and loading the RMPflow kernel; the first run compiles it
 STOP_POLL_S = 0.1  # how often the parent looks at its stop flag while it waits for the sides
 
 logger = logging.getLogger(__name__)
+
+
+def ephemeral_security() -> LinkSecurity:
+    """A fresh key for one demo's two processes: it lives in their memory only, never on disk."""
+    from dualtwin.link.keys import generate_key
+
+    return LinkSecurity(key=generate_key())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +49,8 @@ class DemoConfig:
     robot: SimulatedUR3Config = field(default_factory=SimulatedUR3Config)
     physical: PhysicalVariant = field(default_factory=PhysicalVariant)  # the robot's world (scene: remote's)
     link: LinkOptions = field(default_factory=LinkOptions)
+    # The demo's link is authenticated like any other, with a key made for the run (`--insecure`: none).
+    security: LinkSecurity = field(default_factory=ephemeral_security)
     speed_m_s: float = 0.02
     duration_s: float | None = None  # None: the whole scripted spiral (or recording)
     device: str = "spiral"  # spiral, touch or replay:FILE
@@ -73,6 +82,7 @@ def _remote_process(config: DemoConfig, cores: tuple[int, ...] | None, duration_
             config.robot,
             UdpConfig(),
             LinkOptions(),
+            config.security,
             duration_s,
             stop=stop,
             ready=lambda address: out.put(("ready", address)),
@@ -103,6 +113,7 @@ def _operator_process(
             factory,
             udp,
             config.link,
+            config.security,
             duration_s,
             progress=lambda line: out.put(("progress", line)),
             record_stylus=config.record_stylus,

@@ -94,6 +94,7 @@ def _remote_on_robot_process(config: DemoConfig, robot_name: str, duration_s: fl
             config.robot,
             UdpConfig(),
             runner.LinkOptions(),
+            config.security,
             duration_s,
             stop=stop,
             ready=lambda address: out.put(("ready", address)),

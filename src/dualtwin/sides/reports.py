@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualtwin.link.netem import LinkCounters, NetworkEmulator
+from dualtwin.link.secure import SecureTransport
 from dualtwin.link.transport import Transport
 from dualtwin.perception.live_process import PerceptionReport
 from dualtwin.sides.operator import OperatorSide, OperatorStats
@@ -31,13 +32,54 @@ class NetemCounters:
     @classmethod
     def of(cls, transport: Transport) -> NetemCounters | None:
         """Return a snapshot of the transport's emulator counters; None when the link was not emulated."""
-        if not isinstance(transport, NetworkEmulator):
-            return None
+        while not isinstance(transport, NetworkEmulator):  # under the secure layer, if there is one
+            transport = getattr(transport, "inner", None)  # type: ignore[assignment]
+            if transport is None:
+                return None
         return cls(outgoing=transport.outgoing_counters, incoming=transport.incoming_counters)
 
     def to_json(self) -> dict:
         """Return the counters as the `netem` object of a side's `--json`."""
         return {"outgoing": dataclasses.asdict(self.outgoing), "incoming": dataclasses.asdict(self.incoming)}
+
+
+def _stack(transport: Transport):
+    """Yield the transport and each one it wraps (secure layer → emulator → socket), outermost first."""
+    while transport is not None:
+        yield transport
+        transport = getattr(transport, "inner", None)  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkSent:
+    """What a side handed to the network, as the network sees it: sealed datagrams, handshakes and
+    heartbeats included, counted where they leave the side (before the emulator's losses)."""
+
+    datagrams: int
+    bytes: int
+    """UDP payload bytes."""
+
+    @classmethod
+    def of(cls, transport: Transport) -> LinkSent | None:
+        """Count at the bottom of the stack: the emulator's offered packets, else the socket's sent ones."""
+        for layer in _stack(transport):
+            if isinstance(layer, NetworkEmulator):
+                counters = layer.outgoing_counters
+                return cls(datagrams=counters.offered, bytes=counters.bytes_offered)
+        for layer in _stack(transport):
+            udp_counters = getattr(layer, "counters", None)
+            if hasattr(udp_counters, "bytes_sent") and hasattr(udp_counters, "datagrams_sent"):
+                return cls(datagrams=udp_counters.datagrams_sent, bytes=udp_counters.bytes_sent)
+        return None
+
+
+def link_security_counters(transport: Transport) -> dict | None:
+    """Return the secure layer's counters (what it sealed, opened, refused) as a dict; None when the
+    link is not secured (--insecure, or an in-memory test link)."""
+    for layer in _stack(transport):
+        if isinstance(layer, SecureTransport):
+            return dataclasses.asdict(layer.counters)
+    return None
 
 
 @dataclass(kw_only=True)
@@ -55,6 +97,8 @@ class OperatorReport:
     # DT1's tip with its pen at rest (the nominal TCP), comparable with a tip computed from a robot's
     # joints, which cannot see the held pen give when it presses.
     dt1_rest_tip_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    link_sent: LinkSent | None = None  # None: a link that counts nothing (an in-memory test link)
+    link_security: dict | None = None  # the secure layer's counters; None: an unauthenticated link
 
     def to_json(self) -> dict:
         """Return the report as `dualtwin operator --json` writes it (arrays are in `log_arrays`)."""
@@ -65,6 +109,8 @@ class OperatorReport:
             "latency_p50_ms": self.latency_p50_ms,
             "latency_p99_ms": self.latency_p99_ms,
             "netem": None if self.netem is None else self.netem.to_json(),
+            "link_sent": None if self.link_sent is None else dataclasses.asdict(self.link_sent),
+            "link_security": self.link_security,
         }
 
     def log_arrays(self) -> dict[str, np.ndarray]:
@@ -93,6 +139,8 @@ class RemoteReport:
     # `time_s`/`physical_tip_m` are the simulated world's own record of its true tip.
     tick_time_s: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     measured_tip_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    link_sent: LinkSent | None = None
+    link_security: dict | None = None  # the secure layer's counters; None: an unauthenticated link
 
     def to_json(self) -> dict:
         """Return the report as `dualtwin remote --json` writes it (arrays are in `log_arrays`)."""
@@ -105,6 +153,8 @@ class RemoteReport:
             "pose_to_servo_p99_ms": self.pose_to_servo_p99_ms,
             "netem": None if self.netem is None else self.netem.to_json(),
             "perception": None if self.perception is None else self.perception.to_json(),
+            "link_sent": None if self.link_sent is None else dataclasses.asdict(self.link_sent),
+            "link_security": self.link_security,
         }
 
     def log_arrays(self) -> dict[str, np.ndarray]:
@@ -135,6 +185,8 @@ def operator_report(side: OperatorSide, transport: Transport, elapsed_s: float) 
         dt1_tip_m=side.log_dt1_tip_m[:n].copy(),
         netem=NetemCounters.of(transport),
         dt1_rest_tip_m=side.log_dt1_rest_tip_m[:n].copy(),
+        link_sent=LinkSent.of(transport),
+        link_security=link_security_counters(transport),
     )
 
 
@@ -177,4 +229,6 @@ def remote_report(
         ink_xy_m=np.array(ink_xy_m, dtype=float),
         tick_time_s=np.zeros(0) if tick_time_s is None else np.array(tick_time_s, dtype=float),
         measured_tip_m=np.zeros((0, 3)) if measured_tip_m is None else np.array(measured_tip_m, dtype=float),
+        link_sent=LinkSent.of(transport),
+        link_security=link_security_counters(transport),
     )

@@ -12,6 +12,7 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sides.reports import OperatorReport, RemoteReport, operator_report, remote_report
 from dualtwin.sim.variant import PhysicalVariant
 from dualtwin.sim.world import PhysicalWorld
+
+if TYPE_CHECKING:
+    from dualtwin.link.keys import LinkKey
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,11 +83,71 @@ class LinkOptions:
         return NetemConfig(outgoing=one_way(self.seed), incoming=one_way(self.seed + 1))
 
 
-def open_transport(udp: UdpConfig, link: LinkOptions) -> Transport:
-    """Return the UDP transport, wrapped in the emulator when the link options impair it."""
-    transport: Transport = UdpTransport(udp)
+@dataclass(frozen=True, kw_only=True)
+class LinkSecurity:
+    """How a side's end of the link is secured: a pre-shared key, or, only when asked, not at all.
+
+    With a key, the side's datagrams are sealed (authenticated and encrypted) by link/secure.py's
+    `SecureTransport`, and it accepts only its authenticated peer's. Without one (`insecure=True`, the
+    CLI's `--insecure`), plain datagrams go both ways and any sender that reaches the port is accepted.
+    Exactly one of the two must be chosen: there is no default, so that no caller is insecure by omission.
+    """
+
+    key: LinkKey | None = None
+    insecure: bool = False
+
+    def __post_init__(self) -> None:
+        if (self.key is None) != self.insecure:
+            raise ConfigError(
+                "link security: give a key (LinkSecurity(key=load_key_file(PATH)); make one with "
+                "`dualtwin keygen --out PATH`) or insecure=True for an unauthenticated link, not "
+                + ("both" if self.insecure else "neither")
+            )
+
+    @property
+    def authenticated(self) -> bool:
+        """Whether the link authenticates its peer (a key was given)."""
+        return self.key is not None
+
+
+INSECURE = LinkSecurity(insecure=True)
+"""An unauthenticated link: for tests on one host, and for `--insecure`."""
+
+
+def open_transport(
+    udp: UdpConfig, link: LinkOptions, security: LinkSecurity, *, initiator: bool | None = None
+) -> Transport:
+    """Return the side's transport: UDP, in the emulator when the link options impair it, sealed by the
+    secure layer when the security has a key (the emulator then impairs sealed datagrams, as a network
+    would). The operator initiates the handshake (udp has a remote); the remote side responds."""
+    udp_transport = UdpTransport(udp)
     netem = link.netem()
-    return NetworkEmulator(transport, netem) if netem is not None else transport
+    transport: Transport = NetworkEmulator(udp_transport, netem) if netem is not None else udp_transport
+    if security.key is None:
+        return transport
+    from dualtwin.link.secure import LinkRole, SecureTransport
+
+    is_initiator = udp.remote_host is not None if initiator is None else initiator
+    try:
+        return SecureTransport(
+            transport,  # type: ignore[arg-type]  (UdpTransport and NetworkEmulator are DatagramEndpoints)
+            security.key,
+            LinkRole.INITIATOR if is_initiator else LinkRole.RESPONDER,
+            peer=udp_transport.peer_address if is_initiator else None,
+        )
+    except BaseException:
+        transport.close()
+        raise
+
+
+def udp_of(transport: Transport) -> UdpTransport | None:
+    """Return the UdpTransport at the bottom of a stack of wrappers (emulator, secure layer), or None."""
+    while not isinstance(transport, UdpTransport):
+        inner = getattr(transport, "inner", None)
+        if inner is None:
+            return None
+        transport = inner
+    return transport
 
 
 def run_operator(
@@ -91,6 +155,7 @@ def run_operator(
     device_factory: Callable,
     udp: UdpConfig,
     link: LinkOptions,
+    security: LinkSecurity,
     duration_s: float,
     progress: Callable[[str], None] | None = None,
     record_stylus: str | Path | None = None,
@@ -105,7 +170,7 @@ def run_operator(
     """
     if duration_s <= 0:
         raise ConfigError(f"duration must be positive, got {duration_s} s")
-    with open_transport(udp, link) as transport, HapticChannel.create() as channel:
+    with open_transport(udp, link, security) as transport, HapticChannel.create() as channel:
         # DT1 (and its first compile) is built before the device starts, so a scripted or replayed
         # stylus, whose time starts at connect(), is not already seconds into its motion at calibration.
         side = OperatorSide(config, transport, channel)
@@ -145,6 +210,7 @@ def run_remote(
     robot_config: SimulatedUR3Config,
     udp: UdpConfig,
     link: LinkOptions,
+    security: LinkSecurity,
     duration_s: float,
     stop=None,
     ready: Callable[[tuple[str, int]], None] | None = None,
@@ -169,10 +235,10 @@ def run_remote(
     """
     if robot_process is not None:
         return _run_remote_on_robot_process(
-            config, udp, link, duration_s, stop, ready, perception, physical, robot_process
+            config, udp, link, security, duration_s, stop, ready, perception, physical, robot_process
         )
     with contextlib.ExitStack() as resources:
-        transport = resources.enter_context(open_transport(udp, link))
+        transport = resources.enter_context(open_transport(udp, link, security))
         world = PhysicalWorld(config.scene, physical)
         world.reserve_tip_record(duration_s)
         robot = resources.enter_context(SimulatedUR3(robot_config, world))
@@ -201,6 +267,7 @@ def _run_remote_on_robot_process(
     config: RemoteConfig,
     udp: UdpConfig,
     link: LinkOptions,
+    security: LinkSecurity,
     duration_s: float,
     stop,
     ready: Callable[[tuple[str, int]], None] | None,
@@ -221,7 +288,7 @@ def _run_remote_on_robot_process(
             "RobotProcessConfig(physical=...), and physical=None here"
         )
     with contextlib.ExitStack() as resources:
-        transport = resources.enter_context(open_transport(udp, link))
+        transport = resources.enter_context(open_transport(udp, link, security))
         robot = resources.enter_context(ShmRobotDriver(robot_process))
         side = RemoteSide(config, transport, robot)
         side.start()
@@ -279,8 +346,9 @@ def _run_remote_side(
         side.watch_perception()
 
     if ready is not None:
-        inner = transport.inner if isinstance(transport, NetworkEmulator) else transport
-        ready(inner.local_address)
+        udp = udp_of(transport)
+        assert udp is not None, "the remote side runs on UDP"
+        ready(udp.local_address)
     t0 = side.clock.now()
     side.run(duration_s, stop=stop, on_tick=record)
     return build_remote_report(side, transport, side.clock.now() - t0, log, world)
