@@ -506,11 +506,12 @@ class SecureTransport:
     # --- the responder's handshake ----------------------------------------------------------------
 
     def _on_init(self, data: bytes, address: tuple, source: tuple, now_s: float) -> None:
-        if not self._buckets.take(source, now_s):
-            self._counters.handshakes_rate_limited += 1
-            return
         if len(data) != INIT_BYTES:
             self._counters.rejected_malformed += 1
+            return
+        # Before any cryptography or state: a flood of Inits costs a bucket look-up each.
+        if not self._buckets.take(source, now_s):
+            self._counters.handshakes_rate_limited += 1
             return
         entry = self._keys_by_id.get(init_key_id(data))
         init = None if entry is None else verify_init(data, entry[1])
@@ -661,17 +662,10 @@ class SecureTransport:
         if self.role is LinkRole.INITIATOR:
             bound = [s for s in (self._session, self._previous) if s is not None]
         else:
-            bound = [
-                s
-                for s in (
-                    *reversed(self._pending),
-                    self._session,
-                    self._previous,
-                    self._observers.get(source),
-                    self._pending_observers.get(source),
-                )
-                if s is not None and _address_key(s.address) == source
-            ]
+            bound = [s for s in (*reversed(self._pending), self._session, self._previous) if s is not None]
+            if self._observers or self._pending_observers:
+                bound += [s for s in (self._observers.get(source), self._pending_observers.get(source)) if s]
+            bound = [s for s in bound if s.source == source]
         if not bound:
             return None
         return [s for s in bound if s.phase == phase]

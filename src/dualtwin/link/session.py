@@ -4,8 +4,9 @@ Sealed datagram (DATA, or CONFIRM with an empty plaintext), 13 bytes more than i
 
     0       first byte (handshake.first_byte: LINK_MAGIC, kind, key phase)
     1-4     counter, u32 little-endian: the low 32 bits of the sender's 64-bit packet index
-    5..n-9  ciphertext, as long as the plaintext: ChaCha20 under the direction's cipher key, nonce =
-            the 64-bit index (each index is sealed once per key, so a keystream is never reused)
+    5..n-9  ciphertext, as long as the plaintext: ChaCha20 (RFC 8439) under the direction's cipher
+            key, nonce = the 64-bit index as u64 ‖ 4 zero bytes, block counter from 1 (each index is
+            sealed once per key, so a keystream is never reused)
     n-8..   tag: HMAC-SHA256(direction's MAC key, index as u64 ‖ bytes 0..n-9), its first 8 bytes
 
 Encrypt-then-MAC: the receiver checks the tag (constant time) over the ciphertext before it decrypts or
@@ -24,7 +25,7 @@ from __future__ import annotations
 import hmac
 import struct
 
-from cryptography.hazmat.primitives.ciphers import Cipher, algorithms
+from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 from dualtwin.link.handshake import DatagramKind, SessionKeys, first_byte
 from dualtwin.link.replay_window import MAX_INDEX, ReplayWindow
@@ -38,12 +39,26 @@ _DATA_HEADER = struct.Struct("<BI")
 _INDEX = struct.Struct("<Q")
 _COUNTER = struct.Struct("<I")
 _COUNTER_MASK = 0xFFFF_FFFF
-_NONCE_COUNTER = b"\x00" * 4  # ChaCha20's 32-bit block counter starts at 0 for every datagram
 _NONCE_PAD = b"\x00" * 4
+_POLY1305_TAG_BYTES = 16
 
 
-def _keystream_nonce(index_bytes: bytes) -> bytes:
-    return _NONCE_COUNTER + index_bytes + _NONCE_PAD
+class _ChaCha20:
+    """ChaCha20 (RFC 8439 §2.4, block counter from 1) under one key, one 12-byte nonce per message.
+
+    It is the ciphertext of `cryptography`'s ChaCha20-Poly1305 with the Poly1305 tag cut off: RFC 8439
+    §2.8 defines that ciphertext as exactly this ChaCha20, and one AEAD object per key encrypts a
+    datagram three times faster than a cipher context built per datagram. The Poly1305 tag is not
+    used (its 16 bytes do not fit a 46-byte pose); the HMAC tag authenticates instead. XOR with the
+    same keystream decrypts.
+    """
+
+    def __init__(self, key: bytes) -> None:
+        self._aead = ChaCha20Poly1305(key)
+
+    def apply(self, nonce: bytes, data: bytes) -> bytes:
+        """Return data XOR the keystream of nonce (encrypts and decrypts)."""
+        return self._aead.encrypt(nonce, data, None)[:-_POLY1305_TAG_BYTES]
 
 
 class Session:
@@ -66,14 +81,17 @@ class Session:
         window_size: int,
     ) -> None:
         if is_initiator:
-            self._send_cipher, self._send_mac = keys.initiator_cipher, keys.initiator_mac
-            self._recv_cipher, self._recv_mac = keys.responder_cipher, keys.responder_mac
+            send_cipher, self._send_mac = keys.initiator_cipher, keys.initiator_mac
+            recv_cipher, self._recv_mac = keys.responder_cipher, keys.responder_mac
         else:
-            self._send_cipher, self._send_mac = keys.responder_cipher, keys.responder_mac
-            self._recv_cipher, self._recv_mac = keys.initiator_cipher, keys.initiator_mac
+            send_cipher, self._send_mac = keys.responder_cipher, keys.responder_mac
+            recv_cipher, self._recv_mac = keys.initiator_cipher, keys.initiator_mac
+        self._send_stream, self._recv_stream = _ChaCha20(send_cipher), _ChaCha20(recv_cipher)
         self.phase = phase & 1
         self.address = address
         """Where the peer of this session sends from and is sent to."""
+        self.source = tuple(address[:2])
+        """The address as (host, port), the form source checks compare."""
         self.observer = observer
         """The session was made with the observer key: it reads, it never commands."""
         self.created_s = created_s
@@ -90,10 +108,7 @@ class Session:
         self.next_index = index + 1
         index_bytes = _INDEX.pack(index)
         header = _DATA_HEADER.pack(first_byte(kind, self.phase), index & _COUNTER_MASK)
-        encryptor = Cipher(
-            algorithms.ChaCha20(self._send_cipher, _keystream_nonce(index_bytes)), None
-        ).encryptor()
-        body = header + encryptor.update(plaintext)
+        body = header + self._send_stream.apply(index_bytes + _NONCE_PAD, plaintext)
         return body + hmac.digest(self._send_mac, index_bytes + body, "sha256")[:TAG_BYTES]
 
     def authenticate(self, data: bytes) -> int | None:
@@ -108,7 +123,4 @@ class Session:
 
     def decrypt(self, data: bytes, index: int) -> bytes:
         """Return the plaintext of an authenticated datagram sealed at index."""
-        decryptor = Cipher(
-            algorithms.ChaCha20(self._recv_cipher, _keystream_nonce(_INDEX.pack(index))), None
-        ).decryptor()
-        return decryptor.update(data[DATA_HEADER_BYTES:-TAG_BYTES])
+        return self._recv_stream.apply(_INDEX.pack(index) + _NONCE_PAD, data[DATA_HEADER_BYTES:-TAG_BYTES])

@@ -1,0 +1,64 @@
+"""The sealed data datagram: its layout, its cipher, and what its tag covers."""
+
+from __future__ import annotations
+
+import os
+
+from cryptography.hazmat.primitives.ciphers import Cipher, algorithms
+
+from dualtwin.link.handshake import LINK_MAGIC, DatagramKind, derive_session_keys
+from dualtwin.link.keys import generate_key
+from dualtwin.link.session import SECURE_OVERHEAD_BYTES, TAG_BYTES, Session
+
+
+def session_pair(keys=None):
+    keys = keys or derive_session_keys(generate_key(), os.urandom(16), os.urandom(16))
+    common = dict(phase=1, address=("127.0.0.1", 9), observer=False, created_s=0.0, window_size=128)
+    return Session(keys, is_initiator=True, **common), Session(keys, is_initiator=False, **common)
+
+
+def test_a_sealed_datagram_is_header_counter_ciphertext_tag_and_hides_its_plaintext():
+    sender, receiver = session_pair()
+    plaintext = b"the robot's joint angles, private"
+    sealed = sender.seal(plaintext)
+    assert len(sealed) == len(plaintext) + SECURE_OVERHEAD_BYTES
+    assert sealed[0] == LINK_MAGIC << 4 | DatagramKind.DATA << 1 | 1
+    assert sealed[1:5] == (0).to_bytes(4, "little")
+    assert plaintext not in sealed and plaintext[:8] not in sealed
+    index = receiver.authenticate(sealed)
+    assert index == 0 and receiver.decrypt(sealed, index) == plaintext
+    assert sender.seal(plaintext)[1:5] == (1).to_bytes(4, "little")
+
+
+def test_the_cipher_is_rfc_8439_chacha20_from_block_1_with_the_index_as_nonce():
+    keys = derive_session_keys(generate_key(), os.urandom(16), os.urandom(16))
+    sender, _ = session_pair(keys)
+    plaintext = os.urandom(300)
+    for index in (0, 7, (1 << 40) + 3):
+        sender.next_index = index
+        sealed = sender.seal(plaintext)
+        nonce = (1).to_bytes(4, "little") + index.to_bytes(8, "little") + b"\x00" * 4  # block counter 1
+        cipher = Cipher(algorithms.ChaCha20(keys.initiator_cipher, nonce), None)
+        assert sealed[5:-TAG_BYTES] == cipher.encryptor().update(plaintext)
+
+
+def test_directions_have_their_own_keys_so_a_reflected_datagram_fails():
+    sender, receiver = session_pair()
+    assert sender.authenticate(sender.seal(b"x")) is None
+    assert receiver.authenticate(sender.seal(b"x")) is not None
+
+
+def test_the_tag_covers_the_full_64_bit_index_not_only_the_counter_on_the_wire():
+    sender, receiver = session_pair()
+    sealed = sender.seal(b"old")  # index 0
+    receiver.window.accept((1 << 32) + 5)  # the receiver is a whole rollover further on
+    assert receiver.authenticate(sealed) is None  # same counter bits, another index: refused
+    sender.next_index = (1 << 32) + 6
+    assert receiver.authenticate(sender.seal(b"new")) == (1 << 32) + 6
+
+
+def test_an_empty_confirm_is_thirteen_bytes():
+    sender, receiver = session_pair()
+    confirm = sender.seal(b"", DatagramKind.CONFIRM)
+    assert len(confirm) == SECURE_OVERHEAD_BYTES == 13
+    assert receiver.decrypt(confirm, receiver.authenticate(confirm)) == b""
