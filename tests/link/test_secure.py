@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.link.keys import generate_key, observer_key
@@ -542,3 +544,40 @@ def test_a_hijacker_replaying_the_operator_stream_from_its_own_address_is_droppe
     assert drain(operator) == [b"state"]
     assert hijacker.inner.recv_from(0) is None
     assert remote.peer_address == operator.inner.address
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.binary(max_size=120), st.sampled_from(["peer", "stranger"]), st.booleans()), max_size=20
+    )
+)
+def test_arbitrary_datagrams_at_either_end_never_raise_and_never_open(datagrams):
+    operator, remote, a, b, _ = make_pair()
+    connect(operator, remote)
+    for data, who, to_remote in datagrams:
+        end, peer = (b, a) if to_remote else (a, b)
+        end.inject(
+            bytes([0xA0 | (data[0] & 0x0F)]) + data[1:] if data else data,
+            peer.address if who == "peer" else ("x", 1),
+        )
+    assert drain(remote) == [] and drain(operator) == []
+    assert remote.counters.opened == operator.counters.opened == 0
+    operator.send(b"still works")
+    remote.send(b"both ways")
+    assert drain(remote) == [b"still works"] and drain(operator) == [b"both ways"]
+
+
+def test_a_session_that_never_rekeys_expires_at_session_lifetime_s():
+    config = SecureConfig(rekey_after_s=1.0, session_lifetime_s=2.0)
+    operator, remote, _, _, clock = make_pair(config=config)
+    connect(operator, remote)
+    clock.advance(2.0)  # the operator never got to rekey (it was not called meanwhile)
+    remote.send(b"too late")
+    assert not remote.connected and remote.counters.dropped_before_session == 1
+    operator.send(b"too late")  # its session expired too: the rekey's Init goes first
+    assert operator.counters.dropped_before_session == 1 and not operator.connected
+    drain(remote)
+    drain(operator)
+    drain(remote)
+    assert operator.connected and remote.connected

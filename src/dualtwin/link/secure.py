@@ -244,6 +244,7 @@ class SecureTransport:
         else:
             raise ConfigError(f"role must be a LinkRole, got {role!r}")
         self._peer = peer
+        self._peer_source = _address_key(peer)
         # Sessions: the current one, the previous one (open only, until its grace ends), and on the
         # responder the one being confirmed and the observers'.
         self._session: Session | None = None
@@ -370,9 +371,8 @@ class SecureTransport:
                 if deadline_s is not None and clock.now() >= deadline_s:
                     return None
                 if wait_s and clock.now() == now_s:
-                    clock.sleep_until(
-                        now_s + wait_s
-                    )  # a simulated clock under a transport that waits in real time
+                    # A simulated clock over a transport that waited in real time: the wait happens here.
+                    clock.sleep_until(now_s + wait_s)
                 continue
             with self._lock:
                 plaintext = self._receive(got[0], got[1], clock.now())
@@ -575,7 +575,7 @@ class SecureTransport:
             return
         self._pending.clear()
         old = self._session
-        moved = old is not None and _address_key(old.address) != source
+        moved = old is not None and old.source != source
         if moved:
             logger.warning(
                 "operator session moved from %s to %s (a new session authenticated with the operator key)",
@@ -586,9 +586,8 @@ class SecureTransport:
             logger.info("operator session from %s", session.address)
         self._install(session, now_s)
         if moved:
-            self._previous = (
-                None  # the grace is for datagrams in flight across a rekey, not a second operator
-            )
+            # The grace is for datagrams in flight across a rekey, not for a second operator.
+            self._previous = None
 
     # --- receipt --------------------------------------------------------------------------------------
 
@@ -613,7 +612,7 @@ class SecureTransport:
                 counters.rejected_malformed += 1  # an initiator never receives one: its own, reflected
             return None
         if self.role is LinkRole.INITIATOR:
-            if source != _address_key(self._peer):
+            if source != self._peer_source:
                 counters.rejected_source += 1
                 self._audit.dropped(source, now_s, "not the session's peer")
                 return None
