@@ -581,3 +581,14 @@ def test_a_session_that_never_rekeys_expires_at_session_lifetime_s():
     drain(operator)
     drain(remote)
     assert operator.connected and remote.connected
+
+
+def test_every_transport_is_a_datagram_endpoint_and_the_secure_one_a_transport():
+    from dualtwin.link import DatagramEndpoint, NetworkEmulator, Transport, UdpTransport
+
+    a, _ = loopback_pair()
+    with UdpTransport() as udp:
+        for endpoint in (a, udp, NetworkEmulator(a, clock=SimulatedClock())):
+            assert isinstance(endpoint, DatagramEndpoint)
+    operator, _, _, _, _ = make_pair()
+    assert isinstance(operator, Transport)

@@ -90,7 +90,7 @@ class SecureConfig:
     """After a rekey, the previous session's keys still open datagrams (those in flight) this long."""
     pending_timeout_s: float = 5.0
     """The responder forgets a session that no datagram confirmed within this long."""
-    handshake_after_silence_s: float | None = 2.0
+    handshake_after_silence_s: float | None = 1.0
     """The initiator starts a new handshake when nothing authenticated arrived for this long (the
     responder restarted and lost the session); None: never."""
     handshakes_per_s: float = 20.0
