@@ -75,22 +75,29 @@ class SourceBuckets:
 
 
 class DropAudit:
-    """Counts dropped datagrams per source and logs one audit line per source at most every
-    `every_s` (and one line for the sources the bounded table could not hold)."""
+    """Counts dropped datagrams per source and logs an audit line per source at most every `every_s`,
+    and at most `max_lines` lines (and one summary) in any `every_s` in all. At most `max_sources`
+    sources are remembered: the drops of a source forgotten before a line named them are summed in the
+    period's summary line. A source over the line budget keeps its count for its next line."""
 
-    def __init__(self, logger: logging.Logger, *, every_s: float, max_sources: int, what: str) -> None:
-        if not every_s > 0 or max_sources < 1:
+    def __init__(
+        self, logger: logging.Logger, *, every_s: float, max_sources: int, what: str, max_lines: int = 32
+    ) -> None:
+        if not every_s > 0 or max_sources < 1 or max_lines < 1:
             raise ConfigError(
-                f"DropAudit needs every_s > 0 and max_sources ≥ 1, got {every_s}, {max_sources}"
+                f"DropAudit needs every_s > 0, max_sources ≥ 1 and max_lines ≥ 1, got {every_s}, "
+                f"{max_sources}, {max_lines}"
             )
         self._logger = logger
         self._every_s = every_s
         self._max_sources = max_sources
+        self._max_lines = max_lines
         self._what = what
-        # source → [dropped since its last line, time of its last line]
+        # source → [dropped since its last line, time of its last line (None: none yet)]
         self._sources: collections.OrderedDict[Hashable, list] = collections.OrderedDict()
-        self._overflow_dropped = 0
-        self._overflow_logged_s: float | None = None
+        self._period_start_s: float | None = None
+        self._lines_left = max_lines
+        self._unlisted = 0  # dropped datagrams of sources forgotten before a line named them
         self.lines_logged = 0
         """Audit lines written so far."""
 
@@ -99,54 +106,37 @@ class DropAudit:
 
     def dropped(self, source: Hashable, now_s: float, reason: str) -> None:
         """Count one datagram from source dropped for reason; log if its audit line is due."""
+        self._next_period(now_s)
         entry = self._sources.get(source)
         if entry is None:
             if len(self._sources) >= self._max_sources:
-                self._overflow_dropped += 1
-                if self._overflow_logged_s is None or now_s - self._overflow_logged_s >= self._every_s:
-                    self._logger.warning(
-                        "link audit: %s: %d datagram(s) from further sources (more than %d at once)",
-                        self._what,
-                        self._overflow_dropped,
-                        self._max_sources,
-                    )
-                    self.lines_logged += 1
-                    self._overflow_dropped, self._overflow_logged_s = 0, now_s
-                self._expire(now_s)
-                return
-            self._sources[source] = [1, now_s]
-            self._logger.warning(
-                "link audit: %s: dropped a datagram from %s (%s)", self._what, source, reason
-            )
-            self.lines_logged += 1
-            return
-        self._sources.move_to_end(source)
+                _, (count, _) = self._sources.popitem(last=False)
+                self._unlisted += count
+            entry = self._sources[source] = [0, None]
+        else:
+            self._sources.move_to_end(source)
         entry[0] += 1
-        if now_s - entry[1] >= self._every_s:
-            self._logger.warning(
-                "link audit: %s: dropped %d datagram(s) from %s in %.0f s (%s)",
-                self._what,
-                entry[0],
-                source,
-                now_s - entry[1],
-                reason,
-            )
-            self.lines_logged += 1
+        if (entry[1] is None or now_s - entry[1] >= self._every_s) and self._lines_left > 0:
+            self._lines_left -= 1
+            self._log("%s: dropped %d datagram(s) from %s (%s)", self._what, entry[0], source, reason)
             entry[0], entry[1] = 0, now_s
 
-    def _expire(self, now_s: float) -> None:
-        """Forget sources quiet for a whole audit period, oldest first, so the table makes room."""
-        while self._sources:
-            source, (count, logged_s) = next(iter(self._sources.items()))
-            if now_s - logged_s < self._every_s:
-                return
-            if count:
-                self._logger.warning(
-                    "link audit: %s: dropped %d datagram(s) from %s (last line %.0f s ago)",
-                    self._what,
-                    count,
-                    source,
-                    now_s - logged_s,
-                )
-                self.lines_logged += 1
-            del self._sources[source]
+    def _next_period(self, now_s: float) -> None:
+        if self._period_start_s is None:
+            self._period_start_s = now_s
+        if now_s - self._period_start_s < self._every_s:
+            return
+        if self._unlisted:
+            self._log(
+                "%s: %d more dropped datagram(s) from sources not listed (at most %d lines every %g s)",
+                self._what,
+                self._unlisted,
+                self._max_lines,
+                self._every_s,
+            )
+            self._unlisted = 0
+        self._period_start_s, self._lines_left = now_s, self._max_lines
+
+    def _log(self, message: str, *args: object) -> None:
+        self._logger.warning("link audit: " + message, *args)
+        self.lines_logged += 1
