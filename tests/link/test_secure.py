@@ -592,3 +592,25 @@ def test_every_transport_is_a_datagram_endpoint_and_the_secure_one_a_transport()
             assert isinstance(endpoint, DatagramEndpoint)
     operator, _, _, _, _ = make_pair()
     assert isinstance(operator, Transport)
+
+
+def test_the_counters_report_as_json_with_the_contracts_keys():
+    operator, remote, _, _, _ = make_pair()
+    connect(operator, remote)
+    report = remote.counters.to_json()
+    for key in (
+        "sealed",
+        "opened",
+        "rejected_auth",
+        "rejected_replay",
+        "rejected_source",
+        "rejected_malformed",
+        "handshakes_completed",
+        "handshakes_refused",
+        "handshakes_rate_limited",
+        "rekeys",
+        "dropped_before_session",
+        "observer_commands_dropped",
+    ):
+        assert isinstance(report[key], int)
+    assert report["handshakes_completed"] == 1

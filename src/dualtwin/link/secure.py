@@ -173,6 +173,10 @@ class SecureCounters:
     send_errors: int = 0
     """Handshake datagrams and observer copies the inner transport failed to send."""
 
+    def to_json(self) -> dict[str, int]:
+        """Return the counters as a `link` object of a side's `--json` (these keys, added to, never renamed)."""
+        return dataclasses.asdict(self)
+
 
 @runtime_checkable
 class DatagramEndpoint(Protocol):
