@@ -174,7 +174,7 @@ class SecureCounters:
     """Handshake datagrams and observer copies the inner transport failed to send."""
 
     def to_json(self) -> dict[str, int]:
-        """Return the counters as a `link` object of a side's `--json` (these keys, added to, never renamed)."""
+        """Return the counters for a side's `--json` (keys are added to, never renamed)."""
         return dataclasses.asdict(self)
 
 
