@@ -614,3 +614,25 @@ def test_the_counters_report_as_json_with_the_contracts_keys():
     ):
         assert isinstance(report[key], int)
     assert report["handshakes_completed"] == 1
+
+
+def test_a_flood_of_inits_with_the_operators_address_forged_cannot_starve_its_rekey():
+    config = SecureConfig(rekey_after_s=1.0, session_lifetime_s=1.5)
+    operator, remote, a, b, clock = make_pair(config=config)
+    connect(operator, remote)
+    forged_init = bytes([0xA4]) + bytes(44)
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    assert remote.counters.handshakes_rate_limited == 0 and remote.counters.handshakes_refused == 500
+    clock.set(1.0)
+    operator.send(b"rekey now")
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    drain(operator)
+    drain(remote)
+    assert operator.counters.rekeys == remote.counters.rekeys == 1
+    clock.set(1.6)  # past the first session's lifetime: the second carries on
+    operator.send(b"after")
+    assert drain(remote) == [b"after"]

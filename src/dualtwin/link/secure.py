@@ -513,8 +513,11 @@ class SecureTransport:
         if len(data) != INIT_BYTES:
             self._counters.rejected_malformed += 1
             return
-        # Before any cryptography or state: a flood of Inits costs a bucket look-up each.
-        if not self._buckets.take(source, now_s):
+        # Before any cryptography or state: a flood of Inits costs a bucket look-up each. The bound
+        # operator's own rekeys skip the buckets, so a flood with its address forged cannot starve them;
+        # such a flood costs one MAC a datagram, as forged data datagrams from that address already do.
+        bound = self._session is not None and self._session.source == source
+        if not bound and not self._buckets.take(source, now_s):
             self._counters.handshakes_rate_limited += 1
             return
         entry = self._keys_by_id.get(init_key_id(data))
