@@ -142,3 +142,12 @@ def test_keygen_observer_derives_from_the_operator_key(tmp_path):
     assert load_key_file(observer_path) == observer_key(load_key_file(operator_path))
     lonely = runner.invoke(app, ["keygen", "--out", str(tmp_path / "x.key"), "--observer"])
     assert lonely.exit_code == 2 and "--from" in lonely.output
+
+
+def test_a_directory_in_the_way_is_a_clear_error(tmp_path):
+    (tmp_path / "dir.key").mkdir()
+    with pytest.raises(ConfigError, match="cannot replace"):
+        write_key_file(tmp_path / "dir.key", generate_key(), overwrite=True)
+    with pytest.raises(ConfigError, match="not a regular file|cannot open"):
+        load_key_file(tmp_path / "dir.key")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.key"]

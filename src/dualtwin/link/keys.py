@@ -125,7 +125,11 @@ def write_key_file(path: str | os.PathLike[str], key: LinkKey, *, overwrite: boo
         target.unlink(missing_ok=True)
         raise
     if target != path:
-        os.replace(target, path)
+        try:
+            os.replace(target, path)
+        except OSError as exc:
+            target.unlink(missing_ok=True)
+            raise ConfigError(f"cannot replace {path}: {exc.strerror}") from exc
 
 
 def load_key_file(path: str | os.PathLike[str]) -> LinkKey:
@@ -136,17 +140,18 @@ def load_key_file(path: str | os.PathLike[str]) -> LinkKey:
     """
     path = Path(path)
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        fd = os.open(path, os.O_RDONLY)
     except FileNotFoundError:
         raise ConfigError(
             f"key file {path} does not exist: make one with `dualtwin keygen --out {path}`"
         ) from None
     except OSError as exc:
         raise ConfigError(f"cannot open key file {path}: {exc.strerror}") from exc
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        raise ConfigError(f"key file {path} is not a regular file")
     with os.fdopen(fd, "rb") as file:
-        info = os.fstat(file.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise ConfigError(f"key file {path} is not a regular file")
         loose = info.st_mode & 0o077
         if loose:
             raise ConfigError(

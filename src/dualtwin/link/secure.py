@@ -651,7 +651,9 @@ class SecureTransport:
             counters.rejected_replay += 1
             return None
         session.last_authenticated_s = now_s
-        if any(p is session for p in self._pending) or self._pending_observers.get(source) is session:
+        if (self._pending and session in self._pending) or (
+            self._pending_observers and self._pending_observers.get(source) is session
+        ):
             self._confirm(session, source, now_s)
         if session.observer and self.role is LinkRole.RESPONDER:
             if kind is DatagramKind.DATA:
