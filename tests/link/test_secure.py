@@ -44,6 +44,8 @@ def test_handshake_then_sealed_messages_round_trip_both_ways():
     assert remote.peer_address == a.address
     assert (operator.counters.sealed, operator.counters.opened) == (1, 1)
     assert (remote.counters.sealed, remote.counters.opened) == (1, 1)
+    assert operator.counters.sealed_bytes == remote.counters.opened_bytes == 46
+    assert remote.counters.sealed_bytes == operator.counters.opened_bytes == len(b"robot state") + 13
     assert operator.counters.handshakes_completed == remote.counters.handshakes_completed == 1
 
 

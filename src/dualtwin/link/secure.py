@@ -145,6 +145,10 @@ class SecureCounters:
     """Application messages sealed and sent to the peer."""
     opened: int = 0
     """Application messages authenticated, fresh and handed to the caller."""
+    sealed_bytes: int = 0
+    """UDP payload of the sealed messages sent to the peer, the overhead included (not the copies)."""
+    opened_bytes: int = 0
+    """UDP payload of the opened messages, as they arrived (sealed)."""
     rejected_auth: int = 0
     """Datagrams (or Responses) whose tag did not verify under any key that could have sealed them."""
     rejected_replay: int = 0
@@ -335,8 +339,10 @@ class SecureTransport:
             if session is None:
                 self._counters.dropped_before_session += 1
             else:
-                self.inner.send_to(session.seal(data), session.address)
+                sealed = session.seal(data)
+                self.inner.send_to(sealed, session.address)
                 self._counters.sealed += 1
+                self._counters.sealed_bytes += len(sealed)
             for observer in self._observers.values():
                 try:
                     self.inner.send_to(observer.seal(data), observer.address)
@@ -662,6 +668,7 @@ class SecureTransport:
         if kind is DatagramKind.CONFIRM:
             return None
         counters.opened += 1
+        counters.opened_bytes += len(data)
         return session.decrypt(data, index)
 
     def _candidates(self, source: tuple | None, phase: int) -> list[Session] | None:
