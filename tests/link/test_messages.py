@@ -306,6 +306,8 @@ def test_wrong_version_unknown_type_and_short_datagrams_raise_link_error():
         m.decode(bytes([(m.WIRE_VERSION + 1) << 4 | m.MessageType.POSE_FRAME]) + good[1:])
     with pytest.raises(LinkError, match="unknown message type"):
         m.decode(bytes([m.WIRE_VERSION << 4 | 0x0F]) + good[1:])
+    with pytest.raises(LinkError, match="--key"):
+        m.decode(bytes([m.SECURE_LINK_NIBBLE << 4]) + good[1:])
     with pytest.raises(LinkError, match="header"):
         m.decode(b"")
     with pytest.raises(LinkError, match="bytes"):

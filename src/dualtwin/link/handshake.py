@@ -47,8 +47,9 @@ from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from dualtwin.link.keys import KEY_BYTES, KEY_ID_BYTES, LinkKey
+from dualtwin.link.messages import SECURE_LINK_NIBBLE
 
-LINK_MAGIC = 0xA
+LINK_MAGIC = SECURE_LINK_NIBBLE
 """The high nibble of every secure datagram's first byte."""
 NONCE_BYTES = 16
 HANDSHAKE_MAC_BYTES = 16

@@ -46,6 +46,9 @@ LINK_OVERHEAD_BYTES = 13
 header and an 8-byte tag), so every sealed datagram stays within MAX_DATAGRAM_BYTES."""
 AUTH_TAG_BYTES = LINK_OVERHEAD_BYTES
 """The older name of LINK_OVERHEAD_BYTES."""
+SECURE_LINK_NIBBLE = 0xA
+"""The high nibble of every datagram of the secure link (`link.handshake`): never a WIRE_VERSION, so
+either side can tell a sealed datagram from a plain one and say which mode the peer runs in."""
 
 _HEADER = struct.Struct("<BIQ")
 HEADER_BYTES = _HEADER.size
@@ -732,6 +735,10 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     version_and_type, seq, send_time_us = _HEADER.unpack_from(view)
     version, mtype = version_and_type >> 4, version_and_type & _TYPE_MASK
     if version != WIRE_VERSION:
+        if version == SECURE_LINK_NIBBLE:
+            raise LinkError(
+                "a sealed datagram of the secure link: the peer runs with --key, this side without"
+            )
         raise LinkError(f"wire version {version} is not supported (this side speaks {WIRE_VERSION})")
     cls = _BY_TYPE.get(mtype)
     if cls is None:
