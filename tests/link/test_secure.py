@@ -638,3 +638,14 @@ def test_a_flood_of_inits_with_the_operators_address_forged_cannot_starve_its_re
     clock.set(1.6)  # past the first session's lifetime: the second carries on
     operator.send(b"after")
     assert drain(remote) == [b"after"]
+
+
+def test_one_poll_looks_at_a_bounded_number_of_dropped_datagrams_so_a_flood_cannot_hold_a_loop():
+    operator, remote, a, b, _ = make_pair()
+    connect(operator, remote)
+    for _ in range(1000):
+        b.inject(b"\xa0" + bytes(20), ("in-memory", 777))
+    operator.send(b"behind the flood")
+    assert remote.recv(0) is None
+    assert remote.counters.rejected_source == 256 and queued(remote) == 1000 - 256 + 1
+    assert drain(remote) == [b"behind the flood"]
