@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.link.keys import generate_key, observer_key
@@ -42,6 +44,8 @@ def test_handshake_then_sealed_messages_round_trip_both_ways():
     assert remote.peer_address == a.address
     assert (operator.counters.sealed, operator.counters.opened) == (1, 1)
     assert (remote.counters.sealed, remote.counters.opened) == (1, 1)
+    assert operator.counters.sealed_bytes == remote.counters.opened_bytes == 46
+    assert remote.counters.sealed_bytes == operator.counters.opened_bytes == len(b"robot state") + 13
     assert operator.counters.handshakes_completed == remote.counters.handshakes_completed == 1
 
 
@@ -542,3 +546,106 @@ def test_a_hijacker_replaying_the_operator_stream_from_its_own_address_is_droppe
     assert drain(operator) == [b"state"]
     assert hijacker.inner.recv_from(0) is None
     assert remote.peer_address == operator.inner.address
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.binary(max_size=120), st.sampled_from(["peer", "stranger"]), st.booleans()), max_size=20
+    )
+)
+def test_arbitrary_datagrams_at_either_end_never_raise_and_never_open(datagrams):
+    operator, remote, a, b, _ = make_pair()
+    connect(operator, remote)
+    for data, who, to_remote in datagrams:
+        end, peer = (b, a) if to_remote else (a, b)
+        end.inject(
+            bytes([0xA0 | (data[0] & 0x0F)]) + data[1:] if data else data,
+            peer.address if who == "peer" else ("x", 1),
+        )
+    assert drain(remote) == [] and drain(operator) == []
+    assert remote.counters.opened == operator.counters.opened == 0
+    operator.send(b"still works")
+    remote.send(b"both ways")
+    assert drain(remote) == [b"still works"] and drain(operator) == [b"both ways"]
+
+
+def test_a_session_that_never_rekeys_expires_at_session_lifetime_s():
+    config = SecureConfig(rekey_after_s=1.0, session_lifetime_s=2.0)
+    operator, remote, _, _, clock = make_pair(config=config)
+    connect(operator, remote)
+    clock.advance(2.0)  # the operator never got to rekey (it was not called meanwhile)
+    remote.send(b"too late")
+    assert not remote.connected and remote.counters.dropped_before_session == 1
+    operator.send(b"too late")  # its session expired too: the rekey's Init goes first
+    assert operator.counters.dropped_before_session == 1 and not operator.connected
+    drain(remote)
+    drain(operator)
+    drain(remote)
+    assert operator.connected and remote.connected
+
+
+def test_every_transport_is_a_datagram_endpoint_and_the_secure_one_a_transport():
+    from dualtwin.link import DatagramEndpoint, NetworkEmulator, Transport, UdpTransport
+
+    a, _ = loopback_pair()
+    with UdpTransport() as udp:
+        for endpoint in (a, udp, NetworkEmulator(a, clock=SimulatedClock())):
+            assert isinstance(endpoint, DatagramEndpoint)
+    operator, _, _, _, _ = make_pair()
+    assert isinstance(operator, Transport)
+
+
+def test_the_counters_report_as_json_with_the_contracts_keys():
+    operator, remote, _, _, _ = make_pair()
+    connect(operator, remote)
+    report = remote.counters.to_json()
+    for key in (
+        "sealed",
+        "opened",
+        "rejected_auth",
+        "rejected_replay",
+        "rejected_source",
+        "rejected_malformed",
+        "handshakes_completed",
+        "handshakes_refused",
+        "handshakes_rate_limited",
+        "rekeys",
+        "dropped_before_session",
+        "observer_commands_dropped",
+    ):
+        assert isinstance(report[key], int)
+    assert report["handshakes_completed"] == 1
+
+
+def test_a_flood_of_inits_with_the_operators_address_forged_cannot_starve_its_rekey():
+    config = SecureConfig(rekey_after_s=1.0, session_lifetime_s=1.5)
+    operator, remote, a, b, clock = make_pair(config=config)
+    connect(operator, remote)
+    forged_init = bytes([0xA4]) + bytes(44)
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    assert remote.counters.handshakes_rate_limited == 0 and remote.counters.handshakes_refused == 500
+    clock.set(1.0)
+    operator.send(b"rekey now")
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    drain(operator)
+    drain(remote)
+    assert operator.counters.rekeys == remote.counters.rekeys == 1
+    clock.set(1.6)  # past the first session's lifetime: the second carries on
+    operator.send(b"after")
+    assert drain(remote) == [b"after"]
+
+
+def test_one_poll_looks_at_a_bounded_number_of_dropped_datagrams_so_a_flood_cannot_hold_a_loop():
+    operator, remote, a, b, _ = make_pair()
+    connect(operator, remote)
+    for _ in range(1000):
+        b.inject(b"\xa0" + bytes(20), ("in-memory", 777))
+    operator.send(b"behind the flood")
+    assert remote.recv(0) is None
+    assert remote.counters.rejected_source == 256 and queued(remote) == 1000 - 256 + 1
+    assert drain(remote) == [b"behind the flood"]
