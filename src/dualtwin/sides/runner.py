@@ -120,6 +120,8 @@ def open_transport(
     """Return the side's transport: UDP, in the emulator when the link options impair it, sealed by the
     secure layer when the security has a key (the emulator then impairs sealed datagrams, as a network
     would). The operator initiates the handshake (udp has a remote); the remote side responds."""
+    if security.key is not None:  # the secure layer picks the peer, from authenticated datagrams only
+        udp = dataclasses.replace(udp, learn_peer=False)
     udp_transport = UdpTransport(udp)
     netem = link.netem()
     transport: Transport = NetworkEmulator(udp_transport, netem) if netem is not None else udp_transport
