@@ -113,7 +113,7 @@ def video_chunks(draw):
 
 
 heartbeats = st.builds(
-    m.Heartbeat, role=st.sampled_from(m.Role), uptime_ms=u32, echo_send_time_us=u64, **headers()
+    m.Heartbeat, role=st.sampled_from(m.Role), origin_time_us=u64, receive_time_us=u64, **headers()
 )
 f32_box = st.lists(st.floats(-10, 10, width=32), min_size=6, max_size=6).map(
     lambda v: tuple(x for i in range(3) for x in sorted((v[2 * i], v[2 * i] + 1.0)))
@@ -147,7 +147,7 @@ def one_of_each():
         ),
         ch.split_point_cloud(np.random.default_rng(0).uniform(-0.5, 0.5, (400, 3)), cloud_id=9)[0],
         m.VideoChunk(frame_id=1, chunk_index=0, chunk_count=1, codec=m.VideoCodec.JPEG, data=b"\xff" * 100),
-        m.Heartbeat(role=m.Role.REMOTE, uptime_ms=1234, echo_send_time_us=99),
+        m.Heartbeat(role=m.Role.REMOTE, origin_time_us=1234, receive_time_us=99),
         m.SafetyLimits(
             fence_box_m=(-0.15, 0.15, -0.11, 0.11, -0.005, 0.15),
             tip_speed_m_s=0.25,
@@ -181,7 +181,7 @@ def test_pose_frame_fits_46_byte_frame_with_a_12_byte_tag():
 )
 def test_fixed_size_messages_have_their_documented_size(msg, size):
     assert len(m.encode(msg)) == size
-    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (86, 50, 27)
+    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (86, 50, 31)
 
 
 def test_full_chunks_leave_room_for_the_tag_in_a_1200_byte_datagram():

@@ -561,21 +561,26 @@ class VideoChunk(_Message):
         )
 
 
-_HEARTBEAT = struct.Struct("<BIQ")
+_HEARTBEAT = struct.Struct("<BQQ")
 
 
 @dataclass(frozen=True, kw_only=True)
 class Heartbeat(_Message):
-    """Liveness of a side, and an echo for measuring the round trip without synchronised clocks.
+    """Liveness of a side, and the timestamps of symmetric NTP, so each side estimates the other's clock
+    offset and the round trip without synchronised clocks (link/clock_offset.py, link/heartbeats.py).
 
-    Body: role u8, uptime u32 (ms, wraps after 49 days), echo send time u64 (µs).
+    Body: role u8, origin time u64 (µs), receive time u64 (µs). The header's `send_time_us` is the
+    heartbeat's transmit time. A receiver whose own heartbeat was the peer's latest has all four of NTP's
+    timestamps: origin (t1, its clock), receive (t2) and transmit (t3) on the peer's clock, and its own
+    receive time (t4).
     """
 
     TYPE: ClassVar[MessageType] = MessageType.HEARTBEAT
     role: Role
-    uptime_ms: int = 0
-    echo_send_time_us: int = 0
-    """`send_time_us` of the latest message received from the peer (0: none yet); RTT = now − echo."""
+    origin_time_us: int = 0
+    """`send_time_us` of the latest heartbeat this side received from the peer (peer's clock; 0: none)."""
+    receive_time_us: int = 0
+    """When this side received that heartbeat (this side's clock, µs; 0: none)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -583,16 +588,18 @@ class Heartbeat(_Message):
             object.__setattr__(self, "role", Role(self.role))
         except ValueError:
             raise ConfigError(f"role {self.role!r} is none of {[r.name for r in Role]}") from None
-        _check_uint(self.uptime_ms, 32, "uptime_ms")
-        _check_uint(self.echo_send_time_us, 64, "echo_send_time_us")
+        _check_uint(self.origin_time_us, 64, "origin_time_us")
+        _check_uint(self.receive_time_us, 64, "receive_time_us")
 
     def _encode_body(self) -> bytes:
-        return _HEARTBEAT.pack(self.role, self.uptime_ms, self.echo_send_time_us)
+        return _HEARTBEAT.pack(self.role, self.origin_time_us, self.receive_time_us)
 
     @classmethod
     def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> Heartbeat:
-        role, uptime_ms, echo = _HEARTBEAT.unpack(body)
-        return cls(seq=seq, send_time_us=send_time_us, role=role, uptime_ms=uptime_ms, echo_send_time_us=echo)
+        role, origin_us, receive_us = _HEARTBEAT.unpack(body)
+        return cls(
+            seq=seq, send_time_us=send_time_us, role=role, origin_time_us=origin_us, receive_time_us=receive_us
+        )
 
 
 HEARTBEAT_BYTES = HEADER_BYTES + _HEARTBEAT.size

@@ -111,5 +111,35 @@ class SimulatedClock:
         self._now_s = float(t_s)
 
 
+class OffsetClock:
+    """Another host's clock, for tests: the inner clock, its wall time `offset_s` off (now() unchanged).
+
+    Two hosts without PTP read wall clocks seconds or minutes apart; monotonic time is per host and never
+    compared across them, so only wall_time() moves.
+    """
+
+    def __init__(self, clock: Clock, offset_s: float):
+        if offset_s != offset_s or abs(offset_s) > 86_400.0:  # NaN, or more than a day
+            raise ConfigError(f"OffsetClock offset must be within ±86400 s, got {offset_s}")
+        self.inner = clock
+        self.offset_s = float(offset_s)
+
+    def now(self) -> float:
+        """Return the inner clock's monotonic time."""
+        return self.inner.now()
+
+    def wall_time(self) -> float:
+        """Return the inner clock's wall time plus the offset."""
+        return self.inner.wall_time() + self.offset_s
+
+    def sleep_until(self, t_s: float) -> None:
+        """Wait as the inner clock does."""
+        self.inner.sleep_until(t_s)
+
+    def sleep(self, duration_s: float) -> None:
+        """Wait as the inner clock does."""
+        self.inner.sleep(duration_s)
+
+
 REAL_CLOCK = MonotonicClock()
 """The process's real clock: the default wherever a clock is not given."""
