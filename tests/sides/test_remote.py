@@ -10,6 +10,7 @@ from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import SimulatedClock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
+from fakes.clock_peer import sync_clocks
 
 DOWN = (0.0, 1.0, 0.0, 0.0)  # pen pointing down: 180° about x
 SERVO_TICK_S = 0.002
@@ -19,7 +20,8 @@ LINK_TIMEOUT_MS = 101.0
 
 
 @pytest.fixture
-def link():
+def unsynced_link():
+    """A started remote side and the operator's end of its link: no datagram has passed yet."""
     operator_end, remote_end = loopback_pair()
     robot = SimulatedUR3()
     side = RemoteSide(
@@ -28,6 +30,14 @@ def link():
     side.start()
     yield side, operator_end
     robot.close()
+
+
+@pytest.fixture
+def link(unsynced_link):
+    """The same once the remote has estimated the operator's clock (5 servo ticks of heartbeats)."""
+    side, operator_end = unsynced_link
+    sync_clocks(operator_end, side.clock, side.tick)
+    return side, operator_end
 
 
 def pose(seq, position, clock, sent_us=None, orientation=DOWN, **flags):
@@ -80,7 +90,7 @@ def test_duplicate_old_and_stale_poses_are_dropped(link):
     assert (s.pose_frames_received, s.pose_frames_applied) == (4, 1)
     assert s.dropped_duplicate_or_old == 2 and s.dropped_stale == 1 and s.bad_datagrams == 1
     # The robot state goes back to the sender once it has spoken.
-    state = decode(op.recv(1.0))
+    state = last_state(op)
     assert isinstance(state, RobotState) and not state.watchdog_holding
 
 
@@ -134,8 +144,8 @@ def test_watchdog_holds_at_the_first_tick_past_the_timeout_and_resumes_only_near
     assert np.linalg.norm(truth.tool_tip_pose().position - rest) > 0.001  # and it moves again
 
 
-def test_robot_waits_for_the_first_pose(link):
-    side, _ = link
+def test_robot_waits_for_the_first_pose(unsynced_link):
+    side, _ = unsynced_link
     truth = side.robot.world.ground_truth  # evaluation only
     start = truth.tool_tip_pose().position
     for _ in range(50):
@@ -145,8 +155,8 @@ def test_robot_waits_for_the_first_pose(link):
     assert side.stats.robot_states_sent == 0  # nothing was sent: no peer to answer
 
 
-def test_a_simulated_robots_time_keeps_to_the_loops_clock_when_servo_ticks_are_missed(link):
-    side, _ = link
+def test_a_simulated_robots_time_keeps_to_the_loops_clock_when_servo_ticks_are_missed(unsynced_link):
+    side, _ = unsynced_link
     robot = side.robot
     stalls = 0
 
@@ -271,10 +281,13 @@ def test_perception_falling_behind_holds_and_it_resumes_when_frames_come_again(l
     assert not side.stats.holding and side.stats.perception_holds == 1
 
 
-def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(link):
+def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(unsynced_link):
     from dualtwin.link.messages import SafetyLimits
 
-    side, op = link
+    side, op = unsynced_link
+    early = []
+    sync_clocks(op, side.clock, side.tick, others=early)  # 5 ticks at the start time: the first state
+    assert [type(m) for m in early] == [RobotState, SafetyLimits]
     loop = DeadlineLoop(500.0, side.clock)
     received = []
     seq = 0
@@ -287,8 +300,8 @@ def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(
         while (data := op.recv(0.0)) is not None:
             if isinstance(message := decode(data), SafetyLimits):
                 received.append((k, message))
-    assert [k for k, _ in received] == [0, 500, 1000]  # at the first state, then every second
-    limits = received[0][1]
+    assert [k for k, _ in received] == [500, 1000]  # at the first state, then every second
+    limits = early[1]
     assert limits.fence_box_m == tuple(np.float32(v) for v in (-0.15, 0.15, -0.11, 0.11, -0.005, 0.15))
     assert limits.tip_speed_m_s == pytest.approx(0.25) and limits.contact_force_n == pytest.approx(5.0)
 

@@ -21,7 +21,7 @@ from dualtwin.perception.live_process import PerceptionOptions
 from dualtwin.robot.simulated import SimulatedUR3Config
 from dualtwin.runtime.affinity import pin_process, plan_side_cores, usable_cores
 from dualtwin.runtime.children import ChildFailure, logged_target
-from dualtwin.runtime.clock import REAL_CLOCK
+from dualtwin.runtime.clock import REAL_CLOCK, OffsetClock
 from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.runner import LinkOptions, run_operator, run_remote
@@ -50,12 +50,19 @@ class DemoConfig:
     # Each side on a core of its own where the machine has two or more, as two machines would run them;
     # the device loop shares the operator's, perception the remote's (started from it, it inherits it).
     pin_cores: bool = True
+    # The operator host's wall clock this far off the remote's (s), as on two hosts without PTP: the
+    # heartbeats' offset estimate must make up for it (a test of freshness without synchronised clocks).
+    operator_clock_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:
             raise ConfigError(f"speed must be in [1, 200] mm/s, got {self.speed_m_s * 1000:g} mm/s")
         if self.duration_s is not None and not 1.0 <= self.duration_s <= 3600:
             raise ConfigError(f"duration must be in [1, 3600] s, got {self.duration_s}")
+        if not abs(self.operator_clock_offset_s) <= 86_400.0:
+            raise ConfigError(
+                f"operator_clock_offset_s must be within ±86400 s, got {self.operator_clock_offset_s}"
+            )
 
 
 def _pin(side: str, cores: tuple[int, ...] | None, out) -> None:
@@ -110,6 +117,7 @@ def _operator_process(
             # The remote stops with the pose stream, not after this side's report has travelled: a remote
             # left running on a silent link would hold the robot on its watchdog at every demo's end.
             loop_done=stop_remote.set,
+            clock=OffsetClock(REAL_CLOCK, config.operator_clock_offset_s),
         )
         out.put(("operator", report))
     except BaseException as exc:

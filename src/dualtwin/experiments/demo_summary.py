@@ -141,6 +141,8 @@ def summarise(
     pinned_cores: dict[str, list[int]] | None = None,
 ) -> DemoSummary:
     """Return the demo summary from both sides' reports; `pinned_cores`: side → the cores it ran on."""
+    if op.remote_clock_offset_s:  # DT1's log onto the remote's clock, which the robot's logs are on
+        op = dataclasses.replace(op, time_s=op.time_s + op.remote_clock_offset_s)
     tracking, why_not = _tracking(op, op.dt1_tip_m, rem.time_s, rem.physical_tip_m)
     not_computed = {} if why_not is None else {"tracking": why_not}
     measured = None

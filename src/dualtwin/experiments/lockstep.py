@@ -46,7 +46,7 @@ from dualtwin.link.transport import Transport
 from dualtwin.perception.live_loop import FramePipeline, PerceptionOptions
 from dualtwin.perception.live_process import PerceptionReport
 from dualtwin.robot.simulated import SimulatedUR3
-from dualtwin.runtime.clock import SimulatedClock
+from dualtwin.runtime.clock import OffsetClock, SimulatedClock
 from dualtwin.runtime.gc_pauses import no_gc_pauses
 from dualtwin.sides.operator import SAMPLE_READ_OFFSET_S, OperatorSide
 from dualtwin.sides.remote import RemoteSide
@@ -231,7 +231,8 @@ def run_lockstep(
         remote = RemoteSide(config.remote, remote_end, robot, clock=clock)
         remote.start()
         channel = resources.enter_context(HapticChannel.create(clock=clock))
-        operator = OperatorSide(config.operator, operator_transport, channel, clock=clock)
+        operator_clock = OffsetClock(clock, config.operator_clock_offset_s)  # the operator host's wall clock
+        operator = OperatorSide(config.operator, operator_transport, channel, clock=operator_clock)
         resources.callback(operator.close)
         if config.record_stylus is not None:
             capacity = int(duration_s * config.operator.loop_rate_hz) + 2

@@ -598,7 +598,11 @@ class Heartbeat(_Message):
     def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> Heartbeat:
         role, origin_us, receive_us = _HEARTBEAT.unpack(body)
         return cls(
-            seq=seq, send_time_us=send_time_us, role=role, origin_time_us=origin_us, receive_time_us=receive_us
+            seq=seq,
+            send_time_us=send_time_us,
+            role=role,
+            origin_time_us=origin_us,
+            receive_time_us=receive_us,
         )
 
 

@@ -22,6 +22,12 @@ Drift monitor: each robot state names the newest pose the robot follows; the rob
 joints) is compared with DT1's tip when that pose was sent, less the robot controller's own lag
 (drift_lag_s), so a robot that follows its target at the expected lag reads no drift whatever the link's
 delay. Over drift_threshold_mm the operator is told (a log line and the progress line) until it is back.
+
+Clocks: this side starts the heartbeat exchange (link/heartbeats.py) at its first tick and keeps an
+estimate of the remote's clock offset and the RTT (`stats.remote_clock_offset_ms`, `stats.clock_rtt_ms`).
+Nothing here compares the remote's timestamps with this clock (the drift monitor goes by pose seq); the
+report carries the offset where it is measurably non-zero, so the two sides' logs can be put on one time
+axis (experiments/demo_summary.py).
 """
 
 from __future__ import annotations
@@ -40,10 +46,13 @@ from dualtwin.haptics.force import ForceRenderer, ForceRendererConfig, wall_pene
 from dualtwin.haptics.replay import StylusRecorder
 from dualtwin.haptics.shm import HapticChannel
 from dualtwin.link.chunks import PointCloudAssembler
+from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.messages import (
+    Heartbeat,
     PointCloudChunk,
     PoseFrame,
     RobotState,
+    Role,
     SafetyLimits,
     decode,
     encode,
@@ -145,6 +154,10 @@ class OperatorStats:
     remote_fault: bool = False  # the remote reported a fatal fault (it stopped the robot)
     safety_interventions: int = 0  # the remote's safety filter interventions, as it reports them
     fault: str = ""  # the fault loop 1 sent the remote ("" when none)
+    heartbeats_sent: int = 0
+    heartbeats_received: int = 0
+    remote_clock_offset_ms: float = float("nan")  # the remote's clock minus this side's, as estimated
+    clock_rtt_ms: float = float("nan")  # the round trip of that estimate: it is right within ±rtt/2
 
 
 class OperatorSide:
@@ -181,6 +194,7 @@ class OperatorSide:
         Fence(SafetyConfig())
         self.recorder: StylusRecorder | None = None  # set one to record the stylus stream loop 1 used
         self.stats = OperatorStats()
+        self.heartbeats = HeartbeatExchange(Role.OPERATOR, clock)
         self._dt_s = 1.0 / config.loop_rate_hz
         self._pose_every = round(config.loop_rate_hz / config.pose_rate_hz)
         self._preset = _PRESET_INDEX.get(config.scaling, 3) if isinstance(config.scaling, str) else 3
@@ -325,6 +339,8 @@ class OperatorSide:
         if stats.ticks % self._pose_every == 0 and not self._stream_stopped:
             self._send_pose(target.gripper, target.clutch)
         self._receive()
+        if self.heartbeats.due(now_s):
+            self._send_heartbeat()
         if self.log_count < len(self.log_time_s):
             i = self.log_count
             self.log_time_s[i] = self.clock.wall_time()
@@ -386,6 +402,27 @@ class OperatorSide:
                 cloud = self._clouds.add(message)
                 if cloud is not None:
                     self._take_foreign_cloud(cloud)
+            elif isinstance(message, Heartbeat):
+                self._take_heartbeat(message)
+
+    def _take_heartbeat(self, heartbeat: Heartbeat) -> None:
+        self.heartbeats.take(heartbeat, now_us(self.clock))
+        stats = self.stats
+        stats.heartbeats_received = self.heartbeats.received
+        estimator = self.heartbeats.estimator
+        if estimator.offset_us is not None and estimator.rtt_us is not None:
+            stats.remote_clock_offset_ms = estimator.offset_us / 1000
+            stats.clock_rtt_ms = estimator.rtt_us / 1000
+
+    def _send_heartbeat(self) -> None:
+        data = encode(self.heartbeats.make())
+        self.transport.send(data)
+        self.stats.bytes_sent += len(data)
+        self.stats.heartbeats_sent += 1
+
+    def remote_clock_offset_s(self) -> float:
+        """The remote's clock minus this side's (s) where measurably non-zero (beyond ±rtt/2), else 0."""
+        return self.heartbeats.estimator.resolved_offset_us() / 1e6
 
     def _limited_goal(self, asked_m: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """DT1's goal under the remote's limits (inside its fence, moving at most its tip speed) and its

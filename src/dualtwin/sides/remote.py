@@ -14,6 +14,14 @@ goes to the driver. A rule set to `hold` holds the robot (a safety hold). Each i
 At the start of a session, and every SAFETY_LIMITS_EVERY_S after, the remote sends its limits
 (SafetyLimits) to the operator side, so that DT1 and the haptic walls keep to the very same fence.
 
+Freshness without synchronised clocks: the two sides exchange heartbeats (link/heartbeats.py, symmetric
+NTP) once the operator's first datagram came, and a pose's age is this side's clock minus its send time
+put on this clock with the estimated offset of the operator's clock (the two hosts' wall clocks may be
+minutes apart). A pose older than max_pose_age_ms is stale; so is one from the future by more than the
+estimate's uncertainty, half its RTT, plus pose_future_margin_ms (a forged send time of 2⁶³ is never
+fresh). Until the first estimate every pose is dropped (`stats.dropped_no_clock_offset`) and the robot
+held (reason link).
+
 Holds (degraded: the robot is held at the last joint target, where it comes to rest through its servoj
 smoothing, never moving back, and RMPflow stops; they clear by themselves):
 
@@ -35,18 +43,22 @@ its runner writes the report and the command exits non-zero.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.link.chunks import split_point_cloud
+from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.messages import (
     MAX_FENCE_PLANES,
     MAX_KEEP_OUT_BOXES,
+    Heartbeat,
     HoldReason,
     PoseFrame,
     RobotState,
+    Role,
     SafetyLimits,
     decode,
     encode,
@@ -87,6 +99,9 @@ class RemoteConfig:
     resume_distance_m: float = 0.005  # after a hold, resume only from a pose this close to the tool tip
     resume_axis_deg: float = 5.0  # ...and with its pen axis this close to the held one
     perception_timeout_s: float = 1.0  # detection on and no processed frame for this long: hold
+    # A pose from the future by more than the offset's uncertainty (rtt/2) plus this is stale too: the
+    # clocks' drift since the estimate and the two loops' scheduling.
+    pose_future_margin_ms: float = 5.0
 
     def __post_init__(self) -> None:
         if not 50.0 <= self.servo_rate_hz <= 1000.0:
@@ -115,6 +130,10 @@ class RemoteConfig:
             raise ConfigError(
                 f"safety: the polytopes have {planes} faces in all, at most {MAX_FENCE_PLANES} can be sent "
                 "to the operator side"
+            )
+        if not 0.0 <= self.pose_future_margin_ms <= 1000.0:
+            raise ConfigError(
+                f"pose_future_margin_ms must be in [0, 1000] ms, got {self.pose_future_margin_ms}"
             )
         if not 0.05 <= self.perception_timeout_s <= 60.0:
             raise ConfigError(
@@ -152,6 +171,13 @@ class RemoteStats:
     teleop_s: float = 0.0
     holding: bool = False
     hold_delays_s: list = field(default_factory=list)  # per hold: time from the last valid pose to the hold
+    # Freshness by the estimated offset of the operator's clock (link/heartbeats.py):
+    dropped_no_clock_offset: int = 0  # poses before the first estimate (the robot is held meanwhile)
+    dropped_from_future: int = 0  # poses sent "later" than now beyond the tolerance (in dropped_stale too)
+    heartbeats_sent: int = 0
+    heartbeats_received: int = 0
+    clock_offset_ms: float = float("nan")  # the operator's clock minus this side's, as estimated
+    clock_rtt_ms: float = float("nan")  # the round trip of that estimate: it is right within ±rtt/2
 
 
 class RemoteSide:
@@ -172,6 +198,7 @@ class RemoteSide:
         self.twin = DigitalTwin(config.scene, name="DT2")
         self.rmp = RmpFlow(self.twin.model)
         self.stats = RemoteStats()
+        self.heartbeats = HeartbeatExchange(Role.REMOTE, clock)
         self._dt_s = 1.0 / config.servo_rate_hz
         self.safety = SafetyFilter(config.safety, self.twin.model, self._dt_s)
         self.safety.check_home(config.scene.home_joints_rad)  # ConfigError: a fence that leaves out home
@@ -374,6 +401,8 @@ class RemoteSide:
                 self._send_limits()
         if stats.bytes_received and (self._cloud_queue or self._cloud_sent_s is not None):
             self._send_cloud_chunks()
+        if stats.bytes_received and self.heartbeats.due(self.clock.now()):
+            self._send_heartbeat()
         stats.ticks += 1
 
     def _receive(self, now_s: float) -> None:
@@ -388,6 +417,8 @@ class RemoteSide:
                 continue
             if isinstance(message, PoseFrame):
                 self._take_pose(message, now_s)
+            elif isinstance(message, Heartbeat):
+                self._take_heartbeat(message)
 
     def _take_pose(self, frame: PoseFrame, now_s: float) -> None:
         stats = self.stats
@@ -396,8 +427,7 @@ class RemoteSide:
         if last is not None and not seq_is_newer(frame.seq, last.seq):
             stats.dropped_duplicate_or_old += 1
             return
-        if now_us(self.clock) - frame.send_time_us > self.config.max_pose_age_ms * 1000:
-            stats.dropped_stale += 1
+        if not self._fresh(frame):
             return
         if frame.operator_fault:
             self.fault("the operator side reported a fault")
@@ -470,6 +500,45 @@ class RemoteSide:
         self.last_pose_applied_at_s = now_s
         self._pose_rx_s = self.clock.now()
         stats.pose_frames_applied += 1
+
+    def _fresh(self, frame: PoseFrame) -> bool:
+        """Whether a pose is fresh by its send time on this clock (the operator's offset estimated); the
+        drops are counted."""
+        estimator = self.heartbeats.estimator
+        offset_us, rtt_us = estimator.offset_us, estimator.rtt_us
+        if offset_us is None or rtt_us is None:
+            self.stats.dropped_no_clock_offset += 1
+            return False
+        age_us = now_us(self.clock) - (frame.send_time_us - offset_us)
+        if age_us > self.config.max_pose_age_ms * 1000:
+            self.stats.dropped_stale += 1
+            return False
+        if -age_us > rtt_us / 2 + self.config.pose_future_margin_ms * 1000:
+            self.stats.dropped_stale += 1
+            self.stats.dropped_from_future += 1
+            return False
+        return True
+
+    def _take_heartbeat(self, heartbeat: Heartbeat) -> None:
+        self.heartbeats.take(heartbeat, now_us(self.clock))
+        stats = self.stats
+        stats.heartbeats_received = self.heartbeats.received
+        estimator = self.heartbeats.estimator
+        if estimator.offset_us is not None and estimator.rtt_us is not None:
+            if math.isnan(stats.clock_offset_ms):
+                logger.info(
+                    "the operator's clock is %+.3f ms from this side's (±%.3f ms): poses are judged by it",
+                    estimator.offset_us / 1000,
+                    estimator.rtt_us / 2000,
+                )
+            stats.clock_offset_ms = estimator.offset_us / 1000
+            stats.clock_rtt_ms = estimator.rtt_us / 1000
+
+    def _send_heartbeat(self) -> None:
+        data = encode(self.heartbeats.make())
+        self.transport.send(data)
+        self.stats.bytes_sent += len(data)
+        self.stats.heartbeats_sent += 1
 
     def _reset_safety(self, now_s: float, start: bool = False) -> None:
         """Restart the filter's rate limits from the held robot.

@@ -55,6 +55,9 @@ class OperatorReport:
     # DT1's tip with its pen at rest (the nominal TCP), comparable with a tip computed from a robot's
     # joints, which cannot see the held pen give when it presses.
     dt1_rest_tip_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    # The remote's clock minus this side's (s), where the estimate says they differ (beyond ±rtt/2), else
+    # 0: time_s + remote_clock_offset_s is on the remote's clock (one host: 0, its figures unchanged).
+    remote_clock_offset_s: float = 0.0
 
     def to_json(self) -> dict:
         """Return the report as `dualtwin operator --json` writes it (arrays are in `log_arrays`)."""
@@ -65,6 +68,7 @@ class OperatorReport:
             "latency_p50_ms": self.latency_p50_ms,
             "latency_p99_ms": self.latency_p99_ms,
             "netem": None if self.netem is None else self.netem.to_json(),
+            "remote_clock_offset_s": self.remote_clock_offset_s,
         }
 
     def log_arrays(self) -> dict[str, np.ndarray]:
@@ -135,6 +139,7 @@ def operator_report(side: OperatorSide, transport: Transport, elapsed_s: float) 
         dt1_tip_m=side.log_dt1_tip_m[:n].copy(),
         netem=NetemCounters.of(transport),
         dt1_rest_tip_m=side.log_dt1_rest_tip_m[:n].copy(),
+        remote_clock_offset_s=side.remote_clock_offset_s(),
     )
 
 

@@ -27,6 +27,7 @@ from dualtwin.robot.shm_driver import ShmRobotDriver
 from dualtwin.robot.sim_process import PhysicalTruth
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
 from dualtwin.robot.state_record import RobotStateRecord
+from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.sides.operator import OperatorConfig, OperatorSide
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sides.reports import OperatorReport, RemoteReport, operator_report, remote_report
@@ -96,8 +97,11 @@ def run_operator(
     record_stylus: str | Path | None = None,
     stop=None,
     loop_done: Callable[[], None] | None = None,
+    clock: Clock = REAL_CLOCK,
 ) -> OperatorReport:
     """Run the operator side for duration_s: device loop process, loop 1, the link; return its report.
+
+    `clock` is the side's (the real one; an OffsetClock of it plays a host whose wall clock is off).
 
     With record_stylus, the stylus stream that loop 1 used is written there (haptics/replay.py's format).
     A set `stop` event ends the run early, with the report of what ran. `loop_done` is called as soon as
@@ -108,7 +112,7 @@ def run_operator(
     with open_transport(udp, link) as transport, HapticChannel.create() as channel:
         # DT1 (and its first compile) is built before the device starts, so a scripted or replayed
         # stylus, whose time starts at connect(), is not already seconds into its motion at calibration.
-        side = OperatorSide(config, transport, channel)
+        side = OperatorSide(config, transport, channel, clock)
         if record_stylus is not None:
             side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 2)
         try:

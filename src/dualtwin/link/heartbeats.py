@@ -1,0 +1,107 @@
+"""HeartbeatExchange: the heartbeats a side sends and takes in, and its estimate of the peer's clock.
+
+Symmetric NTP (RFC 5905's symmetric mode, on our own small message): each `Heartbeat` carries its
+transmit time (the header's send_time_us), the transmit time of the peer's latest heartbeat (origin) and
+when it arrived (receive). A side that gets a heartbeat echoing one of its own recent transmit times has
+the four timestamps of one exchange and gives them to its ClockOffsetEstimator. An echo of a transmit
+time it never sent, or one it already used (a duplicate, a replay), gives no sample.
+
+Schedule: a heartbeat every FAST_PERIOD_S while the side has no estimate and for STARTUP_S after its
+first one, then every PERIOD_S. A side also answers soon (at most every REPLY_MIN_INTERVAL_S) when the
+peer's heartbeat echoed nothing of ours (it has just started, or restarted) and when it has just got its
+first sample, so the exchange completes within about one and a half round trips of the first heartbeat.
+At ~30 B per heartbeat that is ~30 B/s in steady state in each direction.
+
+The exchange only builds and reads messages: the side sends them on its own transport and counts bytes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from dualtwin.link.clock_offset import ClockOffsetConfig, ClockOffsetEstimator
+from dualtwin.link.messages import U32_MASK, Heartbeat, Role, now_us, seq_is_newer
+from dualtwin.runtime.clock import Clock
+
+FAST_PERIOD_S = 0.2  # 5 Hz while there is no estimate, and for the first second
+STARTUP_S = 1.0
+PERIOD_S = 1.0  # then 1 Hz: the offset moves by clock drift only (tens of µs per second at most)
+REPLY_MIN_INTERVAL_S = 0.05  # an early answer, at most this often: a stream of forged heartbeats
+# cannot make a side send more than 20 a second
+_SENT_KEPT = 16  # our transmit times a peer's echo may name: several periods of heartbeats in flight
+
+
+class HeartbeatExchange:
+    """One side's heartbeats: when to send, what to send, what a received one tells (module doc)."""
+
+    def __init__(self, role: Role, clock: Clock, config: ClockOffsetConfig | None = None):
+        self.role = role
+        self.clock = clock
+        self.estimator = ClockOffsetEstimator(config)
+        self._seq = 0
+        self._first_sent_s: float | None = None
+        self._last_sent_s: float | None = None
+        self._reply_soon = False
+        self._sent_us: deque[int] = deque(maxlen=_SENT_KEPT)  # our transmit times not yet echoed
+        self._peer_seq: int | None = None
+        self._peer_transmit_us = 0  # the peer's latest heartbeat: its transmit time (peer clock)...
+        self._peer_received_us = 0  # ...and when it came (our clock)
+        self.sent = 0
+        self.received = 0
+        self.dropped_old = 0  # duplicate or out-of-order heartbeats
+        self.unmatched_echoes = 0  # echoes of a transmit time we did not send lately, or used already
+
+    def due(self, now_s: float) -> bool:
+        """Whether a heartbeat should go out now (the clock's monotonic time)."""
+        last = self._last_sent_s
+        if last is None:
+            return True
+        since_s = now_s - last
+        if self._reply_soon and since_s >= REPLY_MIN_INTERVAL_S:
+            return True
+        assert self._first_sent_s is not None
+        fast = self.estimator.offset_us is None or now_s - self._first_sent_s < STARTUP_S
+        return since_s >= (FAST_PERIOD_S if fast else PERIOD_S)
+
+    def make(self) -> Heartbeat:
+        """Return the next heartbeat, stamped now, and note it as sent."""
+        now_s = self.clock.now()
+        transmit_us = now_us(self.clock)
+        heartbeat = Heartbeat(
+            seq=self._seq,
+            send_time_us=transmit_us,
+            role=self.role,
+            origin_time_us=self._peer_transmit_us,
+            receive_time_us=self._peer_received_us,
+        )
+        self._seq = (self._seq + 1) & U32_MASK
+        self._sent_us.append(transmit_us)
+        if self._first_sent_s is None:
+            self._first_sent_s = now_s
+        self._last_sent_s = now_s
+        self._reply_soon = False
+        self.sent += 1
+        return heartbeat
+
+    def take(self, heartbeat: Heartbeat, received_us: int) -> None:
+        """Take a heartbeat from the peer that arrived at received_us (our clock, `now_us`)."""
+        restarted = heartbeat.seq == 0 and not heartbeat.origin_time_us  # the peer counts from 0 again
+        if self._peer_seq is not None and not seq_is_newer(heartbeat.seq, self._peer_seq) and not restarted:
+            self.dropped_old += 1
+            return
+        self._peer_seq = heartbeat.seq
+        self.received += 1
+        self._peer_transmit_us = heartbeat.send_time_us
+        self._peer_received_us = received_us
+        origin_us = heartbeat.origin_time_us
+        if not origin_us:
+            self._reply_soon = True  # the peer has nothing of ours yet: it needs our next heartbeat
+            return
+        if origin_us not in self._sent_us:
+            self.unmatched_echoes += 1
+            return
+        self._sent_us.remove(origin_us)  # one sample per heartbeat of ours
+        had_estimate = self.estimator.offset_us is not None
+        self.estimator.add_sample(origin_us, heartbeat.receive_time_us, heartbeat.send_time_us, received_us)
+        if not had_estimate and self.estimator.offset_us is not None:
+            self._reply_soon = True  # the peer completes its first exchange with our next heartbeat
