@@ -285,9 +285,7 @@ def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(
     from dualtwin.link.messages import SafetyLimits
 
     side, op = unsynced_link
-    early = []
-    sync_clocks(op, side.clock, side.tick, others=early)  # 5 ticks at the start time: the first state
-    assert [type(m) for m in early] == [RobotState, SafetyLimits]
+    sync_clocks(op, side.clock, side.tick)  # heartbeats only: the first state follows the first pose
     loop = DeadlineLoop(500.0, side.clock)
     received = []
     seq = 0
@@ -300,8 +298,8 @@ def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(
         while (data := op.recv(0.0)) is not None:
             if isinstance(message := decode(data), SafetyLimits):
                 received.append((k, message))
-    assert [k for k, _ in received] == [500, 1000]  # at the first state, then every second
-    limits = early[1]
+    assert [k for k, _ in received] == [0, 500, 1000]  # at the first state, then every second
+    limits = received[0][1]
     assert limits.fence_box_m == tuple(np.float32(v) for v in (-0.15, 0.15, -0.11, 0.11, -0.005, 0.15))
     assert limits.tip_speed_m_s == pytest.approx(0.25) and limits.contact_force_n == pytest.approx(5.0)
 
@@ -330,3 +328,32 @@ def test_poses_far_outside_the_fence_at_10_m_s_leave_the_robot_inside_at_the_spe
     assert side.stats.safety_interventions > 100 and not side.faulted
     state = last_state(op)
     assert state.safety_limited and 100 < state.safety_interventions <= side.stats.safety_interventions
+
+
+def test_until_it_has_estimated_the_operators_clock_every_pose_is_dropped_and_the_robot_held(unsynced_link):
+    side, op = unsynced_link
+    loop = DeadlineLoop(500.0, side.clock)
+    follow(side, op, loop, 0, 100)  # 20 poses, no heartbeat
+    s = side.stats
+    assert (s.pose_frames_received, s.dropped_no_clock_offset, s.pose_frames_applied) == (20, 20, 0)
+    assert s.holding and s.hold_reason == "link" and s.watchdog_holds == 0
+    # It answers with heartbeats only, and waits for the operator's.
+    assert s.robot_states_sent == 0 and last_state(op) is None
+    assert s.heartbeats_sent == 1 and s.heartbeats_received == 0
+
+
+def test_a_pose_from_the_future_beyond_half_the_rtt_plus_the_margin_is_stale(link):
+    side, op = link
+    # Over the loopback link the estimate's round trip is 0: the tolerance is the 5 ms margin exactly.
+    assert (side.stats.clock_offset_ms, side.stats.clock_rtt_ms) == (0.0, 0.0)
+    tip = home_tip(side)
+    now = now_us(side.clock)
+    op.send(pose(1, tip, side.clock, sent_us=2**63 - 1))  # forged far in the future
+    op.send(pose(2, tip, side.clock, sent_us=2**64 - 1))
+    op.send(pose(3, tip, side.clock, sent_us=now + 5_001))
+    side.tick()
+    s = side.stats
+    assert (s.dropped_from_future, s.dropped_stale, s.pose_frames_applied) == (3, 3, 0)
+    op.send(pose(4, tip, side.clock, sent_us=now + 5_000))  # within the tolerance
+    side.tick()
+    assert (s.dropped_from_future, s.pose_frames_applied) == (3, 1) and not s.holding

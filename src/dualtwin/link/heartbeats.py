@@ -8,8 +8,9 @@ time it never sent, or one it already used (a duplicate, a replay), gives no sam
 
 Schedule: a heartbeat every FAST_PERIOD_S while the side has no estimate and for STARTUP_S after its
 first one, then every PERIOD_S. A side also answers soon (at most every REPLY_MIN_INTERVAL_S) when the
-peer's heartbeat echoed nothing of ours (it has just started, or restarted) and when it has just got its
-first sample, so the exchange completes within about one and a half round trips of the first heartbeat.
+peer's heartbeat echoed nothing of ours (it has just started, or restarted), and at once when it has just
+got its first sample (once in its life), so the exchange completes one and a half round trips after the
+first heartbeat (plus a tick of each side).
 At ~30 B per heartbeat that is ~30 B/s in steady state in each direction.
 
 The exchange only builds and reads messages: the side sends them on its own transport and counts bytes.
@@ -42,6 +43,7 @@ class HeartbeatExchange:
         self._first_sent_s: float | None = None
         self._last_sent_s: float | None = None
         self._reply_soon = False
+        self._reply_now = False
         self._sent_us: deque[int] = deque(maxlen=_SENT_KEPT)  # our transmit times not yet echoed
         self._peer_seq: int | None = None
         self._peer_transmit_us = 0  # the peer's latest heartbeat: its transmit time (peer clock)...
@@ -57,6 +59,8 @@ class HeartbeatExchange:
         if last is None:
             return True
         since_s = now_s - last
+        if self._reply_now:
+            return True
         if self._reply_soon and since_s >= REPLY_MIN_INTERVAL_S:
             return True
         assert self._first_sent_s is not None
@@ -79,7 +83,7 @@ class HeartbeatExchange:
         if self._first_sent_s is None:
             self._first_sent_s = now_s
         self._last_sent_s = now_s
-        self._reply_soon = False
+        self._reply_soon = self._reply_now = False
         self.sent += 1
         return heartbeat
 
@@ -104,4 +108,4 @@ class HeartbeatExchange:
         had_estimate = self.estimator.offset_us is not None
         self.estimator.add_sample(origin_us, heartbeat.receive_time_us, heartbeat.send_time_us, received_us)
         if not had_estimate and self.estimator.offset_us is not None:
-            self._reply_soon = True  # the peer completes its first exchange with our next heartbeat
+            self._reply_now = True  # the peer completes its first exchange with our next heartbeat
