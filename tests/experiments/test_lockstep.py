@@ -62,7 +62,8 @@ def test_a_different_seed_gives_a_different_loss_pattern(seed_3):
 def test_the_summary_has_the_demos_figures_exact_on_simulated_time(clean_link):
     summary, _ = clean_link
     assert summary.duration_s == DURATION_S
-    assert summary.pose_frames_sent == summary.pose_frames_applied == 100 * DURATION_S
+    # All but the first: it goes out with the first heartbeat, before the remote can judge its age.
+    assert summary.pose_frames_sent == summary.pose_frames_applied + 1 == 100 * DURATION_S
     assert summary.loop1_rate_hz == 1000.0 and summary.servo_rate_hz == 500.0
     assert summary.servo_missed_ratio == 0.0 and summary.watchdog_holds == 0
     # The protective layer is there and never needed: DT1 keeps to the remote's limits.
@@ -102,8 +103,10 @@ def test_lost_poses_neither_make_the_robot_jump_nor_spoil_the_tracking(link):
 
 def test_frames_in_flight_when_the_run_ends_are_the_last_one_way_delays_worth():
     summary, _ = run_lockstep(DemoConfig(link=LinkOptions(rtt_ms=100.0), duration_s=DURATION_S))
-    # Poses every 10 ms, 50 ms on the way: the last five are still travelling.
-    assert summary.pose_frames_sent - summary.pose_frames_applied == 5
+    # Poses every 10 ms, 50 ms on the way: the last five are still travelling. And the first 11 (0 to
+    # 100 ms) reach the remote before it has estimated the operator's clock, 1.5 round trips after the
+    # first heartbeat: they are dropped.
+    assert summary.pose_frames_sent - summary.pose_frames_applied == 5 + 11
 
 
 def test_a_cut_link_holds_the_robot_at_the_first_tick_past_the_timeout_and_resumes_without_a_jump():
