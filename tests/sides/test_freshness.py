@@ -6,7 +6,6 @@ exactly as it does without the skew.
 """
 
 import pytest
-from fakes.clock_peer import sync_clocks
 
 from dualtwin.experiments.demo import DemoConfig
 from dualtwin.experiments.lockstep import run_lockstep
@@ -17,6 +16,7 @@ from dualtwin.runtime.clock import OffsetClock, SimulatedClock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sides.runner import LinkOptions
+from fakes.clock_peer import sync_clocks
 
 DOWN = (0.0, 1.0, 0.0, 0.0)
 SKEWS_S = [120.0, -120.0]
