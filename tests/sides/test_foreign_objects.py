@@ -14,6 +14,7 @@ from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sim.world import PhysicalWorld
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.scene_objects import SceneObject
+from fakes.clock_peer import sync_clocks
 
 BOX_CENTRE = np.array([0.06, 0.0, 0.02])
 BOX_HALF_M = 0.02
@@ -30,6 +31,7 @@ def remote():
     robot = SimulatedUR3(world=world)
     side = RemoteSide(RemoteConfig(scene=scene), remote_end, robot)  # DT2 does not know the box
     side.start()
+    sync_clocks(operator_end, side.clock, side.tick)  # the remote judges poses by the operator's clock
     with SimulatedD415(world) as camera:
         yield side, operator_end, camera
     robot.close()

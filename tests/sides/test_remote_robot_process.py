@@ -28,6 +28,7 @@ from dualtwin.sides.runner import LinkOptions, run_remote, with_physical_truth
 from dualtwin.sim.variant import PhysicalVariant
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
+from fakes.clock_peer import sync_clocks
 
 DOWN = (0.0, 1.0, 0.0, 0.0)  # pen pointing down: 180° about x
 SRC = Path(__file__).resolve().parents[2] / "src"
@@ -109,6 +110,7 @@ REMOTE = """
 def _send_poses(
     operator: UdpTransport, start: np.ndarray, speed_m_s: float, ticks: int, seq0: int = 0
 ) -> None:
+    sync_clocks(operator, REAL_CLOCK, lambda: REAL_CLOCK.sleep(0.005), max_steps=400)  # the heartbeats first
     loop = DeadlineLoop(100.0)
     for k in range(ticks):
         loop.wait()

@@ -18,7 +18,15 @@ from dualtwin.sides.operator import OperatorStats
 from dualtwin.sides.remote import RemoteStats
 from dualtwin.sides.reports import NetemCounters, operator_report, remote_report
 
-OPERATOR_JSON_KEYS = {"stats", "duration_s", "loop_rate_hz", "latency_p50_ms", "latency_p99_ms", "netem"}
+OPERATOR_JSON_KEYS = {
+    "stats",
+    "duration_s",
+    "loop_rate_hz",
+    "latency_p50_ms",
+    "latency_p99_ms",
+    "netem",
+    "remote_clock_offset_s",
+}
 OPERATOR_STATS_KEYS = {
     "ticks",
     "missed_ticks",
@@ -35,6 +43,10 @@ OPERATOR_STATS_KEYS = {
     "reengaged",
     "clouds_received",
     "drift_mm",
+    "heartbeats_sent",
+    "heartbeats_received",
+    "remote_clock_offset_ms",
+    "clock_rtt_ms",
 }
 REMOTE_JSON_KEYS = {
     "stats",
@@ -65,6 +77,12 @@ REMOTE_STATS_KEYS = {
     "teleop_s",
     "holding",
     "hold_delays_s",
+    "dropped_no_clock_offset",
+    "dropped_from_future",
+    "heartbeats_sent",
+    "heartbeats_received",
+    "clock_offset_ms",
+    "clock_rtt_ms",
 }
 NETEM_DIRECTION_KEYS = {
     "offered",
@@ -106,6 +124,7 @@ def _operator_side(latencies_s):
         log_dt1_tip_m=np.concatenate([np.ones((n, 3)), np.zeros((4, 3))]),
         log_dt1_rest_tip_m=np.concatenate([np.ones((n, 3)), np.zeros((4, 3))]),
         log_latency_s=np.concatenate([np.asarray(latencies_s, dtype=float), np.zeros(4)]),
+        remote_clock_offset_s=lambda: -120.0,
     )
 
 
@@ -140,6 +159,7 @@ def test_operator_json_keeps_every_key_and_its_log_every_array(tmp_path, emulate
     assert written["netem"]["outgoing"]["offered"] == 1 and written["netem"]["outgoing"]["dropped_loss"] == 1
     assert written["loop_rate_hz"] == 1000.0 and written["duration_s"] == 2.0
     assert written["latency_p50_ms"] == pytest.approx(2.0) and written["stats"]["pose_frames_sent"] == 200
+    assert written["remote_clock_offset_s"] == -120.0
     logged = np.load(log_out)
     assert set(logged.files) >= OPERATOR_LOG_ARRAYS
     assert logged["time_s"].shape == (3,) and logged["dt1_tip_m"].shape == (3, 3)
