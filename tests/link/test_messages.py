@@ -113,7 +113,12 @@ def video_chunks(draw):
 
 
 heartbeats = st.builds(
-    m.Heartbeat, role=st.sampled_from(m.Role), origin_time_us=u64, receive_time_us=u64, **headers()
+    m.Heartbeat,
+    role=st.sampled_from(m.Role),
+    origin_time_us=u64,
+    receive_time_us=u64,
+    has_estimate=st.booleans(),
+    **headers(),
 )
 f32_box = st.lists(st.floats(-10, 10, width=32), min_size=6, max_size=6).map(
     lambda v: tuple(x for i in range(3) for x in sorted((v[2 * i], v[2 * i] + 1.0)))
@@ -181,7 +186,7 @@ def test_pose_frame_fits_46_byte_frame_with_a_12_byte_tag():
 )
 def test_fixed_size_messages_have_their_documented_size(msg, size):
     assert len(m.encode(msg)) == size
-    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (86, 50, 31)
+    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (86, 50, 32)
 
 
 def test_full_chunks_leave_room_for_the_tag_in_a_1200_byte_datagram():
@@ -330,6 +335,10 @@ def test_nan_position_on_the_wire_raises_link_error():
 def test_reserved_flag_bits_and_impossible_quaternions_raise_link_error():
     data = bytearray(m.encode(m.RobotState(joint_positions_rad=(0.0,) * 6)))
     data[m.HEADER_BYTES + 61] |= 0x80  # the status byte's one reserved bit
+    with pytest.raises(LinkError, match="reserved"):
+        m.decode(bytes(data))
+    data = bytearray(m.encode(m.Heartbeat(role=m.Role.OPERATOR, has_estimate=True)))
+    data[m.HEADER_BYTES + 1] |= 0x02  # the heartbeat's flags: bit 0 only
     with pytest.raises(LinkError, match="reserved"):
         m.decode(bytes(data))
     data = bytearray(m.encode(a_pose()))

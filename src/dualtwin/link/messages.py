@@ -561,7 +561,8 @@ class VideoChunk(_Message):
         )
 
 
-_HEARTBEAT = struct.Struct("<BQQ")
+_HEARTBEAT = struct.Struct("<BBQQ")
+_HEARTBEAT_ESTIMATED = 1 << 0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -569,10 +570,10 @@ class Heartbeat(_Message):
     """Liveness of a side, and the timestamps of symmetric NTP, so each side estimates the other's clock
     offset and the round trip without synchronised clocks (link/clock_offset.py, link/heartbeats.py).
 
-    Body: role u8, origin time u64 (µs), receive time u64 (µs). The header's `send_time_us` is the
-    heartbeat's transmit time. A receiver whose own heartbeat was the peer's latest has all four of NTP's
-    timestamps: origin (t1, its clock), receive (t2) and transmit (t3) on the peer's clock, and its own
-    receive time (t4).
+    Body: role u8, flags u8 (bit 0: the sender has an estimate of our clock), origin time u64 (µs),
+    receive time u64 (µs). The header's `send_time_us` is the heartbeat's transmit time. A receiver
+    whose own heartbeat was the peer's latest has all four of NTP's timestamps: origin (t1, its clock),
+    receive (t2) and transmit (t3) on the peer's clock, and its own receive time (t4).
     """
 
     TYPE: ClassVar[MessageType] = MessageType.HEARTBEAT
@@ -581,6 +582,8 @@ class Heartbeat(_Message):
     """`send_time_us` of the latest heartbeat this side received from the peer (peer's clock; 0: none)."""
     receive_time_us: int = 0
     """When this side received that heartbeat (this side's clock, µs; 0: none)."""
+    has_estimate: bool = False
+    """The sender has estimated our clock: without one it waits for our next heartbeat."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -592,17 +595,20 @@ class Heartbeat(_Message):
         _check_uint(self.receive_time_us, 64, "receive_time_us")
 
     def _encode_body(self) -> bytes:
-        return _HEARTBEAT.pack(self.role, self.origin_time_us, self.receive_time_us)
+        flags = _HEARTBEAT_ESTIMATED if self.has_estimate else 0
+        return _HEARTBEAT.pack(self.role, flags, self.origin_time_us, self.receive_time_us)
 
     @classmethod
     def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> Heartbeat:
-        role, origin_us, receive_us = _HEARTBEAT.unpack(body)
+        role, flags, origin_us, receive_us = _HEARTBEAT.unpack(body)
+        _check_reserved(flags, _HEARTBEAT_ESTIMATED, "Heartbeat")
         return cls(
             seq=seq,
             send_time_us=send_time_us,
             role=role,
             origin_time_us=origin_us,
             receive_time_us=receive_us,
+            has_estimate=bool(flags & _HEARTBEAT_ESTIMATED),
         )
 
 
