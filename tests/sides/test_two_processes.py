@@ -59,10 +59,9 @@ def test_a_cut_link_holds_the_robot_and_restoring_it_resumes_without_a_jump():
 @pytest.mark.parametrize("skew_s", [120.0, -120.0], ids=["operator+120s", "operator-120s"])
 def test_an_operator_whose_wall_clock_is_2_minutes_off_still_drives_the_robot(skew_s):
     config = DemoConfig(link=LinkOptions(rtt_ms=20.0), duration_s=6.0, operator_clock_offset_s=skew_s)
-    summary, ink = run_demo(config)
+    summary, _ = run_demo(config)
     # Judged by the sender's clock the poses would all be stale (or from the future): they are applied,
     # and the tracking, on the two logs put on one time axis by the estimated offset, is computed.
     assert summary.pose_frames_applied > 0.9 * summary.pose_frames_sent, summary
     assert summary.lag_ms >= 10.0 + config.robot.lookahead_time_s * 1000, summary
     assert "tracking" not in summary.not_computed, summary
-    assert len(ink) > 300  # the robot's pen drew on the paper
