@@ -66,7 +66,7 @@ def test_with_the_operators_clock_2_min_off_a_pose_is_judged_by_its_true_age(ske
         assert (s.pose_frames_applied, s.dropped_stale, s.watchdog_holds) == (50, 0, 1)
     else:  # never followed
         assert (s.pose_frames_applied, s.dropped_stale, s.watchdog_holds) == (0, 50, 0)
-        assert s.hold_reason == "link"
+        assert s.hold_reason == "link" and s.robot_states_sent > 0  # the operator is told it holds
     robot.close()
 
 

@@ -20,7 +20,7 @@ put on this clock with the estimated offset of the operator's clock (the two hos
 minutes apart). A pose older than max_pose_age_ms is stale; so is one from the future by more than the
 estimate's uncertainty, half its RTT, plus pose_future_margin_ms (a forged send time of 2⁶³ is never
 fresh). Until the first estimate every pose is dropped (`stats.dropped_no_clock_offset`), the robot held
-(reason link), and only heartbeats go back until a fresh pose came.
+(reason link), and only heartbeats go back until a pose came after it.
 
 Holds (degraded: the robot is held at the last joint target, where it comes to rest through its servoj
 smoothing, never moving back, and RMPflow stops; they clear by themselves):
@@ -199,7 +199,7 @@ class RemoteSide:
         self.rmp = RmpFlow(self.twin.model)
         self.stats = RemoteStats()
         self.heartbeats = HeartbeatExchange(Role.REMOTE, clock)
-        self._fresh_pose_seen = False
+        self._answering = False  # robot states go back from the first pose judged by the clock offset
         self._dt_s = 1.0 / config.servo_rate_hz
         self.safety = SafetyFilter(config.safety, self.twin.model, self._dt_s)
         self.safety.check_home(config.scene.home_joints_rad)  # ConfigError: a fence that leaves out home
@@ -395,9 +395,9 @@ class RemoteSide:
             self._pose_rx_s = None
         joints = self.last_joints = self.robot.read_joints()
         self.twin.sync_joints(joints.position_rad, joints.velocity_rad_s, gripper=joints.gripper)
-        # The state goes to whoever sends us poses: only heartbeats until the first fresh pose (one that
-        # can be judged by the operator's clock), so the first state says what became of a pose.
-        answering = self._fresh_pose_seen
+        # The state goes to whoever sends us poses: only heartbeats until a pose could be judged by the
+        # operator's clock, so the first state says what became of a pose.
+        answering = self._answering
         if stats.ticks % self._state_every == 0 and answering:
             self._send_state(joints)
             if self._limits_sent_s is None or self.clock.now() - self._limits_sent_s > SAFETY_LIMITS_EVERY_S:
@@ -432,7 +432,6 @@ class RemoteSide:
             return
         if not self._fresh(frame):
             return
-        self._fresh_pose_seen = True
         if frame.operator_fault:
             self.fault("the operator side reported a fault")
             return
@@ -513,6 +512,7 @@ class RemoteSide:
         if offset_us is None or rtt_us is None:
             self.stats.dropped_no_clock_offset += 1
             return False
+        self._answering = True
         age_us = now_us(self.clock) - (frame.send_time_us - offset_us)
         if age_us > self.config.max_pose_age_ms * 1000:
             self.stats.dropped_stale += 1
