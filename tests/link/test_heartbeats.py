@@ -79,3 +79,15 @@ def test_an_echo_of_a_time_never_sent_or_used_already_gives_no_sample():
     assert (operator.estimator.offset_us, operator.estimator.rtt_us) == (-3, 15)  # −2.5 µs, floored
     operator.take(echo, t + 30)  # a duplicate, or a replay
     assert operator.estimator.samples_taken == 1 and operator.unmatched_echoes == 2
+
+
+def test_a_sides_own_heartbeat_sent_back_or_an_observers_is_not_the_peers():
+    clock = SimulatedClock(1.0)
+    remote = HeartbeatExchange(Role.REMOTE, clock)
+    reflected = remote.make()
+    remote.take(reflected, now_us(clock))
+    remote.take(Heartbeat(seq=0, send_time_us=5, role=Role.OBSERVER), now_us(clock))
+    assert (remote.not_from_peer, remote.received) == (2, 0)
+    clock.advance(0.01)
+    nothing_of_theirs = remote.make()
+    assert (nothing_of_theirs.origin_time_us, nothing_of_theirs.receive_time_us) == (0, 0)

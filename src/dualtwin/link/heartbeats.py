@@ -43,6 +43,9 @@ class HeartbeatExchange:
 
     def __init__(self, role: Role, clock: Clock, config: ClockOffsetConfig | None = None):
         self.role = role
+        # The operator's peer is the remote and the remote's the operator: a side's own heartbeats sent
+        # back to it, or an observer's, tell nothing of the peer's clock.
+        self.peer_role = Role.OPERATOR if role is Role.REMOTE else Role.REMOTE
         self.clock = clock
         self.estimator = ClockOffsetEstimator(config)
         self._seq = 0
@@ -55,6 +58,7 @@ class HeartbeatExchange:
         self._peer_received_us = 0  # ...and when it came (our clock)
         self.sent = 0
         self.received = 0
+        self.not_from_peer = 0  # heartbeats of another role than the peer's
         self.unmatched_echoes = 0  # echoes of a transmit time we did not send lately, or used already
 
     def due(self, now_s: float) -> bool:
@@ -94,6 +98,9 @@ class HeartbeatExchange:
 
     def take(self, heartbeat: Heartbeat, received_us: int) -> None:
         """Take a heartbeat from the peer that arrived at received_us (our clock, `now_us`)."""
+        if heartbeat.role is not self.peer_role:
+            self.not_from_peer += 1
+            return
         self.received += 1
         self._peer_transmit_us = heartbeat.send_time_us
         self._peer_received_us = received_us
