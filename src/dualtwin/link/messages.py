@@ -7,9 +7,9 @@ Each datagram holds one message: a 13-byte header, then the body of its type.
 
 `send_time_us` is the sender's `now_us(clock)`: microseconds of its clock's wall time since the Unix
 epoch (the real clock's `time.time()`, or a simulated clock's fixed epoch plus its time). A one-way delay
-computed from it (receive time minus send time) is right only when both ends read the same clock: one
-host (the tests, the demo) or two hosts synchronised by PTP or NTP. For a round trip use
-`Heartbeat.echo_send_time_us`, which needs no synchronisation.
+computed from it (receive time minus send time) is right only when both ends read the same clock; across
+two hosts the receiver corrects it by its estimate of the sender's clock offset, which the heartbeats'
+NTP timestamps give (link/heartbeats.py, link/clock_offset.py), as they give the round trip.
 
 Compact fields (their precision is what the round-trip tests check):
 
@@ -569,21 +569,29 @@ class VideoChunk(_Message):
         )
 
 
-_HEARTBEAT = struct.Struct("<BIQ")
+_HEARTBEAT = struct.Struct("<BBQQ")
+_HEARTBEAT_ESTIMATED = 1 << 0
 
 
 @dataclass(frozen=True, kw_only=True)
 class Heartbeat(_Message):
-    """Liveness of a side, and an echo for measuring the round trip without synchronised clocks.
+    """Liveness of a side, and the timestamps of symmetric NTP, so each side estimates the other's clock
+    offset and the round trip without synchronised clocks (link/clock_offset.py, link/heartbeats.py).
 
-    Body: role u8, uptime u32 (ms, wraps after 49 days), echo send time u64 (µs).
+    Body: role u8, flags u8 (bit 0: the sender has an estimate of our clock), origin time u64 (µs),
+    receive time u64 (µs). The header's `send_time_us` is the heartbeat's transmit time. A receiver
+    whose own heartbeat was the peer's latest has all four of NTP's timestamps: origin (t1, its clock),
+    receive (t2) and transmit (t3) on the peer's clock, and its own receive time (t4).
     """
 
     TYPE: ClassVar[MessageType] = MessageType.HEARTBEAT
     role: Role
-    uptime_ms: int = 0
-    echo_send_time_us: int = 0
-    """`send_time_us` of the latest message received from the peer (0: none yet); RTT = now − echo."""
+    origin_time_us: int = 0
+    """`send_time_us` of the latest heartbeat this side received from the peer (peer's clock; 0: none)."""
+    receive_time_us: int = 0
+    """When this side received that heartbeat (this side's clock, µs; 0: none)."""
+    has_estimate: bool = False
+    """The sender has estimated our clock: without one it waits for our next heartbeat."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -591,16 +599,25 @@ class Heartbeat(_Message):
             object.__setattr__(self, "role", Role(self.role))
         except ValueError:
             raise ConfigError(f"role {self.role!r} is none of {[r.name for r in Role]}") from None
-        _check_uint(self.uptime_ms, 32, "uptime_ms")
-        _check_uint(self.echo_send_time_us, 64, "echo_send_time_us")
+        _check_uint(self.origin_time_us, 64, "origin_time_us")
+        _check_uint(self.receive_time_us, 64, "receive_time_us")
 
     def _encode_body(self) -> bytes:
-        return _HEARTBEAT.pack(self.role, self.uptime_ms, self.echo_send_time_us)
+        flags = _HEARTBEAT_ESTIMATED if self.has_estimate else 0
+        return _HEARTBEAT.pack(self.role, flags, self.origin_time_us, self.receive_time_us)
 
     @classmethod
     def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> Heartbeat:
-        role, uptime_ms, echo = _HEARTBEAT.unpack(body)
-        return cls(seq=seq, send_time_us=send_time_us, role=role, uptime_ms=uptime_ms, echo_send_time_us=echo)
+        role, flags, origin_us, receive_us = _HEARTBEAT.unpack(body)
+        _check_reserved(flags, _HEARTBEAT_ESTIMATED, "Heartbeat")
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            role=role,
+            origin_time_us=origin_us,
+            receive_time_us=receive_us,
+            has_estimate=bool(flags & _HEARTBEAT_ESTIMATED),
+        )
 
 
 HEARTBEAT_BYTES = HEADER_BYTES + _HEARTBEAT.size

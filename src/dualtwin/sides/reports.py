@@ -99,6 +99,9 @@ class OperatorReport:
     dt1_rest_tip_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     link_sent: LinkSent | None = None  # None: a link that counts nothing (an in-memory test link)
     link_security: dict | None = None  # the secure layer's counters; None: an unauthenticated link
+    # The remote's clock minus this side's (s), where the estimate says they differ (beyond ±rtt/2), else
+    # 0: time_s + remote_clock_offset_s is on the remote's clock (one host: 0, its figures unchanged).
+    remote_clock_offset_s: float = 0.0
 
     def to_json(self) -> dict:
         """Return the report as `dualtwin operator --json` writes it (arrays are in `log_arrays`)."""
@@ -111,6 +114,7 @@ class OperatorReport:
             "netem": None if self.netem is None else self.netem.to_json(),
             "link_sent": None if self.link_sent is None else dataclasses.asdict(self.link_sent),
             "link_security": self.link_security,
+            "remote_clock_offset_s": self.remote_clock_offset_s,
         }
 
     def log_arrays(self) -> dict[str, np.ndarray]:
@@ -187,6 +191,7 @@ def operator_report(side: OperatorSide, transport: Transport, elapsed_s: float) 
         dt1_rest_tip_m=side.log_dt1_rest_tip_m[:n].copy(),
         link_sent=LinkSent.of(transport),
         link_security=link_security_counters(transport),
+        remote_clock_offset_s=side.remote_clock_offset_s(),
     )
 
 
