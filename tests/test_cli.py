@@ -448,5 +448,9 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     assert op["link_security"]["handshakes_completed"] >= 1 and op["stats"]["robot_states_received"] > 50
     assert rem["stats"]["pose_frames_applied"] > 50
     assert rem["link_security"]["handshakes_refused"] >= 1  # the stranger's Inits
-    # Every message on the wire was sealed: what the operator's socket sent is its messages plus 13 B each.
-    assert op["link_sent"]["bytes"] >= op["stats"]["bytes_sent"] + 13 * op["link_security"]["sealed"]
+    # Every datagram the operator's socket sent was sealed, or a handshake's (a 45 B Init, a 13 B Confirm
+    # per session), and none of the sealed ones (poses, heartbeats) was over 46 B.
+    security = op["link_security"]
+    handshake_bytes = 45 * security["handshakes_sent"] + 13 * security["handshakes_completed"]
+    assert op["link_sent"]["bytes"] == security["sealed_bytes"] + handshake_bytes
+    assert security["sealed_bytes"] <= 46 * security["sealed"]
