@@ -1,0 +1,261 @@
+"""Link latency benchmark: one-way latency of a pose frame on 127.0.0.1, plain UDP beside the secure link.
+
+Two ways, each over plain `UdpTransport` and over `SecureTransport` on a `UdpTransport`, in alternating
+blocks of --block datagrams within one run (so a change of the machine's load falls on both alike):
+
+- inline: one thread sends and then receives (encode, [seal,] send, receive, [open,] decode): the cost
+  of the path itself, the datagram already waiting in the socket when it is read.
+- process: the receiver is another process, blocked in `recv` when the datagram comes, as a side's
+  loop would be; the sender paces the frames --period-us apart. Both read the same monotonic clock
+  (CLOCK_MONOTONIC is one per machine), the sender before encoding, the receiver after decoding.
+
+The goal (issue 10): secure ≤ plain + 50 µs median. The frame is a PoseFrame, the size of the pose stream.
+Run: .venv/bin/python benchmarks/link_latency.py [--count 20000] [--json PATH]
+     →   benchmarks/results/link_latency.json (about 30 s)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from _common import print_table, write_results  # noqa: E402
+from dualtwin.link.messages import PoseFrame, decode, encode  # noqa: E402
+from dualtwin.link.udp import UdpConfig, UdpTransport  # noqa: E402
+from dualtwin.runtime.clock import REAL_CLOCK  # noqa: E402
+from dualtwin.runtime.gc_pauses import no_gc_pauses  # noqa: E402
+
+GOAL_EXTRA_US = 50.0
+HANDSHAKE_TIMEOUT_S = 5.0
+RECV_TIMEOUT_S = 1.0
+
+
+def pose_frame(seq: int) -> PoseFrame:
+    """Return a pose frame as the operator sends them (a deadman-held pose near the sheet)."""
+    return PoseFrame(
+        seq=seq,
+        send_time_us=1_700_000_000_000_000 + seq,
+        position_m=(0.31, -0.02, 0.12),
+        orientation=(0.0, 1.0, 0.0, 0.0),
+        gripper=0,
+        deadman_held=True,
+    )
+
+
+def secure_available() -> bool:
+    """Whether this build has the secure link (link/secure.py)."""
+    try:
+        import dualtwin.link.secure  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _secure_pair(sender_udp: UdpTransport, receiver_udp: UdpTransport, key):
+    """Return (initiator, responder) SecureTransports over two bound sockets, the handshake done."""
+    from dualtwin.link.secure import LinkRole, SecureTransport
+
+    responder = SecureTransport(receiver_udp, key, LinkRole.RESPONDER)
+    initiator = SecureTransport(sender_udp, key, LinkRole.INITIATOR, peer=receiver_udp.local_address)
+    _handshake(initiator, lambda: responder.recv(0.001))
+    return initiator, responder
+
+
+def _handshake(initiator, pump_peer) -> None:
+    """Drive the initiator's handshake: its send/recv calls (re)send it; pump_peer lets the peer answer."""
+    deadline = REAL_CLOCK.now() + HANDSHAKE_TIMEOUT_S
+    while not initiator.connected:
+        if REAL_CLOCK.now() > deadline:
+            raise RuntimeError(f"the secure handshake did not complete in {HANDSHAKE_TIMEOUT_S:g} s")
+        initiator.send(encode(pose_frame(0)))  # dropped before the session: it starts the handshake
+        pump_peer()
+        initiator.recv(0.005)
+
+
+def inline_latencies_us(kind: str, count: int, key, block: int) -> dict[str, np.ndarray]:
+    """Return per-datagram one-thread latencies (µs) for each transport of kind: plain and/or secure."""
+    transports = {}
+    plain_rx = UdpTransport(UdpConfig())
+    plain_tx = UdpTransport(UdpConfig(remote_host="127.0.0.1", remote_port=plain_rx.local_address[1]))
+    transports["plain"] = (plain_tx, plain_rx)
+    if kind == "both":
+        transports["secure"] = _secure_pair(UdpTransport(UdpConfig()), UdpTransport(UdpConfig()), key)
+    samples = {name: np.zeros(count) for name in transports}
+    frames = [pose_frame(seq) for seq in range(1, count + 1)]
+    now = REAL_CLOCK.now
+    with no_gc_pauses():
+        for start in range(0, count, block):
+            for name, (tx, rx) in transports.items():
+                out = samples[name]
+                for i in range(start, min(start + block, count)):
+                    t0 = now()
+                    tx.send(encode(frames[i]))
+                    data = rx.recv(RECV_TIMEOUT_S)
+                    if data is None:
+                        raise RuntimeError(f"{name}: datagram {i} lost on loopback")
+                    decode(data)
+                    out[i] = now() - t0
+    for tx, rx in transports.values():
+        tx.close()
+        rx.close()
+    return {name: 1e6 * values for name, values in samples.items()}
+
+
+def _receiver(name: str, key, count: int, out, done) -> None:
+    """A receiving side's process: bind, tell the port, receive count frames, send back their times."""
+    from dualtwin.link.transport import Transport
+
+    udp = UdpTransport(UdpConfig())
+    transport: Transport = udp
+    if key is not None:
+        from dualtwin.link.secure import LinkRole, SecureTransport
+
+        transport = SecureTransport(udp, key, LinkRole.RESPONDER)
+    out.put(("port", name, udp.local_address[1]))
+    received = np.full(count + 1, np.nan)
+    now = REAL_CLOCK.now
+    with no_gc_pauses():
+        while not done.is_set():
+            data = transport.recv(0.1)
+            if data is None:
+                continue
+            t = now()
+            seq = decode(data).seq
+            if seq <= count:
+                received[seq] = t
+    transport.close()
+    out.put(("times", name, received))
+
+
+def process_latencies_us(kind: str, count: int, key, block: int, period_s: float) -> dict[str, np.ndarray]:
+    """Return per-datagram latencies (µs) to a receiver blocked in another process, for each transport."""
+    context = multiprocessing.get_context("spawn")
+    out, done = context.Queue(), context.Event()
+    names = ["plain"] + (["secure"] if kind == "both" else [])
+    receivers = [
+        context.Process(target=_receiver, args=(name, key if name == "secure" else None, count, out, done))
+        for name in names
+    ]
+    for process in receivers:
+        process.start()
+    try:
+        ports = {}
+        while len(ports) < len(names):
+            _, name, port = out.get(timeout=60.0)
+            ports[name] = port
+        senders = {}
+        for name in names:
+            udp = UdpTransport(UdpConfig(remote_host="127.0.0.1", remote_port=ports[name]))
+            if name == "secure":
+                from dualtwin.link.secure import LinkRole, SecureTransport
+
+                secure = SecureTransport(
+                    UdpTransport(UdpConfig()), key, LinkRole.INITIATOR, peer=("127.0.0.1", ports[name])
+                )
+                udp.close()
+                _handshake(secure, lambda: None)
+                senders[name] = secure
+            else:
+                senders[name] = udp
+        sent = {name: np.full(count + 1, np.nan) for name in names}
+        frames = [pose_frame(seq) for seq in range(count + 1)]
+        now = REAL_CLOCK.now
+        with no_gc_pauses():
+            next_s = now()
+            for start in range(1, count + 1, block):
+                for name in names:
+                    tx, times = senders[name], sent[name]
+                    for seq in range(start, min(start + block, count + 1)):
+                        next_s += period_s
+                        REAL_CLOCK.sleep_until(next_s)
+                        times[seq] = now()
+                        tx.send(encode(frames[seq]))
+                    if name == "secure":
+                        tx.recv(0.0)  # whatever the responder sent back (nothing, or a rekey) is taken in
+        REAL_CLOCK.sleep(0.2)
+        done.set()
+        received = {}
+        while len(received) < len(names):
+            kind_, name, times = out.get(timeout=60.0)
+            received[name] = times
+        for tx in senders.values():
+            tx.close()
+    finally:
+        done.set()
+        for process in receivers:
+            process.join(timeout=10.0)
+            if process.is_alive():
+                process.terminate()
+    result = {}
+    for name in names:
+        latency = (received[name] - sent[name])[1:]
+        lost = int(np.count_nonzero(np.isnan(latency)))
+        if lost:
+            print(f"{name}: {lost} of {count} datagrams lost (left out)")
+        result[name] = 1e6 * latency[~np.isnan(latency)]
+    return result
+
+
+def figures(latencies_us: np.ndarray) -> dict:
+    """Return median, p99, mean, min and count of a latency sample (µs)."""
+    return {
+        "median_us": round(float(np.median(latencies_us)), 2),
+        "p99_us": round(float(np.percentile(latencies_us, 99)), 2),
+        "mean_us": round(float(np.mean(latencies_us)), 2),
+        "min_us": round(float(np.min(latencies_us)), 2),
+        "count": int(len(latencies_us)),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--count", type=int, default=20_000, help="datagrams per transport and way")
+    parser.add_argument("--block", type=int, default=500, help="datagrams per alternating block")
+    parser.add_argument("--period-us", type=float, default=500.0, help="pacing of the process way")
+    parser.add_argument("--json", help="also write the results here")
+    args = parser.parse_args(argv)
+    kind = "both" if secure_available() else "plain"
+    key = None
+    frame_bytes = {"plain": len(encode(pose_frame(1)))}
+    if kind == "both":
+        from dualtwin.link.keys import generate_key
+        from dualtwin.link.secure import SECURE_OVERHEAD_BYTES
+
+        key = generate_key()
+        frame_bytes["secure"] = frame_bytes["plain"] + SECURE_OVERHEAD_BYTES
+    else:
+        print("this build has no link/secure.py: plain UDP only")
+    results: dict = {"datagram_bytes": frame_bytes, "load_1min_before": round(os.getloadavg()[0], 2)}
+    ways = {
+        "inline": inline_latencies_us(kind, args.count, key, args.block),
+        "process": process_latencies_us(kind, args.count, key, args.block, args.period_us / 1e6),
+    }
+    rows = []
+    for way, samples in ways.items():
+        results[way] = {name: figures(values) for name, values in samples.items()}
+        for name, fig in results[way].items():
+            rows.append((f"{way} {name} median / p99 (µs)", f"{fig['median_us']:g} / {fig['p99_us']:g}", ""))
+        if "secure" in results[way]:
+            extra = results[way]["secure"]["median_us"] - results[way]["plain"]["median_us"]
+            results[way]["secure_extra_median_us"] = round(extra, 2)
+            results[way]["goal_met"] = extra <= GOAL_EXTRA_US
+            rows.append((f"{way} secure − plain median (µs)", f"{extra:g}", f"≤ {GOAL_EXTRA_US:g}"))
+    results.update(count=args.count, block=args.block, period_us=args.period_us)
+    bytes_line = ", ".join(f"{name} {size} B" for name, size in frame_bytes.items())
+    print_table(f"Link one-way latency on 127.0.0.1, {args.count} pose frames each ({bytes_line})", rows)
+    print(f"wrote {write_results('link_latency', results)}")
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(results, out, indent=2)
+
+
+if __name__ == "__main__":
+    main()
