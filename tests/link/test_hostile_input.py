@@ -1,0 +1,528 @@
+"""Hostile input at each receiving socket of the secure link: ≥ 10⁵ forged, replayed, reflected, truncated,
+bit-flipped, random and mutated datagrams, none accepted, none raising, in bounded memory, while the real
+peers' frames interleaved with them still get through (≥ 99.9 %); and `messages.decode`, the insecure
+path, raises nothing but LinkError on the same datagrams.
+
+The wire is a `Wire` per side (a `DatagramEndpoint` that keeps what its side sends and hands it the
+datagrams the test gives, one at a time, from any source address the test names), so each hostile
+datagram goes straight into the receiving side's `SecureTransport`, no socket in the loop, on a
+simulated clock. Both sides are attacked in the same run: the responder (the remote's socket) and the
+initiator (the operator's socket). The choices are seeded; the sealed bytes also depend on the session
+keys, which the handshake draws afresh each run, so each run mutates other bytes in the same ways.
+
+Kinds (what each stands for):
+
+- mutated: a fresh sealed frame of the real peer, not yet delivered, with one systematic change: each
+  byte position xor 0x01 / 0xFF or set to 0x00 / 0xFF, each header window of 1, 2, 4 or 8 bytes set to
+  extremes (0, 0x7F.., 0x80.., 0xFF.., so a counter 0xFFFFFFFF), every first-byte (kind/version) value,
+  every byte deleted, bytes appended or prepended. The genuine frame comes after its mutations and must
+  still be accepted: a mutation must not use up its place in the replay window.
+- bitflip: a fresh frame with 1 to 8 random bits flipped. truncated: a fresh frame cut at a random length.
+- forged: a fresh frame's first bytes (a valid-looking header) and a random rest (the tag included).
+- foreign: datagrams of a session under another key (handshake and sealed frames): the layout exactly.
+- replayed: genuine frames of this session delivered before; replayed_old_session: a whole capture of an
+  earlier session under the same key (handshake included).
+- reflected: the receiving side's own sealed frames (and handshake datagrams) sent back to it.
+- random: random bytes of random length, 0 to 1500 (and a few up to 65,507).
+
+Half of the hostile datagrams claim the real peer's address as their source (UDP source addresses are
+forged at will), the rest come from many other addresses. Before the handshake the responder also gets
+a flood of its own; the operator must still connect through it.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import logging
+import random
+import tracemalloc
+from collections.abc import Callable, Iterable, Iterator
+
+import pytest
+
+from dualtwin.errors import LinkError
+from dualtwin.link import messages
+from dualtwin.link.keys import generate_key
+from dualtwin.link.messages import Heartbeat, PoseFrame, RobotState, Role, encode
+from dualtwin.link.secure import LinkRole, SecureTransport
+from dualtwin.runtime.clock import SimulatedClock
+
+SEED = 10
+OPERATOR_ADDRESS = ("10.0.0.2", 40001)
+REMOTE_ADDRESS = ("10.0.0.1", 50000)
+STEPS = 5000  # real frames each way; each step attacks both sides
+HOSTILE_PER_STEP = 10  # hostile datagrams into each side per real frame: 2 × 5000 × 10 = 10⁵
+PRE_SESSION_FLOOD = 2000  # into the responder before the operator's handshake
+STEP_S = 0.002  # simulated time per step (a 500 Hz stream each way, a hostile datagram every 0.2 ms)
+MIN_REAL_ACCEPTED = 0.999
+# Memory, as tracemalloc counts it, above the start of the run: the peak, what is left at the end (the
+# transports' bounded tables, 1024 sources each, and this test's own: the replay and reflection rings and
+# the mutation functions), and what the second half added (nothing grows with the datagrams' number).
+MEMORY_PEAK_BOUND_BYTES = 4 * 1024 * 1024
+MEMORY_RETAINED_BOUND_BYTES = 3 * 1024 * 1024
+MEMORY_GROWTH_BOUND_BYTES = 256 * 1024  # a leaked object per datagram would be megabytes
+OLD_SESSION_FRAMES = 300
+HANDSHAKE_ROUNDS = 50
+
+
+class Wire:
+    """A side's `DatagramEndpoint`: what the side sends is kept in `sent`; it receives what `give` queued.
+
+    `recv_from` with nothing queued sleeps the simulated clock for the timeout, as a blocked socket would.
+    """
+
+    def __init__(self, address: tuple[str, int], clock: SimulatedClock) -> None:
+        self.address = address
+        self.clock = clock
+        self.sent: list[tuple[bytes, tuple]] = []
+        self._inbox: collections.deque[tuple[bytes, tuple]] = collections.deque()
+
+    def send_to(self, data: bytes, address: tuple) -> None:
+        self.sent.append((bytes(data), address))
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, tuple] | None:
+        if self._inbox:
+            return self._inbox.popleft()
+        if timeout_s:
+            self.clock.sleep(timeout_s)
+        return None
+
+    def close(self) -> None:
+        self._inbox.clear()
+
+    def give(self, data: bytes, source: tuple) -> None:
+        self._inbox.append((data, source))
+
+    def take_sent(self) -> list[tuple[bytes, tuple]]:
+        sent, self.sent = self.sent, []
+        return sent
+
+
+@dataclasses.dataclass(kw_only=True)
+class Tally:
+    """What one receiving side did with what it was given."""
+
+    hostile: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    hostile_accepted: int = 0
+    exceptions: list = dataclasses.field(default_factory=list)
+    real_sent: int = 0
+    real_accepted: int = 0
+    replies_to_others: int = (
+        0  # datagrams the side sent, in answer to hostile ones, to an address not its peer's
+    )
+
+
+def pose_plaintext(seq: int) -> bytes:
+    return encode(
+        PoseFrame(
+            seq=seq, send_time_us=1_000_000 + seq, position_m=(0.3, 0.01 * (seq % 7), 0.2), deadman_held=True
+        )
+    )
+
+
+def state_plaintext(seq: int) -> bytes:
+    return encode(
+        RobotState(seq=seq, send_time_us=2_000_000 + seq, joint_positions_rad=(0.1 * (seq % 5),) * 6)
+    )
+
+
+def _set(offset: int, value: bytes) -> Callable[[bytes], bytes]:
+    return lambda frame: frame[:offset] + value + frame[offset + len(value) :]
+
+
+def _xor(offset: int, mask: int) -> Callable[[bytes], bytes]:
+    return lambda frame: frame[:offset] + bytes([frame[offset] ^ mask]) + frame[offset + 1 :]
+
+
+def _delete(offset: int) -> Callable[[bytes], bytes]:
+    return lambda frame: frame[:offset] + frame[offset + 1 :]
+
+
+def _append(tail: bytes) -> Callable[[bytes], bytes]:
+    return lambda frame: frame + tail
+
+
+def _prepend(head: bytes) -> Callable[[bytes], bytes]:
+    return lambda frame: head + frame
+
+
+@functools.cache
+def mutation_ops(n: int) -> tuple[Callable[[bytes], bytes], ...]:
+    """Return the systematic changes of an n-byte frame (see the module doc), as functions of the frame."""
+    ops: list[Callable[[bytes], bytes]] = []
+    for i in range(n):
+        ops += [_xor(i, 0x01), _xor(i, 0xFF), _set(i, b"\x00"), _set(i, b"\xff")]
+    for width in (2, 4, 8):  # header fields: counters, lengths, ids at their extremes
+        extremes = (
+            b"\x00" * width,
+            b"\xff" * width,
+            b"\xff" * (width - 1) + b"\x7f",  # little-endian 0x7FFF...
+            b"\x00" * (width - 1) + b"\x80",  # little-endian 0x8000...
+            b"\x7f" + b"\xff" * (width - 1),
+            b"\x80" + b"\x00" * (width - 1),
+            b"\x01" + b"\x00" * (width - 1),
+        )
+        ops += [_set(offset, value) for offset in range(min(16, n - width + 1)) for value in extremes]
+    ops += [_set(0, bytes([first])) for first in range(256)]  # every kind/version byte
+    ops += [_delete(i) for i in range(n)]
+    for extra in (1, 2, 8, 16, 64):
+        ops += [_append(bytes(extra)), _append(b"\xff" * extra), _prepend(bytes(extra))]
+    ops += [lambda frame: frame + frame, lambda frame: frame[: len(frame) // 2], lambda frame: b""]
+    return tuple(ops)
+
+
+def systematic_mutations(frame: bytes) -> Iterator[bytes]:
+    """Yield every systematic change of frame that differs from it."""
+    for op in mutation_ops(len(frame)):
+        mutated = op(frame)
+        if mutated != frame:
+            yield mutated
+
+
+class Corpus:
+    """Seeded hostile datagrams for one receiving side, made from what the link really carried."""
+
+    def __init__(
+        self,
+        rng: random.Random,
+        peer_address: tuple,
+        foreign: list[bytes],
+        old_session: list[bytes],
+    ) -> None:
+        self.rng = rng
+        self.peer_address = peer_address
+        self.foreign = foreign
+        self.old_session = old_session
+        self.delivered: collections.deque[bytes] = collections.deque(maxlen=256)  # genuine, for replay
+        self.own: collections.deque[bytes] = collections.deque(maxlen=256)  # the side's own, to reflect
+        self._next_op = 0
+
+    def source(self) -> tuple:
+        """Half the time the real peer's address (forged), else one of many others."""
+        rng = self.rng
+        if rng.random() < 0.5:
+            return self.peer_address
+        return (
+            f"10.{rng.randrange(256)}.{rng.randrange(256)}.{rng.randrange(1, 255)}",
+            rng.randrange(1, 65536),
+        )
+
+    def systematic(self, fresh: bytes) -> bytes:
+        """The next systematic change, made to this fresh frame: over the run each is made to many."""
+        ops = mutation_ops(len(fresh))
+        while True:
+            op = ops[self._next_op % len(ops)]
+            self._next_op += 1
+            mutated = op(fresh)
+            if mutated != fresh:
+                return mutated
+
+    def hostile(self, fresh: bytes | None, count: int) -> Iterator[tuple[str, bytes]]:
+        """Yield count (kind, datagram), mutations of fresh (the real peer's next frame) among them."""
+        rng = self.rng
+        for _ in range(count):
+            roll = rng.random()
+            if fresh is not None and roll < 0.35:
+                yield "mutated", self.systematic(fresh)
+            elif fresh is not None and roll < 0.45:
+                flipped = bytearray(fresh)
+                for bit in rng.sample(range(8 * len(fresh)), rng.randint(1, 8)):
+                    flipped[bit // 8] ^= 1 << (bit % 8)
+                yield "bitflip", bytes(flipped)
+            elif fresh is not None and roll < 0.52:
+                yield "truncated", fresh[: rng.randrange(len(fresh))]
+            elif fresh is not None and roll < 0.62:
+                keep = rng.randint(1, max(1, len(fresh) - 8))
+                yield "forged", fresh[:keep] + rng.randbytes(len(fresh) - keep)
+            elif roll < 0.70:
+                yield "foreign", rng.choice(self.foreign)
+            elif roll < 0.78 and self.delivered:
+                yield "replayed", rng.choice(self.delivered)
+            elif roll < 0.84:
+                yield "replayed_old_session", rng.choice(self.old_session)
+            elif roll < 0.92 and self.own:
+                yield "reflected", rng.choice(self.own)
+            elif roll < 0.9995:
+                yield "random", rng.randbytes(rng.choice((rng.randrange(1500), rng.randrange(64))))
+            else:
+                yield "random", rng.randbytes(rng.choice((0, 9000, 65507)))
+
+
+def connect(operator: SecureTransport, remote: SecureTransport, op_wire: Wire, rem_wire: Wire, clock) -> None:
+    """Run the handshake through the wires until both sides have a session."""
+    for _ in range(HANDSHAKE_ROUNDS):
+        operator.send(pose_plaintext(0))  # before the session: dropped, and it (re)starts the handshake
+        carry(op_wire, rem_wire, remote)
+        carry(rem_wire, op_wire, operator)
+        if operator.connected and remote.connected:
+            return
+        clock.advance(0.05)
+    raise AssertionError(f"no session after {HANDSHAKE_ROUNDS} rounds: {operator.counters} {remote.counters}")
+
+
+def carry(source: Wire, destination: Wire, receiver: SecureTransport) -> list[bytes]:
+    """Deliver what source's side sent to destination's address; return what the receiver accepted."""
+    accepted = []
+    for data, address in source.take_sent():
+        if address == destination.address:
+            destination.give(data, source.address)
+            while (plain := receiver.recv(0.0)) is not None:
+                accepted.append(plain)
+    return accepted
+
+
+def capture_session(key, clock: SimulatedClock, frames: int) -> list[bytes]:
+    """Return every datagram of a short whole session under key (handshake, poses, states): a capture."""
+    op_wire, rem_wire = Wire(OPERATOR_ADDRESS, clock), Wire(REMOTE_ADDRESS, clock)
+    operator = SecureTransport(op_wire, key, LinkRole.INITIATOR, peer=REMOTE_ADDRESS, clock=clock)
+    remote = SecureTransport(rem_wire, key, LinkRole.RESPONDER, clock=clock)
+    captured: list[bytes] = []
+
+    original_send_op, original_send_rem = op_wire.send_to, rem_wire.send_to
+
+    def tap(send: Callable) -> Callable:
+        def send_to(data: bytes, address: tuple) -> None:
+            captured.append(bytes(data))
+            send(data, address)
+
+        return send_to
+
+    op_wire.send_to = tap(original_send_op)  # type: ignore[method-assign]
+    rem_wire.send_to = tap(original_send_rem)  # type: ignore[method-assign]
+    connect(operator, remote, op_wire, rem_wire, clock)
+    for seq in range(1, frames + 1):
+        operator.send(pose_plaintext(seq))
+        carry(op_wire, rem_wire, remote)
+        if seq % 5 == 0:
+            remote.send(state_plaintext(seq))
+            carry(rem_wire, op_wire, operator)
+        clock.advance(STEP_S)
+    operator.close()
+    remote.close()
+    return captured
+
+
+def feed(
+    receiver: SecureTransport,
+    wire: Wire,
+    corpus: Corpus,
+    tally: Tally,
+    hostile: Iterable[tuple[str, bytes]],
+    decode_check: Callable[[bytes], None],
+    reply_wire: Wire,
+    reply_receiver: SecureTransport,
+    source: Callable[[], tuple] | None = None,
+) -> None:
+    """Give the receiver the hostile datagrams, one at a time, each from corpus.source() (or source());
+    nothing may come out of it.
+
+    What the receiver sends in answer to one (a handshake reply to a replayed handshake, say) goes to
+    its real peer when it is addressed there, as the network would take it: nothing may come out of the
+    peer either.
+    """
+    source = source or corpus.source
+    for kind, data in hostile:
+        tally.hostile[kind] += 1
+        decode_check(data)
+        wire.give(data, source())
+        try:
+            if receiver.recv(0.0) is not None:
+                tally.hostile_accepted += 1
+            tally.replies_to_others += sum(address != reply_wire.address for _, address in wire.sent)
+            # The peer must accept nothing that a hostile datagram made the receiver send it.
+            tally.hostile_accepted += len(carry(wire, reply_wire, reply_receiver))
+        except Exception as exc:  # counted, and the test shows the first
+            tally.exceptions.append((kind, data.hex(), repr(exc)))
+
+
+def deliver_real(
+    data: bytes, plain: bytes, wire: Wire, source: tuple, receiver: SecureTransport, tally: Tally
+) -> None:
+    """Give the receiver a genuine sealed frame; count it accepted when its plaintext comes out."""
+    tally.real_sent += 1
+    wire.give(data, source)
+    try:
+        while (out := receiver.recv(0.0)) is not None:
+            if out == plain:
+                tally.real_accepted += 1
+            else:
+                tally.hostile_accepted += 1  # a plaintext the peer did not send now
+    except Exception as exc:
+        tally.exceptions.append(("real", data.hex(), repr(exc)))
+
+
+def sealed(wire: Wire, to: tuple) -> list[bytes]:
+    """Take what the side just sent to `to`."""
+    return [data for data, address in wire.take_sent() if address == to]
+
+
+def insecure_decode_check(counter: collections.Counter) -> Callable[[bytes], None]:
+    """Return a check that messages.decode raises only LinkError on a datagram (it may also decode)."""
+
+    def check(data: bytes) -> None:
+        try:
+            messages.decode(data)
+            counter["decoded"] += 1
+        except LinkError:
+            counter["link_error"] += 1
+        except Exception as exc:
+            counter["other"] += 1
+            counter.setdefault("first_other", f"{type(exc).__name__}: {exc} on {data.hex()}")  # type: ignore[arg-type]
+
+    return check
+
+
+def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_get_through(caplog):
+    # The audit lines (one per new source, rate-limited) are the transport's; kept here they would be
+    # memory this test counts.
+    caplog.set_level(logging.ERROR, logger="dualtwin.link")
+    rng = random.Random(SEED)
+    clock = SimulatedClock()
+    key = generate_key()
+    old_session = capture_session(key, clock, OLD_SESSION_FRAMES)  # the same key, an earlier session
+    foreign = capture_session(generate_key(), clock, OLD_SESSION_FRAMES)  # another key: the layout only
+    op_wire, rem_wire = Wire(OPERATOR_ADDRESS, clock), Wire(REMOTE_ADDRESS, clock)
+    operator = SecureTransport(op_wire, key, LinkRole.INITIATOR, peer=REMOTE_ADDRESS, clock=clock)
+    remote = SecureTransport(rem_wire, key, LinkRole.RESPONDER, clock=clock)
+    at_remote = Corpus(random.Random(rng.random()), OPERATOR_ADDRESS, foreign, old_session)
+    at_operator = Corpus(random.Random(rng.random()), REMOTE_ADDRESS, foreign, old_session)
+    remote_tally, operator_tally = Tally(), Tally()
+    decoded = collections.Counter()
+    check = insecure_decode_check(decoded)
+
+    tracemalloc.start()
+    start_bytes, _ = tracemalloc.get_traced_memory()
+
+    # Before any session: the whole earlier session is replayed into the new responder, in order, from
+    # the operator's address; then a flood; then the real operator connects through it.
+    replay = (("replayed_old_session", data) for data in old_session)
+    feed(
+        remote, rem_wire, at_remote, remote_tally, replay, check, op_wire, operator, lambda: OPERATOR_ADDRESS
+    )
+    for _ in range(PRE_SESSION_FLOOD // HOSTILE_PER_STEP):
+        hostile = at_remote.hostile(None, HOSTILE_PER_STEP)
+        feed(remote, rem_wire, at_remote, remote_tally, hostile, check, op_wire, operator)
+        clock.advance(STEP_S)
+    connect(operator, remote, op_wire, rem_wire, clock)
+    assert remote.peer_address == OPERATOR_ADDRESS
+
+    for step in range(1, STEPS + 1):
+        # Operator → remote: the pose, its mutations before it, then the pose itself.
+        plain = pose_plaintext(step)
+        operator.send(plain)
+        frames = sealed(op_wire, REMOTE_ADDRESS)
+        for data in frames[:-1]:  # anything the operator sent first (a rekey) goes as it would
+            rem_wire.give(data, OPERATOR_ADDRESS)
+            remote.recv(0.0)
+        at_operator.own.extend(frames)
+        fresh = frames[-1] if frames else None
+        hostile = at_remote.hostile(fresh, HOSTILE_PER_STEP)
+        feed(remote, rem_wire, at_remote, remote_tally, hostile, check, op_wire, operator)
+        if fresh is not None:
+            deliver_real(fresh, plain, rem_wire, OPERATOR_ADDRESS, remote, remote_tally)
+            at_remote.delivered.append(fresh)
+        else:
+            remote_tally.real_sent += 1
+        carry(rem_wire, op_wire, operator)  # whatever the remote answered (its part of a rekey)
+
+        # Remote → operator: a robot state each step, attacked the same way at the operator's socket.
+        plain = state_plaintext(step)
+        remote.send(plain)
+        frames = sealed(rem_wire, OPERATOR_ADDRESS)
+        for data in frames[:-1]:
+            op_wire.give(data, REMOTE_ADDRESS)
+            operator.recv(0.0)
+        at_remote.own.extend(frames)
+        fresh = frames[-1] if frames else None
+        hostile = at_operator.hostile(fresh, HOSTILE_PER_STEP)
+        feed(operator, op_wire, at_operator, operator_tally, hostile, check, rem_wire, remote)
+        if fresh is not None:
+            deliver_real(fresh, plain, op_wire, REMOTE_ADDRESS, operator, operator_tally)
+            at_operator.delivered.append(fresh)
+        else:
+            operator_tally.real_sent += 1
+        carry(op_wire, rem_wire, remote)
+        clock.advance(STEP_S)
+        if step == STEPS // 2:  # every table is full by now: the second half must not add to them
+            half_bytes, _ = tracemalloc.get_traced_memory()
+
+    end_bytes, peak_bytes = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+
+    hostile_total = sum(remote_tally.hostile.values()) + sum(operator_tally.hostile.values())
+    print(
+        f"\nhostile datagrams: {hostile_total} (remote {dict(remote_tally.hostile)}, "
+        f"operator {dict(operator_tally.hostile)})\n"
+        f"real accepted: remote {remote_tally.real_accepted}/{remote_tally.real_sent}, "
+        f"operator {operator_tally.real_accepted}/{operator_tally.real_sent}\n"
+        f"memory: peak +{(peak_bytes - start_bytes) / 1024:.0f} KiB, "
+        f"retained +{(end_bytes - start_bytes) / 1024:.0f} KiB, "
+        f"of which in the second half +{(end_bytes - half_bytes) / 1024:.0f} KiB\n"
+        f"audit lines: remote {getattr(getattr(remote, '_audit', None), 'lines_logged', '?')}, "
+        f"operator {getattr(getattr(operator, '_audit', None), 'lines_logged', '?')}\n"
+        f"replies to others: remote {remote_tally.replies_to_others}, operator {operator_tally.replies_to_others}\n"
+        f"remote counters {remote.counters}\noperator counters {operator.counters}\n"
+        f"insecure decode {dict(decoded)}"
+    )
+    assert hostile_total >= 100_000
+    for tally in (remote_tally, operator_tally):
+        assert tally.exceptions == [], f"{len(tally.exceptions)} exceptions, the first: {tally.exceptions[0]}"
+        assert tally.hostile_accepted == 0
+        assert tally.real_accepted >= MIN_REAL_ACCEPTED * tally.real_sent
+        for kind in (
+            "mutated",
+            "bitflip",
+            "truncated",
+            "forged",
+            "foreign",
+            "replayed",
+            "reflected",
+            "random",
+        ):
+            assert tally.hostile[kind] > 1000, kind
+    assert remote.peer_address == OPERATOR_ADDRESS  # the flood never moved the responder's peer
+    assert peak_bytes - start_bytes < MEMORY_PEAK_BOUND_BYTES
+    assert end_bytes - start_bytes < MEMORY_RETAINED_BOUND_BYTES
+    assert end_bytes - half_bytes < MEMORY_GROWTH_BOUND_BYTES
+    assert decoded["other"] == 0, decoded.get("first_other")
+
+
+PLAIN_MESSAGES = (
+    PoseFrame(seq=7, send_time_us=123, position_m=(0.3, 0.0, 0.2), deadman_held=True),
+    RobotState(seq=0xFFFF_FFFF, send_time_us=2**63, joint_positions_rad=(0.1,) * 6),
+    Heartbeat(seq=1, send_time_us=1, role=Role.OPERATOR, uptime_ms=5, echo_send_time_us=3),
+    messages.ObjectUpdate(
+        object_id=1, class_id=2, confidence=0.5, position_m=(0.1, 0.2, 0.3), size_m=(0.01,) * 3
+    ),
+)
+
+
+@pytest.mark.parametrize("message", PLAIN_MESSAGES, ids=lambda m: type(m).__name__)
+def test_decode_raises_only_link_error_on_mutations_of_every_plain_message(message):
+    counter = collections.Counter()
+    check = insecure_decode_check(counter)
+    frame = encode(message)
+    rng = random.Random(SEED)
+    for mutated in systematic_mutations(frame):
+        check(mutated)
+    for _ in range(5000):
+        flipped = bytearray(frame)
+        for bit in rng.sample(range(8 * len(frame)), rng.randint(1, 8)):
+            flipped[bit // 8] ^= 1 << (bit % 8)
+        check(bytes(flipped))
+        check(frame[: rng.randrange(len(frame))])
+        # The header intact, a random body of a random length: decode goes as far as the body.
+        check(frame[: messages.HEADER_BYTES] + rng.randbytes(rng.randrange(64)))
+    assert counter["other"] == 0, counter.get("first_other")
+    assert counter["link_error"] > 0
+
+
+def test_systematic_mutations_cover_the_counter_extremes_and_every_byte():
+    frame = bytes(range(1, 40))
+    mutations = set(systematic_mutations(frame))
+    assert frame not in mutations
+    assert frame[:4] + b"\xff\xff\xff\xff" + frame[8:] in mutations
+    assert all(frame[:i] + bytes([frame[i] ^ 0xFF]) + frame[i + 1 :] in mutations for i in range(len(frame)))
+    assert all(bytes([b]) + frame[1:] in mutations for b in range(256) if b != frame[0])
