@@ -3,12 +3,13 @@ bit-flipped, random and mutated datagrams, none accepted, none raising, in bound
 peers' frames interleaved with them still get through (≥ 99.9 %); and `messages.decode`, the insecure
 path, raises nothing but LinkError on the same datagrams.
 
-The wire is a `Wire` per side (a `DatagramEndpoint` that keeps what its side sends and hands it the
-datagrams the test gives, one at a time, from any source address the test names), so each hostile
-datagram goes straight into the receiving side's `SecureTransport`, no socket in the loop, on a
-simulated clock. Both sides are attacked in the same run: the responder (the remote's socket) and the
-initiator (the operator's socket). The choices are seeded; the sealed bytes also depend on the session
-keys, which the handshake draws afresh each run, so each run mutates other bytes in the same ways.
+The two sides' endpoints are a `loopback_pair` of in-memory transports: the test takes each real sealed
+frame out of the receiving end's queue before its side reads it, `inject`s its hostile datagrams there
+(from any source address it names), then the real frame, so each datagram goes straight into the
+receiving side's `SecureTransport`, one at a time, no socket in the loop, on a simulated clock. Both
+sides are attacked in the same run: the responder (the remote's socket) and the initiator (the
+operator's socket). The choices are seeded; the sealed bytes also depend on the session keys, which the
+handshake draws afresh each run, so each run makes the same changes to other bytes.
 
 Kinds (what each stands for):
 
@@ -46,12 +47,11 @@ from dualtwin.errors import LinkError
 from dualtwin.link import messages
 from dualtwin.link.keys import generate_key
 from dualtwin.link.messages import Heartbeat, PoseFrame, RobotState, Role, encode
+from dualtwin.link.netem import InMemoryTransport, loopback_pair
 from dualtwin.link.secure import LinkRole, SecureTransport
 from dualtwin.runtime.clock import SimulatedClock
 
 SEED = 10
-OPERATOR_ADDRESS = ("10.0.0.2", 40001)
-REMOTE_ADDRESS = ("10.0.0.1", 50000)
 STEPS = 5000  # real frames each way; each step attacks both sides
 HOSTILE_PER_STEP = 10  # hostile datagrams into each side per real frame: 2 × 5000 × 10 = 10⁵
 PRE_SESSION_FLOOD = 2000  # into the responder before the operator's handshake
@@ -65,39 +65,6 @@ MEMORY_RETAINED_BOUND_BYTES = 3 * 1024 * 1024
 MEMORY_GROWTH_BOUND_BYTES = 256 * 1024  # a leaked object per datagram would be megabytes
 OLD_SESSION_FRAMES = 300
 HANDSHAKE_ROUNDS = 50
-
-
-class Wire:
-    """A side's `DatagramEndpoint`: what the side sends is kept in `sent`; it receives what `give` queued.
-
-    `recv_from` with nothing queued sleeps the simulated clock for the timeout, as a blocked socket would.
-    """
-
-    def __init__(self, address: tuple[str, int], clock: SimulatedClock) -> None:
-        self.address = address
-        self.clock = clock
-        self.sent: list[tuple[bytes, tuple]] = []
-        self._inbox: collections.deque[tuple[bytes, tuple]] = collections.deque()
-
-    def send_to(self, data: bytes, address: tuple) -> None:
-        self.sent.append((bytes(data), address))
-
-    def recv_from(self, timeout_s: float | None) -> tuple[bytes, tuple] | None:
-        if self._inbox:
-            return self._inbox.popleft()
-        if timeout_s:
-            self.clock.sleep(timeout_s)
-        return None
-
-    def close(self) -> None:
-        self._inbox.clear()
-
-    def give(self, data: bytes, source: tuple) -> None:
-        self._inbox.append((data, source))
-
-    def take_sent(self) -> list[tuple[bytes, tuple]]:
-        sent, self.sent = self.sent, []
-        return sent
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -196,6 +163,7 @@ class Corpus:
         self.foreign = foreign
         self.old_session = old_session
         self.delivered: collections.deque[bytes] = collections.deque(maxlen=256)  # genuine, for replay
+        self.peer_own: collections.deque[bytes] = collections.deque(maxlen=256)  # what the peer sent here
         self.own: collections.deque[bytes] = collections.deque(maxlen=256)  # the side's own, to reflect
         self._next_op = 0
 
@@ -250,112 +218,140 @@ class Corpus:
                 yield "random", rng.randbytes(rng.choice((0, 9000, 65507)))
 
 
-def connect(operator: SecureTransport, remote: SecureTransport, op_wire: Wire, rem_wire: Wire, clock) -> None:
-    """Run the handshake through the wires until both sides have a session."""
-    for _ in range(HANDSHAKE_ROUNDS):
-        operator.send(pose_plaintext(0))  # before the session: dropped, and it (re)starts the handshake
-        carry(op_wire, rem_wire, remote)
-        carry(rem_wire, op_wire, operator)
-        if operator.connected and remote.connected:
-            return
-        clock.advance(0.05)
-    raise AssertionError(f"no session after {HANDSHAKE_ROUNDS} rounds: {operator.counters} {remote.counters}")
+@dataclasses.dataclass
+class Link:
+    """Both sides of one session on a simulated clock, over a loopback pair of in-memory endpoints."""
+
+    clock: SimulatedClock
+    operator_end: InMemoryTransport
+    remote_end: InMemoryTransport
+    operator: SecureTransport
+    remote: SecureTransport
+
+    @classmethod
+    def open(cls, key, clock: SimulatedClock) -> Link:
+        operator_end, remote_end = loopback_pair()
+        operator = SecureTransport(
+            operator_end, key, LinkRole.INITIATOR, peer=remote_end.address, clock=clock
+        )
+        remote = SecureTransport(remote_end, key, LinkRole.RESPONDER, clock=clock)
+        return cls(clock, operator_end, remote_end, operator, remote)
+
+    def connect(self, tap: Callable[[bytes, InMemoryTransport], None] | None = None) -> None:
+        """Run the handshake until both sides have a session (tap sees every datagram on the way)."""
+        for _ in range(HANDSHAKE_ROUNDS):
+            self.operator.send(pose_plaintext(0))  # before the session: dropped; it (re)starts the handshake
+            self.pass_on(self.remote_end, self.remote, tap)
+            self.pass_on(self.operator_end, self.operator, tap)
+            if self.operator.connected and self.remote.connected:
+                return
+            self.clock.advance(0.05)
+        raise AssertionError(
+            f"no session in {HANDSHAKE_ROUNDS} rounds: {self.operator.counters} {self.remote.counters}"
+        )
+
+    @staticmethod
+    def pass_on(
+        end: InMemoryTransport, side: SecureTransport, tap: Callable[[bytes, InMemoryTransport], None] | None
+    ) -> list[bytes]:
+        """Let side read what is queued at its end (seen by tap first, with the end); return what it took."""
+        if tap is not None:
+            for data, source in take_queued(end):
+                tap(data, end)
+                end.inject(data, source)
+        accepted = []
+        while (plain := side.recv(0.0)) is not None:
+            accepted.append(plain)
+        return accepted
 
 
-def carry(source: Wire, destination: Wire, receiver: SecureTransport) -> list[bytes]:
-    """Deliver what source's side sent to destination's address; return what the receiver accepted."""
-    accepted = []
-    for data, address in source.take_sent():
-        if address == destination.address:
-            destination.give(data, source.address)
-            while (plain := receiver.recv(0.0)) is not None:
-                accepted.append(plain)
-    return accepted
+def take_queued(end: InMemoryTransport) -> list[tuple[bytes, tuple]]:
+    """Take what is queued at end, before its side reads it."""
+    queued = []
+    while (got := end.recv_from(0.0)) is not None:
+        queued.append(got)
+    return queued
 
 
 def capture_session(key, clock: SimulatedClock, frames: int) -> list[bytes]:
     """Return every datagram of a short whole session under key (handshake, poses, states): a capture."""
-    op_wire, rem_wire = Wire(OPERATOR_ADDRESS, clock), Wire(REMOTE_ADDRESS, clock)
-    operator = SecureTransport(op_wire, key, LinkRole.INITIATOR, peer=REMOTE_ADDRESS, clock=clock)
-    remote = SecureTransport(rem_wire, key, LinkRole.RESPONDER, clock=clock)
+    link = Link.open(key, clock)
     captured: list[bytes] = []
 
-    original_send_op, original_send_rem = op_wire.send_to, rem_wire.send_to
+    def tap(data: bytes, end: InMemoryTransport) -> None:
+        captured.append(data)
 
-    def tap(send: Callable) -> Callable:
-        def send_to(data: bytes, address: tuple) -> None:
-            captured.append(bytes(data))
-            send(data, address)
-
-        return send_to
-
-    op_wire.send_to = tap(original_send_op)  # type: ignore[method-assign]
-    rem_wire.send_to = tap(original_send_rem)  # type: ignore[method-assign]
-    connect(operator, remote, op_wire, rem_wire, clock)
+    link.connect(tap)
     for seq in range(1, frames + 1):
-        operator.send(pose_plaintext(seq))
-        carry(op_wire, rem_wire, remote)
+        link.operator.send(pose_plaintext(seq))
+        link.pass_on(link.remote_end, link.remote, tap)
         if seq % 5 == 0:
-            remote.send(state_plaintext(seq))
-            carry(rem_wire, op_wire, operator)
+            link.remote.send(state_plaintext(seq))
+            link.pass_on(link.operator_end, link.operator, tap)
         clock.advance(STEP_S)
-    operator.close()
-    remote.close()
+    link.operator.close()
+    link.remote.close()
     return captured
 
 
-def feed(
-    receiver: SecureTransport,
-    wire: Wire,
-    corpus: Corpus,
-    tally: Tally,
-    hostile: Iterable[tuple[str, bytes]],
-    decode_check: Callable[[bytes], None],
-    reply_wire: Wire,
-    reply_receiver: SecureTransport,
-    source: Callable[[], tuple] | None = None,
-) -> None:
-    """Give the receiver the hostile datagrams, one at a time, each from corpus.source() (or source());
-    nothing may come out of it.
+@dataclasses.dataclass
+class Receiver:
+    """One receiving socket under attack: its side, its endpoint, its corpus and tally; and its peer's."""
 
-    What the receiver sends in answer to one (a handshake reply to a replayed handshake, say) goes to
-    its real peer when it is addressed there, as the network would take it: nothing may come out of the
-    peer either.
-    """
-    source = source or corpus.source
-    for kind, data in hostile:
-        tally.hostile[kind] += 1
-        decode_check(data)
-        wire.give(data, source())
+    side: SecureTransport
+    end: InMemoryTransport
+    peer: SecureTransport
+    peer_end: InMemoryTransport
+    corpus: Corpus
+    tally: Tally
+    decode_check: Callable[[bytes], None]
+
+    def feed(self, hostile: Iterable[tuple[str, bytes]], source: Callable[[], tuple] | None = None) -> None:
+        """Give the side the hostile datagrams one at a time, each from corpus.source() (or source()):
+        nothing may come out of it. What it sends in answer to one (a handshake reply to a replayed
+        handshake, say) reaches its real peer when addressed there, as the network would take it: nothing
+        may come out of the peer either."""
+        tally, source = self.tally, source or self.corpus.source
+        for kind, data in hostile:
+            tally.hostile[kind] += 1
+            self.decode_check(data)
+            unroutable = self.end.datagrams_unroutable
+            self.end.inject(data, source())
+            try:
+                if self.side.recv(0.0) is not None:
+                    tally.hostile_accepted += 1
+                tally.replies_to_others += self.end.datagrams_unroutable - unroutable
+                while self.peer.recv(0.0) is not None:
+                    tally.hostile_accepted += 1
+            except Exception as exc:  # counted, and the test shows the first
+                tally.exceptions.append((kind, data.hex(), repr(exc)))
+
+    def real(self, plain: bytes) -> None:
+        """The peer sends plain: its sealed frame is attacked (mutations first), then delivered."""
+        tally = self.tally
+        self.peer.send(plain)
+        queued = take_queued(self.end)
+        self.corpus.peer_own.extend(data for data, _ in queued)
+        for data, source in queued[:-1]:  # anything the peer sent first (a rekey) goes as it would
+            self.end.inject(data, source)
+            self.side.recv(0.0)
+        tally.real_sent += 1
+        if not queued:
+            return
+        fresh, source = queued[-1]
+        self.feed(self.corpus.hostile(fresh, HOSTILE_PER_STEP))
+        self.end.inject(fresh, source)
         try:
-            if receiver.recv(0.0) is not None:
-                tally.hostile_accepted += 1
-            tally.replies_to_others += sum(address != reply_wire.address for _, address in wire.sent)
-            # The peer must accept nothing that a hostile datagram made the receiver send it.
-            tally.hostile_accepted += len(carry(wire, reply_wire, reply_receiver))
-        except Exception as exc:  # counted, and the test shows the first
-            tally.exceptions.append((kind, data.hex(), repr(exc)))
-
-
-def deliver_real(
-    data: bytes, plain: bytes, wire: Wire, source: tuple, receiver: SecureTransport, tally: Tally
-) -> None:
-    """Give the receiver a genuine sealed frame; count it accepted when its plaintext comes out."""
-    tally.real_sent += 1
-    wire.give(data, source)
-    try:
-        while (out := receiver.recv(0.0)) is not None:
-            if out == plain:
-                tally.real_accepted += 1
-            else:
-                tally.hostile_accepted += 1  # a plaintext the peer did not send now
-    except Exception as exc:
-        tally.exceptions.append(("real", data.hex(), repr(exc)))
-
-
-def sealed(wire: Wire, to: tuple) -> list[bytes]:
-    """Take what the side just sent to `to`."""
-    return [data for data, address in wire.take_sent() if address == to]
+            while (out := self.side.recv(0.0)) is not None:
+                if out == plain:
+                    tally.real_accepted += 1
+                else:
+                    tally.hostile_accepted += 1  # a plaintext the peer did not send now
+        except Exception as exc:
+            tally.exceptions.append(("real", fresh.hex(), repr(exc)))
+        self.corpus.delivered.append(fresh)
+        while self.peer.recv(0.0) is not None:  # whatever the side answered (its part of a rekey)
+            tally.hostile_accepted += 1  # the real frames here carry no message back
 
 
 def insecure_decode_check(counter: collections.Counter) -> Callable[[bytes], None]:
@@ -383,67 +379,49 @@ def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_g
     key = generate_key()
     old_session = capture_session(key, clock, OLD_SESSION_FRAMES)  # the same key, an earlier session
     foreign = capture_session(generate_key(), clock, OLD_SESSION_FRAMES)  # another key: the layout only
-    op_wire, rem_wire = Wire(OPERATOR_ADDRESS, clock), Wire(REMOTE_ADDRESS, clock)
-    operator = SecureTransport(op_wire, key, LinkRole.INITIATOR, peer=REMOTE_ADDRESS, clock=clock)
-    remote = SecureTransport(rem_wire, key, LinkRole.RESPONDER, clock=clock)
-    at_remote = Corpus(random.Random(rng.random()), OPERATOR_ADDRESS, foreign, old_session)
-    at_operator = Corpus(random.Random(rng.random()), REMOTE_ADDRESS, foreign, old_session)
-    remote_tally, operator_tally = Tally(), Tally()
-    decoded = collections.Counter()
+    link = Link.open(key, clock)
+    operator_address, remote_address = link.operator_end.address, link.remote_end.address
+    decoded: collections.Counter = collections.Counter()
     check = insecure_decode_check(decoded)
+    at_remote = Receiver(
+        link.remote,
+        link.remote_end,
+        link.operator,
+        link.operator_end,
+        Corpus(random.Random(rng.random()), operator_address, foreign, old_session),
+        Tally(),
+        check,
+    )
+    at_operator = Receiver(
+        link.operator,
+        link.operator_end,
+        link.remote,
+        link.remote_end,
+        Corpus(random.Random(rng.random()), remote_address, foreign, old_session),
+        Tally(),
+        check,
+    )
+    # What one side sends, the other reflects back at it.
+    at_remote.corpus.own, at_operator.corpus.own = at_operator.corpus.peer_own, at_remote.corpus.peer_own
 
     tracemalloc.start()
     start_bytes, _ = tracemalloc.get_traced_memory()
 
     # Before any session: the whole earlier session is replayed into the new responder, in order, from
     # the operator's address; then a flood; then the real operator connects through it.
-    replay = (("replayed_old_session", data) for data in old_session)
-    feed(
-        remote, rem_wire, at_remote, remote_tally, replay, check, op_wire, operator, lambda: OPERATOR_ADDRESS
-    )
+    at_remote.feed((("replayed_old_session", data) for data in old_session), lambda: operator_address)
     for _ in range(PRE_SESSION_FLOOD // HOSTILE_PER_STEP):
-        hostile = at_remote.hostile(None, HOSTILE_PER_STEP)
-        feed(remote, rem_wire, at_remote, remote_tally, hostile, check, op_wire, operator)
+        at_remote.feed(at_remote.corpus.hostile(None, HOSTILE_PER_STEP))
         clock.advance(STEP_S)
-    connect(operator, remote, op_wire, rem_wire, clock)
-    assert remote.peer_address == OPERATOR_ADDRESS
+    # The handshake's datagrams join the reflection rings: an Init sent back to the operator, say.
+    link.connect(
+        lambda data, end: (at_remote if end is link.remote_end else at_operator).corpus.peer_own.append(data)
+    )
+    assert link.remote.peer_address == operator_address
 
     for step in range(1, STEPS + 1):
-        # Operator → remote: the pose, its mutations before it, then the pose itself.
-        plain = pose_plaintext(step)
-        operator.send(plain)
-        frames = sealed(op_wire, REMOTE_ADDRESS)
-        for data in frames[:-1]:  # anything the operator sent first (a rekey) goes as it would
-            rem_wire.give(data, OPERATOR_ADDRESS)
-            remote.recv(0.0)
-        at_operator.own.extend(frames)
-        fresh = frames[-1] if frames else None
-        hostile = at_remote.hostile(fresh, HOSTILE_PER_STEP)
-        feed(remote, rem_wire, at_remote, remote_tally, hostile, check, op_wire, operator)
-        if fresh is not None:
-            deliver_real(fresh, plain, rem_wire, OPERATOR_ADDRESS, remote, remote_tally)
-            at_remote.delivered.append(fresh)
-        else:
-            remote_tally.real_sent += 1
-        carry(rem_wire, op_wire, operator)  # whatever the remote answered (its part of a rekey)
-
-        # Remote → operator: a robot state each step, attacked the same way at the operator's socket.
-        plain = state_plaintext(step)
-        remote.send(plain)
-        frames = sealed(rem_wire, OPERATOR_ADDRESS)
-        for data in frames[:-1]:
-            op_wire.give(data, REMOTE_ADDRESS)
-            operator.recv(0.0)
-        at_remote.own.extend(frames)
-        fresh = frames[-1] if frames else None
-        hostile = at_operator.hostile(fresh, HOSTILE_PER_STEP)
-        feed(operator, op_wire, at_operator, operator_tally, hostile, check, rem_wire, remote)
-        if fresh is not None:
-            deliver_real(fresh, plain, op_wire, REMOTE_ADDRESS, operator, operator_tally)
-            at_operator.delivered.append(fresh)
-        else:
-            operator_tally.real_sent += 1
-        carry(op_wire, rem_wire, remote)
+        at_remote.real(pose_plaintext(step))  # operator → remote, attacked at the remote's socket
+        at_operator.real(state_plaintext(step))  # remote → operator, attacked at the operator's
         clock.advance(STEP_S)
         if step == STEPS // 2:  # every table is full by now: the second half must not add to them
             half_bytes, _ = tracemalloc.get_traced_memory()
@@ -451,6 +429,7 @@ def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_g
     end_bytes, peak_bytes = tracemalloc.get_traced_memory()
     tracemalloc.stop()
 
+    remote_tally, operator_tally = at_remote.tally, at_operator.tally
     hostile_total = sum(remote_tally.hostile.values()) + sum(operator_tally.hostile.values())
     print(
         f"\nhostile datagrams: {hostile_total} (remote {dict(remote_tally.hostile)}, "
@@ -460,10 +439,9 @@ def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_g
         f"memory: peak +{(peak_bytes - start_bytes) / 1024:.0f} KiB, "
         f"retained +{(end_bytes - start_bytes) / 1024:.0f} KiB, "
         f"of which in the second half +{(end_bytes - half_bytes) / 1024:.0f} KiB\n"
-        f"audit lines: remote {getattr(getattr(remote, '_audit', None), 'lines_logged', '?')}, "
-        f"operator {getattr(getattr(operator, '_audit', None), 'lines_logged', '?')}\n"
-        f"replies to others: remote {remote_tally.replies_to_others}, operator {operator_tally.replies_to_others}\n"
-        f"remote counters {remote.counters}\noperator counters {operator.counters}\n"
+        f"replies to others: remote {remote_tally.replies_to_others}, "
+        f"operator {operator_tally.replies_to_others}\n"
+        f"remote counters {link.remote.counters}\noperator counters {link.operator.counters}\n"
         f"insecure decode {dict(decoded)}"
     )
     assert hostile_total >= 100_000
@@ -482,7 +460,7 @@ def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_g
             "random",
         ):
             assert tally.hostile[kind] > 1000, kind
-    assert remote.peer_address == OPERATOR_ADDRESS  # the flood never moved the responder's peer
+    assert link.remote.peer_address == operator_address  # the flood never moved the responder's peer
     assert peak_bytes - start_bytes < MEMORY_PEAK_BOUND_BYTES
     assert end_bytes - start_bytes < MEMORY_RETAINED_BOUND_BYTES
     assert end_bytes - half_bytes < MEMORY_GROWTH_BOUND_BYTES
