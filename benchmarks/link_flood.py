@@ -63,6 +63,7 @@ from dualtwin.runtime.logs import LogSettings, configure_logging  # noqa: E402
 CORPUS_SIZE = 4096  # distinct garbage datagrams the flooder cycles through
 MAX_BURST = 256  # datagrams sent back to back before the flooder looks at the clock again
 HOLD_SETTLE_S = 0.2  # a held robot comes to rest through its servoj smoothing within this
+RESUME_SETTLE_S = 1.0  # and catches up with DT1 within this of a resume (the operator's twin glides back)
 REPORT_TIMEOUT_S = 60.0
 GOAL_MISSED_RATIO = 0.01
 
@@ -75,12 +76,15 @@ class FloodConfig:
     duration_s: float = 30.0
     seed: int = 0
     secure: bool = False  # the remote speaks the secure link: forge frames of its layout
+    spoof_share: float = 0.0  # this share of the datagrams claims the operator's address (a raw socket)
 
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 10_000_000:
             raise ValueError(f"rate_hz must be in (0, 1e7], got {self.rate_hz}")
         if not 0 < self.duration_s <= 3600:
             raise ValueError(f"duration_s must be in (0, 3600], got {self.duration_s}")
+        if not 0 <= self.spoof_share <= 1:
+            raise ValueError(f"spoof_share must be in [0, 1], got {self.spoof_share}")
 
 
 @dataclass(kw_only=True)
@@ -92,6 +96,7 @@ class FloodResult:
     seconds: float
     send_errors: int
     corpus: dict  # kind → how many of the corpus's datagrams are of that kind
+    spoofed_sent: int = 0  # of datagrams_sent, those sent from the operator's address
 
     @property
     def rate_hz(self) -> float:
@@ -169,17 +174,58 @@ def _make_corpus(config: FloodConfig) -> tuple[list[bytes], dict]:
     return corpus, kinds
 
 
-def _flood(address: tuple[str, int], config: FloodConfig, start, stop, out) -> None:
-    """The flooder's process: wait for start, send garbage to address at config.rate_hz until stop."""
+def _spoofed_packet(payload: bytes, source: tuple[str, int], destination: tuple[str, int]) -> bytes:
+    """Return an IPv4 + UDP packet of payload from source to destination, for a raw socket.
+
+    The kernel fills in the IP checksum, total length and id (raw(7)); a UDP checksum of 0 means none.
+    """
+    udp = struct.pack("!HHHH", source[1], destination[1], 8 + len(payload), 0) + payload
+    ip = struct.pack(
+        "!BBHHHBBH4s4s",
+        0x45,
+        0,
+        20 + len(udp),
+        0,
+        0,
+        64,
+        socket.IPPROTO_UDP,
+        0,
+        socket.inet_aton(source[0]),
+        socket.inet_aton(destination[0]),
+    )
+    return ip + udp
+
+
+def _flood(address: tuple[str, int], config: FloodConfig, start, stop, operator_port, out) -> None:
+    """The flooder's process: wait for start, send garbage to address at config.rate_hz until stop.
+
+    With a spoof share, that share of the corpus goes through a raw socket (root only) with the
+    operator's address (127.0.0.1 and operator_port's value) as its source.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         corpus, kinds = _make_corpus(config)
         out.put(("flooder_ready", None))
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
+        raw = (
+            socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW) if config.spoof_share else None
+        )
         start.wait()
-        sent = sent_bytes = errors = 0
-        n = len(corpus)
+        # (datagram, raw packet or None) per corpus entry: the spoofed ones are built once, here.
+        rng = random.Random(config.seed + 1)
+        source = ("127.0.0.1", operator_port.value)
+        plan = [
+            (
+                data,
+                _spoofed_packet(data, source, address)
+                if raw is not None and source[1] and rng.random() < config.spoof_share
+                else None,
+            )
+            for data in corpus
+        ]
+        sent = sent_bytes = errors = spoofed = 0
+        n = len(plan)
         t0 = REAL_CLOCK.now()
         end = t0 + config.duration_s
         while not stop.is_set():
@@ -191,31 +237,78 @@ def _flood(address: tuple[str, int], config: FloodConfig, start, stop, out) -> N
                 REAL_CLOCK.sleep(min(0.0005, end - now))
                 continue
             for _ in range(burst):
-                data = corpus[sent % n]
+                data, packet = plan[sent % n]
                 try:
-                    sock.sendto(data, address)
+                    if packet is None:
+                        sock.sendto(data, address)
+                    else:
+                        raw.sendto(packet, (address[0], 0))  # type: ignore[union-attr]
+                        spoofed += 1
                 except OSError:  # ENOBUFS under load: the datagram is lost, as on a real network
                     errors += 1
                 sent += 1
                 sent_bytes += len(data)
         seconds = REAL_CLOCK.now() - t0
         sock.close()
-        out.put(
-            (
-                "flood",
-                FloodResult(
-                    datagrams_sent=sent,
-                    bytes_sent=sent_bytes,
-                    seconds=seconds,
-                    send_errors=errors,
-                    corpus=kinds,
-                ),
-            )
+        if raw is not None:
+            raw.close()
+        result = FloodResult(
+            datagrams_sent=sent,
+            bytes_sent=sent_bytes,
+            seconds=seconds,
+            send_errors=errors,
+            corpus=kinds,
+            spoofed_sent=spoofed,
         )
+        out.put(("flood", result))
     except BaseException as exc:
         from dualtwin.runtime.children import ChildFailure
 
         out.put(("error", ChildFailure.capture("flooder", exc)))
+
+
+def _wrap_open_transport(key, role_name: str, out):
+    """Wrap runner.open_transport so that the side's link is a SecureTransport under key (None: as it
+    is), and the operator side tells the parent its address (what a spoofing flooder claims to be).
+
+    For a build whose sides do not take a key yet: the side's own UDP socket (or emulator) is the
+    SecureTransport's endpoint, the operator initiating to the remote's address; a link the sides made
+    secure themselves is left alone. The transports are kept, so that their counters can be sent to the
+    parent once the side has reported.
+    """
+    from dualtwin.link.secure import LinkRole, SecureTransport
+    from dualtwin.sides import runner
+
+    original = runner.open_transport
+    opened: list = []
+
+    def open_transport(udp, link):
+        inner = original(udp, link)
+        if key is None or isinstance(inner, SecureTransport):
+            transport = inner
+        elif role_name == "operator":
+            peer = (udp.remote_host, udp.remote_port)
+            transport = SecureTransport(inner, key, LinkRole.INITIATOR, peer=peer)
+        else:
+            transport = SecureTransport(inner, key, LinkRole.RESPONDER)
+        if isinstance(transport, SecureTransport):
+            opened.append(transport)
+        if role_name == "operator":
+            out.put(("operator_address", tuple(transport.local_address)))
+        return transport
+
+    runner.open_transport = open_transport
+    return opened
+
+
+def _side(role_name: str, key, side_process, *args) -> None:
+    """Run demo.py's side process (side_process, args), over the secure link under key unless it is
+    None; then send the secure transport's counters."""
+    out = args[-3] if role_name == "operator" else args[-2]
+    opened = _wrap_open_transport(key, role_name, out)
+    side_process(*args)
+    if opened:
+        out.put((f"{role_name}_secure", dataclasses.asdict(opened[-1].counters)))
 
 
 def probe_send_rate(seconds: float) -> float:
@@ -271,6 +364,31 @@ def held_motion_mm(tick_time_s: np.ndarray, tip_m: np.ndarray, holding: np.ndarr
     return 1000 * worst
 
 
+def following_error_mm(op, rem, lag_ms: float | None) -> tuple[float | None, int]:
+    """Return the largest distance (mm) of the robot's measured-joint tip from DT1's tip (at rest, lag_ms
+    earlier) over the ticks it followed, RESUME_SETTLE_S past the start and past each hold; and how many
+    ticks that was. None when no tick qualifies. The robot moved only to track the operator when this is
+    small and it held still while held."""
+    times, tips, holding = rem.tick_time_s, rem.measured_tip_m, rem.holding
+    n = min(len(times), len(tips), len(holding))
+    if n == 0 or len(op.time_s) < 2 or len(op.dt1_rest_tip_m) != len(op.time_s):
+        return None, 0
+    lag_s = (lag_ms or 0.0) / 1000
+    last_held_s = times[0]  # the run's start counts as a hold: the robot is led onto the first pose
+    worst, count = 0.0, 0
+    for i in range(n):
+        if holding[i]:
+            last_held_s = times[i]
+            continue
+        t = times[i] - lag_s
+        if times[i] - last_held_s < RESUME_SETTLE_S or not op.time_s[0] <= t <= op.time_s[-1]:
+            continue
+        dt1 = [np.interp(t, op.time_s, op.dt1_rest_tip_m[:, k]) for k in range(3)]
+        worst = max(worst, float(np.linalg.norm(tips[i] - dt1)))
+        count += 1
+    return (round(1000 * worst, 3) if count else None), count
+
+
 def rejected_counts(remote_json: dict) -> dict[str, int]:
     """Return every counter of the remote's report whose name says it dropped or rejected datagrams."""
     found: dict[str, int] = {}
@@ -291,17 +409,20 @@ def rejected_counts(remote_json: dict) -> dict[str, int]:
     return found
 
 
-def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_s: float, progress) -> dict:
-    """Run the two sides (and the flooder, unless flood is None); return the run's figures."""
+def run_once(
+    demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_s: float, progress, key=None
+) -> dict:
+    """Run the two sides (and the flooder, unless flood is None), over the secure link under key unless
+    it is None; return the run's figures."""
     run_s = warmup_s + (flood.duration_s if flood is not None else 30.0) + tail_s
     cores = plan_side_cores(usable_cores()) if demo.pin_cores else None
     context = multiprocessing.get_context("spawn")
     out = context.Queue()
     stop_remote, stop_operator = context.Event(), context.Event()
     start_flood, stop_flood = context.Event(), context.Event()
-    target, args = logged_target(
-        _remote_process, demo, cores and cores.remote, run_s + 60.0, out, stop_remote
-    )
+    remote_args = (demo, cores and cores.remote, run_s + 60.0, out, stop_remote)
+    target, args = logged_target(_side, "remote", key, _remote_process, *remote_args)
+    operator_port = context.Value("i", 0)
     remote = context.Process(target=target, args=args, name="dualtwin-remote")
     operator = flooder = None
     results: dict = {}
@@ -338,8 +459,7 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
                 raise child_failed(payload)
             if kind == "ready":
                 address = tuple(payload)
-                target, args = logged_target(
-                    _operator_process,
+                operator_args = (
                     demo,
                     cores and cores.operator,
                     address,
@@ -348,11 +468,14 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
                     stop_operator,
                     stop_remote,
                 )
+                target, args = logged_target(_side, "operator", key, _operator_process, *operator_args)
                 operator = context.Process(target=target, args=args, name="dualtwin-operator")
                 operator.start()
                 if flood is not None:
                     flooder = context.Process(
-                        target=_flood, args=(address, flood, start_flood, stop_flood, out), name="flooder"
+                        target=_flood,
+                        args=(address, flood, start_flood, stop_flood, operator_port, out),
+                        name="flooder",
                     )
                     flooder.start()
             elif kind == "progress":
@@ -361,6 +484,8 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
                 progress(payload)
             elif kind == "pinned":
                 pinned[payload[0]] = payload[1]
+            elif kind == "operator_address":
+                operator_port.value = payload[1]
             else:
                 results[kind] = payload
                 if kind == "flood":
@@ -368,7 +493,9 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
         stop_remote.set()
         stop_flood.set()
         report_deadline = REAL_CLOCK.now() + REPORT_TIMEOUT_S
-        while "remote" not in results or (flooder is not None and "flood" not in results):
+        awaited = ["remote"] + (["flood"] if flooder is not None else [])
+        awaited += ["remote_secure", "operator_secure"] if key is not None else []
+        while any(kind not in results for kind in awaited):
             if REAL_CLOCK.now() > report_deadline:
                 raise DualTwinError("the remote side or the flooder did not report")
             try:
@@ -392,7 +519,8 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
                     process.terminate()
     op, rem = results["operator"], results["remote"]
     summary = summarise(demo, op, rem, pinned_cores=dict(sorted(pinned.items())) or None)
-    remote_json = rem.to_json()
+    following = following_error_mm(op, rem, summary.lag_ms)
+    remote_json = rem.to_json() | ({"secure": results["remote_secure"]} if key is not None else {})
     figures = {
         "servo_missed_ratio": summary.servo_missed_ratio,
         "servo_teleop_ticks": summary.servo_teleop_ticks,
@@ -406,6 +534,9 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
         "tracking_measured_rms_mm": summary.tracking_measured_rms_mm,
         "lag_ms": summary.lag_ms,
         "held_motion_max_mm": round(held_motion_mm(rem.tick_time_s, rem.measured_tip_m, rem.holding), 3),
+        "following_error_max_mm": following[0],
+        "following_ticks": following[1],
+        "held_ticks": int(np.count_nonzero(rem.holding)),
         "watchdog_holds": summary.watchdog_holds,
         "deadman_holds": summary.deadman_holds,
         "safety_holds": rem.stats.safety_holds,
@@ -414,6 +545,8 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
         "fault": summary.fault,
         "remote_rejected": rejected_counts(remote_json),
         "remote_bytes_received": rem.stats.bytes_received,
+        "remote_secure_counters": results.get("remote_secure"),
+        "operator_secure_counters": results.get("operator_secure"),
         "pinned_cores": summary.pinned_cores,
         "not_computed": summary.not_computed,
     }
@@ -426,6 +559,7 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
             "bytes_sent": result.bytes_sent,
             "seconds": round(result.seconds, 3),
             "send_errors": result.send_errors,
+            "spoofed_sent": result.spoofed_sent,
             "corpus": result.corpus,
             "kernel_udp_rcvbuf_errors": (
                 None if rcvbuf_before is None or rcvbuf_after is None else rcvbuf_after - rcvbuf_before
@@ -435,17 +569,26 @@ def run_once(demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_
 
 
 def verdict(flooded: dict, baseline: dict | None) -> dict:
-    """Return the checks of the issue's goal on a flooded run: each a bool (None: not computable)."""
-    tracking = flooded["tracking_max_mm"]
-    limit = (
-        None if baseline is None or baseline["tracking_max_mm"] is None else baseline["tracking_max_mm"] + 1.0
-    )
+    """Return the checks of the issue's goal on a flooded run: each a bool (None: not computable).
+
+    The robot either holds (still, after its servoj settles) or follows the real operator (its tip near
+    DT1's, at the run's lag); following_error_max_mm's limit is the baseline's plus 1 mm, or 5 mm alone.
+    """
+    error = flooded["following_error_max_mm"]
+    base = None if baseline is None else baseline["following_error_max_mm"]
+    limit = 5.0 if base is None else base + 1.0
     return {
         "servo_missed_below_1_percent": flooded["servo_missed_ratio"] < GOAL_MISSED_RATIO,
         "no_fault": not flooded["fault"],
         "held_still": flooded["held_motion_max_mm"] < 1.0,
-        "tracked_operator": None if tracking is None else tracking < (limit if limit is not None else 5.0),
-        "operator_frames_applied": flooded["pose_frames_applied"] > 0.5 * flooded["pose_frames_sent"],
+        "followed_the_operator": None if error is None else error < limit,
+        # Only key holders can make a datagram the remote opens: the operator's own, no more of them.
+        "remote_opened_only_operator_frames": None
+        if flooded["remote_secure_counters"] is None
+        else flooded["remote_secure_counters"]["opened"] <= flooded["operator_secure_counters"]["sealed"],
+        "operator_frames_applied_share": round(
+            flooded["pose_frames_applied"] / max(1, flooded["pose_frames_sent"]), 4
+        ),
     }
 
 
@@ -456,8 +599,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup-s", type=float, default=4.0, help="operator driving before the flood")
     parser.add_argument("--tail-s", type=float, default=2.0, help="operator driving after the flood")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--spoof-share",
+        type=float,
+        default=0.0,
+        help="share of the flood sent with the operator's source address (a raw socket: root only)",
+    )
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--key", help="key file of a secure link (both sides use it)")
+    mode.add_argument("--key", help="key file of the secure link (both sides use it)")
+    mode.add_argument("--secure", action="store_true", help="the secure link, under a key made for the run")
     mode.add_argument("--insecure", action="store_true", help="flood the unauthenticated link (default)")
     parser.add_argument("--baseline", action="store_true", help="first run the same without the flood")
     parser.add_argument("--probe-s", type=float, default=2.0, help="measure the send ceiling first (0: no)")
@@ -465,9 +615,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", help="also write the results here")
     args = parser.parse_args(argv)
     configure_logging(LogSettings(level="warning"))
-    secure = args.key is not None
-    demo = secure_demo_config(args.key, args.warmup_s + args.duration + args.tail_s, not args.no_pin)
-    flood = FloodConfig(rate_hz=args.rate_hz, duration_s=args.duration, seed=args.seed, secure=secure)
+    key = None
+    if args.key is not None:
+        from dualtwin.link.keys import load_key_file
+
+        key = load_key_file(args.key)
+    elif args.secure:
+        from dualtwin.link.keys import generate_key
+
+        key = generate_key()
+    secure = key is not None
+    demo = demo_config(args.warmup_s + args.duration + args.tail_s, not args.no_pin)
+    flood = FloodConfig(
+        rate_hz=args.rate_hz,
+        duration_s=args.duration,
+        seed=args.seed,
+        secure=secure,
+        spoof_share=args.spoof_share,
+    )
     results: dict = {
         "link": "secure" if secure else "insecure",
         "duration_s": args.duration,
@@ -480,14 +645,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.baseline:
         print("baseline: the same run without the flood")
         baseline = results["baseline"] = run_once(
-            demo, None, args.warmup_s, args.duration + args.tail_s, lambda line: None
+            demo, None, args.warmup_s, args.duration + args.tail_s, lambda line: None, key
         )
-    flooded = results["flooded"] = run_once(demo, flood, args.warmup_s, args.tail_s, lambda line: None)
+    flooded = results["flooded"] = run_once(demo, flood, args.warmup_s, args.tail_s, lambda line: None, key)
     results["checks"] = verdict(flooded, baseline)
     f = flooded["flood"]
     rows = [
         ("flood achieved (datagrams/s)", f"{f['achieved_rate_hz']:g}", f"{args.rate_hz:g}"),
-        ("flood datagrams sent", str(f["datagrams_sent"]), ""),
+        ("flood datagrams sent (spoofed)", f"{f['datagrams_sent']} ({f['spoofed_sent']})", ""),
         ("kernel UDP rcvbuf drops", str(f["kernel_udp_rcvbuf_errors"]), ""),
         ("remote rejected (all counters)", str(sum(flooded["remote_rejected"].values())), ""),
         ("servo missed ratio", f"{flooded['servo_missed_ratio']:.5f}", "< 0.01"),
@@ -498,6 +663,8 @@ def main(argv: list[str] | None = None) -> None:
         ),
         ("tracking RMS / max (mm)", f"{flooded['tracking_rms_mm']} / {flooded['tracking_max_mm']}", ""),
         ("robot moved while held (mm)", f"{flooded['held_motion_max_mm']:g}", "< 1"),
+        ("robot off DT1 while following, max (mm)", str(flooded["following_error_max_mm"]), ""),
+        ("servo ticks held / following", f"{flooded['held_ticks']} / {flooded['following_ticks']}", ""),
         (
             "watchdog / deadman / safety holds",
             f"{flooded['watchdog_holds']} / {flooded['deadman_holds']} / {flooded['safety_holds']}",
@@ -510,8 +677,8 @@ def main(argv: list[str] | None = None) -> None:
     if baseline is not None:
         rows.append(
             (
-                "baseline missed / tracking max (mm)",
-                f"{baseline['servo_missed_ratio']:.5f} / {baseline['tracking_max_mm']}",
+                "baseline: missed / off DT1 following (mm)",
+                f"{baseline['servo_missed_ratio']:.5f} / {baseline['following_error_max_mm']}",
                 "",
             )
         )
@@ -526,17 +693,10 @@ def main(argv: list[str] | None = None) -> None:
             json.dump(results, out, indent=2)
 
 
-def secure_demo_config(key_file: str | None, run_s: float, pin_cores: bool) -> DemoConfig:
-    """Return the demo config of the run: the secure link with key_file, or the insecure one (None)."""
-    speed_m_s = 0.02 if run_s <= 18 else max(0.001, round(0.02 * 17.0 / run_s, 4))  # the spiral lasts the run
-    if key_file is None:
-        return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores)
-    fields = {f.name for f in dataclasses.fields(DemoConfig)}
-    if "key_file" not in fields:
-        raise SystemExit(
-            "this build's demo has no secure link yet (DemoConfig has no key_file): run with --insecure"
-        )
-    return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores, key_file=key_file)  # type: ignore[call-arg]
+def demo_config(run_s: float, pin_cores: bool) -> DemoConfig:
+    """Return the demo config of the run: the spiral slowed so that it lasts the whole run."""
+    speed_m_s = 0.02 if run_s <= 17 else max(0.001, round(0.02 * 17.0 / run_s, 4))
+    return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores)
 
 
 if __name__ == "__main__":

@@ -370,6 +370,7 @@ def insecure_decode_check(counter: collections.Counter) -> Callable[[bytes], Non
     return check
 
 
+@pytest.mark.slow  # some 15 s here: 10⁵ datagrams through Python, under tracemalloc
 def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_get_through(caplog):
     # The audit lines (one per new source, rate-limited) are the transport's; kept here they would be
     # memory this test counts.
