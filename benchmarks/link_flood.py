@@ -19,7 +19,8 @@ The flooder shares the two cores with the sides: what it costs them is part of w
 machines it would cost the remote only the receiving). `--probe-s` first measures how many datagrams per
 second this machine can send into a socket that nobody reads (the flooder's ceiling here).
 
-Run: .venv/bin/python benchmarks/link_flood.py [--duration 30] [--insecure | --key FILE] [--json PATH]
+Run: .venv/bin/python benchmarks/link_flood.py [--duration 30] [--insecure | --secure | --key FILE]
+     [--spoof-share 0.5] [--baseline] [--json PATH]
      →   benchmarks/results/link_flood.json (and PATH with --json)
 """
 
@@ -282,8 +283,8 @@ def _wrap_open_transport(key, role_name: str, out):
     original = runner.open_transport
     opened: list = []
 
-    def open_transport(udp, link):
-        inner = original(udp, link)
+    def open_transport(udp, *args, **kwargs):
+        inner = original(udp, *args, **kwargs)
         if key is None or isinstance(inner, SecureTransport):
             transport = inner
         elif role_name == "operator":
@@ -410,10 +411,18 @@ def rejected_counts(remote_json: dict) -> dict[str, int]:
 
 
 def run_once(
-    demo: DemoConfig, flood: FloodConfig | None, warmup_s: float, tail_s: float, progress, key=None
+    demo: DemoConfig,
+    flood: FloodConfig | None,
+    warmup_s: float,
+    tail_s: float,
+    progress,
+    secure: bool = False,
+    wrap_key=None,
 ) -> dict:
-    """Run the two sides (and the flooder, unless flood is None), over the secure link under key unless
-    it is None; return the run's figures."""
+    """Run the two sides (and the flooder, unless flood is None); return the run's figures.
+
+    `secure`: the link is the secure one, made by the sides from the demo config, or, for a build whose
+    sides take no key, by wrapping their transports under wrap_key."""
     run_s = warmup_s + (flood.duration_s if flood is not None else 30.0) + tail_s
     cores = plan_side_cores(usable_cores()) if demo.pin_cores else None
     context = multiprocessing.get_context("spawn")
@@ -421,7 +430,7 @@ def run_once(
     stop_remote, stop_operator = context.Event(), context.Event()
     start_flood, stop_flood = context.Event(), context.Event()
     remote_args = (demo, cores and cores.remote, run_s + 60.0, out, stop_remote)
-    target, args = logged_target(_side, "remote", key, _remote_process, *remote_args)
+    target, args = logged_target(_side, "remote", wrap_key, _remote_process, *remote_args)
     operator_port = context.Value("i", 0)
     remote = context.Process(target=target, args=args, name="dualtwin-remote")
     operator = flooder = None
@@ -468,7 +477,7 @@ def run_once(
                     stop_operator,
                     stop_remote,
                 )
-                target, args = logged_target(_side, "operator", key, _operator_process, *operator_args)
+                target, args = logged_target(_side, "operator", wrap_key, _operator_process, *operator_args)
                 operator = context.Process(target=target, args=args, name="dualtwin-operator")
                 operator.start()
                 if flood is not None:
@@ -494,7 +503,7 @@ def run_once(
         stop_flood.set()
         report_deadline = REAL_CLOCK.now() + REPORT_TIMEOUT_S
         awaited = ["remote"] + (["flood"] if flooder is not None else [])
-        awaited += ["remote_secure", "operator_secure"] if key is not None else []
+        awaited += ["remote_secure", "operator_secure"] if secure else []
         while any(kind not in results for kind in awaited):
             if REAL_CLOCK.now() > report_deadline:
                 raise DualTwinError("the remote side or the flooder did not report")
@@ -520,7 +529,7 @@ def run_once(
     op, rem = results["operator"], results["remote"]
     summary = summarise(demo, op, rem, pinned_cores=dict(sorted(pinned.items())) or None)
     following = following_error_mm(op, rem, summary.lag_ms)
-    remote_json = rem.to_json() | ({"secure": results["remote_secure"]} if key is not None else {})
+    remote_json = rem.to_json() | ({"secure": results["remote_secure"]} if secure else {})
     figures = {
         "servo_missed_ratio": summary.servo_missed_ratio,
         "servo_teleop_ticks": summary.servo_teleop_ticks,
@@ -625,7 +634,7 @@ def main(argv: list[str] | None = None) -> None:
 
         key = generate_key()
     secure = key is not None
-    demo = demo_config(args.warmup_s + args.duration + args.tail_s, not args.no_pin)
+    demo, wrap_key = demo_config(args.warmup_s + args.duration + args.tail_s, not args.no_pin, key)
     flood = FloodConfig(
         rate_hz=args.rate_hz,
         duration_s=args.duration,
@@ -645,9 +654,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.baseline:
         print("baseline: the same run without the flood")
         baseline = results["baseline"] = run_once(
-            demo, None, args.warmup_s, args.duration + args.tail_s, lambda line: None, key
+            demo, None, args.warmup_s, args.duration + args.tail_s, lambda line: None, secure, wrap_key
         )
-    flooded = results["flooded"] = run_once(demo, flood, args.warmup_s, args.tail_s, lambda line: None, key)
+    flooded = results["flooded"] = run_once(
+        demo, flood, args.warmup_s, args.tail_s, lambda line: None, secure, wrap_key
+    )
     results["checks"] = verdict(flooded, baseline)
     f = flooded["flood"]
     rows = [
@@ -693,10 +704,17 @@ def main(argv: list[str] | None = None) -> None:
             json.dump(results, out, indent=2)
 
 
-def demo_config(run_s: float, pin_cores: bool) -> DemoConfig:
-    """Return the demo config of the run: the spiral slowed so that it lasts the whole run."""
+def demo_config(run_s: float, pin_cores: bool, key) -> tuple[DemoConfig, object]:
+    """Return the demo config of the run (the spiral slowed so that it lasts the whole run), and the key
+    to wrap the sides' transports under: None where the sides secure the link from the config
+    themselves (DemoConfig.security), or where the link is insecure (key None)."""
     speed_m_s = 0.02 if run_s <= 17 else max(0.001, round(0.02 * 17.0 / run_s, 4))
-    return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores)
+    if "security" not in {f.name for f in dataclasses.fields(DemoConfig)}:
+        return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores), key
+    from dualtwin.sides.runner import LinkSecurity
+
+    security = LinkSecurity(insecure=True) if key is None else LinkSecurity(key=key)
+    return DemoConfig(speed_m_s=speed_m_s, pin_cores=pin_cores, security=security), None  # type: ignore[call-arg]
 
 
 if __name__ == "__main__":
