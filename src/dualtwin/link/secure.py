@@ -90,7 +90,7 @@ class SecureConfig:
     """After a rekey, the previous session's keys still open datagrams (those in flight) this long."""
     pending_timeout_s: float = 5.0
     """The responder forgets a session that no datagram confirmed within this long."""
-    handshake_after_silence_s: float | None = 2.0
+    handshake_after_silence_s: float | None = 1.0
     """The initiator starts a new handshake when nothing authenticated arrived for this long (the
     responder restarted and lost the session); None: never."""
     handshakes_per_s: float = 20.0
@@ -173,6 +173,10 @@ class SecureCounters:
     send_errors: int = 0
     """Handshake datagrams and observer copies the inner transport failed to send."""
 
+    def to_json(self) -> dict[str, int]:
+        """Return the counters for a side's `--json` (keys are added to, never renamed)."""
+        return dataclasses.asdict(self)
+
 
 @runtime_checkable
 class DatagramEndpoint(Protocol):
@@ -244,6 +248,7 @@ class SecureTransport:
         else:
             raise ConfigError(f"role must be a LinkRole, got {role!r}")
         self._peer = peer
+        self._peer_source = _address_key(peer)
         # Sessions: the current one, the previous one (open only, until its grace ends), and on the
         # responder the one being confirmed and the observers'.
         self._session: Session | None = None
@@ -370,9 +375,8 @@ class SecureTransport:
                 if deadline_s is not None and clock.now() >= deadline_s:
                     return None
                 if wait_s and clock.now() == now_s:
-                    clock.sleep_until(
-                        now_s + wait_s
-                    )  # a simulated clock under a transport that waits in real time
+                    # A simulated clock over a transport that waited in real time: the wait happens here.
+                    clock.sleep_until(now_s + wait_s)
                 continue
             with self._lock:
                 plaintext = self._receive(got[0], got[1], clock.now())
@@ -575,7 +579,7 @@ class SecureTransport:
             return
         self._pending.clear()
         old = self._session
-        moved = old is not None and _address_key(old.address) != source
+        moved = old is not None and old.source != source
         if moved:
             logger.warning(
                 "operator session moved from %s to %s (a new session authenticated with the operator key)",
@@ -586,9 +590,8 @@ class SecureTransport:
             logger.info("operator session from %s", session.address)
         self._install(session, now_s)
         if moved:
-            self._previous = (
-                None  # the grace is for datagrams in flight across a rekey, not a second operator
-            )
+            # The grace is for datagrams in flight across a rekey, not for a second operator.
+            self._previous = None
 
     # --- receipt --------------------------------------------------------------------------------------
 
@@ -613,7 +616,7 @@ class SecureTransport:
                 counters.rejected_malformed += 1  # an initiator never receives one: its own, reflected
             return None
         if self.role is LinkRole.INITIATOR:
-            if source != _address_key(self._peer):
+            if source != self._peer_source:
                 counters.rejected_source += 1
                 self._audit.dropped(source, now_s, "not the session's peer")
                 return None
