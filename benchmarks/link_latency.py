@@ -17,6 +17,7 @@ Run: .venv/bin/python benchmarks/link_latency.py [--count 20000] [--json PATH]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -204,6 +205,65 @@ def process_latencies_us(kind: str, count: int, key, block: int, period_s: float
     return result
 
 
+def reject_costs_us(count: int, key) -> dict[str, float]:
+    """Return what one hostile datagram costs its receiver (µs, the mean over count), by kind.
+
+    Through `SecureTransport.recv` on an in-memory end (the responder, a session up), and the insecure
+    path (`recv` and `decode`) for comparison: what a flood of count datagrams per second would take
+    of a core, times 1e-6. The kinds: random bytes from a stranger's address, a forged sealed frame (the
+    layout right, the tag random) from a stranger, the same from the operator's own address (it gets
+    as far as the tag), random bytes from the operator's address.
+    """
+    import random
+
+    from dualtwin.errors import LinkError
+    from dualtwin.link.netem import loopback_pair
+    from dualtwin.link.secure import LinkRole, SecureTransport
+
+    rng = random.Random(0)
+    a, b = loopback_pair(max_queued=count + 16)
+    initiator = SecureTransport(a, key, LinkRole.INITIATOR, peer=b.address)
+    responder = SecureTransport(b, key, LinkRole.RESPONDER)
+    _handshake(initiator, lambda: responder.recv(0.0))
+    responder.recv(0.0)
+    initiator.send(encode(pose_frame(1)))
+    sealed = b.recv_from(0.0)[0]
+    stranger = ("127.0.0.1", 9)
+    kinds = {
+        "random_from_stranger": ([rng.randbytes(rng.randint(1, 96)) for _ in range(count)], stranger),
+        "forged_from_stranger": (
+            [sealed[:5] + rng.randbytes(len(sealed) - 5) for _ in range(count)],
+            stranger,
+        ),
+        "forged_from_operator": (
+            [sealed[:5] + rng.randbytes(len(sealed) - 5) for _ in range(count)],
+            a.address,
+        ),
+        "random_from_operator": ([rng.randbytes(rng.randint(1, 96)) for _ in range(count)], a.address),
+    }
+    costs = {}
+    now = REAL_CLOCK.now
+    with no_gc_pauses():
+        for name, (datagrams, source) in kinds.items():
+            for data in datagrams:
+                b.inject(data, source)
+            taken = b.datagrams_received + count
+            t0 = now()
+            while b.datagrams_received < taken:  # recv gives up after a bounded drain: call it again
+                responder.recv(0.0)
+            costs[f"secure_{name}"] = round((now() - t0) / count * 1e6, 2)
+        for data in kinds["random_from_stranger"][0]:
+            b.inject(data, stranger)
+        t0 = now()
+        while (got := b.recv(0.0)) is not None:
+            with contextlib.suppress(LinkError):
+                decode(got)
+        costs["insecure_random_recv_decode"] = round((now() - t0) / count * 1e6, 2)
+    initiator.close()
+    responder.close()
+    return costs
+
+
 def figures(latencies_us: np.ndarray) -> dict:
     """Return median, p99, mean, min and count of a latency sample (µs)."""
     return {
@@ -248,6 +308,10 @@ def main(argv: list[str] | None = None) -> None:
             results[way]["secure_extra_median_us"] = round(extra, 2)
             results[way]["goal_met"] = extra <= GOAL_EXTRA_US
             rows.append((f"{way} secure − plain median (µs)", f"{extra:g}", f"≤ {GOAL_EXTRA_US:g}"))
+    if key is not None:
+        results["reject_cost_us"] = reject_costs_us(min(args.count, 20_000), key)
+        for name, cost in results["reject_cost_us"].items():
+            rows.append((f"reject {name} (µs each)", f"{cost:g}", ""))
     results.update(count=args.count, block=args.block, period_us=args.period_us)
     bytes_line = ", ".join(f"{name} {size} B" for name, size in frame_bytes.items())
     print_table(f"Link one-way latency on 127.0.0.1, {args.count} pose frames each ({bytes_line})", rows)
