@@ -78,6 +78,7 @@ class FloodConfig:
     seed: int = 0
     secure: bool = False  # the remote speaks the secure link: forge frames of its layout
     spoof_share: float = 0.0  # this share of the datagrams claims the operator's address (a raw socket)
+    nice: int = 0  # the flooder's nice level: above 0 it yields the cores to the sides (another host's CPU)
 
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 10_000_000:
@@ -86,6 +87,8 @@ class FloodConfig:
             raise ValueError(f"duration_s must be in (0, 3600], got {self.duration_s}")
         if not 0 <= self.spoof_share <= 1:
             raise ValueError(f"spoof_share must be in [0, 1], got {self.spoof_share}")
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"nice must be in 0..19, got {self.nice}")
 
 
 @dataclass(kw_only=True)
@@ -205,6 +208,8 @@ def _flood(address: tuple[str, int], config: FloodConfig, start, stop, operator_
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
+        if config.nice:
+            os.nice(config.nice)
         corpus, kinds = _make_corpus(config)
         out.put(("flooder_ready", None))
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -569,6 +574,7 @@ def run_once(
             "seconds": round(result.seconds, 3),
             "send_errors": result.send_errors,
             "spoofed_sent": result.spoofed_sent,
+            "flooder_nice": flood.nice,
             "corpus": result.corpus,
             "kernel_udp_rcvbuf_errors": (
                 None if rcvbuf_before is None or rcvbuf_after is None else rcvbuf_after - rcvbuf_before
@@ -618,6 +624,7 @@ def main(argv: list[str] | None = None) -> None:
     mode.add_argument("--key", help="key file of the secure link (both sides use it)")
     mode.add_argument("--secure", action="store_true", help="the secure link, under a key made for the run")
     mode.add_argument("--insecure", action="store_true", help="flood the unauthenticated link (default)")
+    parser.add_argument("--flooder-nice", type=int, default=0, help="the flooder's nice level (0..19)")
     parser.add_argument("--baseline", action="store_true", help="first run the same without the flood")
     parser.add_argument("--probe-s", type=float, default=2.0, help="measure the send ceiling first (0: no)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin the sides to a core each")
@@ -641,6 +648,7 @@ def main(argv: list[str] | None = None) -> None:
         seed=args.seed,
         secure=secure,
         spoof_share=args.spoof_share,
+        nice=args.flooder_nice,
     )
     results: dict = {
         "link": "secure" if secure else "insecure",
