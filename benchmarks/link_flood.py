@@ -534,7 +534,18 @@ def run_once(
     op, rem = results["operator"], results["remote"]
     summary = summarise(demo, op, rem, pinned_cores=dict(sorted(pinned.items())) or None)
     following = following_error_mm(op, rem, summary.lag_ms)
-    remote_json = rem.to_json() | ({"secure": results["remote_secure"]} if secure else {})
+    remote_json = rem.to_json()
+    listed = rejected_counts(remote_json)
+    if secure and not any(name.endswith("rejected_auth") for name in listed):  # the report lacks them
+        listed |= rejected_counts({"secure": results["remote_secure"]})
+    if secure:
+        counters = results["remote_secure"]
+        rejected_total = sum(v for k, v in counters.items() if k.startswith("rejected_")) + sum(
+            counters.get(k, 0)
+            for k in ("handshakes_refused", "handshakes_rate_limited", "dropped_before_session")
+        )
+    else:
+        rejected_total = rem.stats.bad_datagrams
     figures = {
         "servo_missed_ratio": summary.servo_missed_ratio,
         "servo_teleop_ticks": summary.servo_teleop_ticks,
@@ -557,7 +568,8 @@ def run_once(
         "hold_reason_at_end": rem.stats.hold_reason,
         "hold_delays_ms": summary.hold_delays_ms,
         "fault": summary.fault,
-        "remote_rejected": rejected_counts(remote_json),
+        "remote_rejected": listed,
+        "remote_rejected_total": rejected_total,
         "remote_bytes_received": rem.stats.bytes_received,
         "remote_secure_counters": results.get("remote_secure"),
         "operator_secure_counters": results.get("operator_secure"),
@@ -673,7 +685,7 @@ def main(argv: list[str] | None = None) -> None:
         ("flood achieved (datagrams/s)", f"{f['achieved_rate_hz']:g}", f"{args.rate_hz:g}"),
         ("flood datagrams sent (spoofed)", f"{f['datagrams_sent']} ({f['spoofed_sent']})", ""),
         ("kernel UDP rcvbuf drops", str(f["kernel_udp_rcvbuf_errors"]), ""),
-        ("remote rejected (all counters)", str(sum(flooded["remote_rejected"].values())), ""),
+        ("remote rejected (datagrams)", str(flooded["remote_rejected_total"]), ""),
         ("servo missed ratio", f"{flooded['servo_missed_ratio']:.5f}", "< 0.01"),
         (
             "operator pose frames sent/applied",
