@@ -44,6 +44,8 @@ def test_handshake_then_sealed_messages_round_trip_both_ways():
     assert remote.peer_address == a.address
     assert (operator.counters.sealed, operator.counters.opened) == (1, 1)
     assert (remote.counters.sealed, remote.counters.opened) == (1, 1)
+    assert operator.counters.sealed_bytes == remote.counters.opened_bytes == 46
+    assert remote.counters.sealed_bytes == operator.counters.opened_bytes == len(b"robot state") + 13
     assert operator.counters.handshakes_completed == remote.counters.handshakes_completed == 1
 
 
@@ -614,3 +616,36 @@ def test_the_counters_report_as_json_with_the_contracts_keys():
     ):
         assert isinstance(report[key], int)
     assert report["handshakes_completed"] == 1
+
+
+def test_a_flood_of_inits_with_the_operators_address_forged_cannot_starve_its_rekey():
+    config = SecureConfig(rekey_after_s=1.0, session_lifetime_s=1.5)
+    operator, remote, a, b, clock = make_pair(config=config)
+    connect(operator, remote)
+    forged_init = bytes([0xA4]) + bytes(44)
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    assert remote.counters.handshakes_rate_limited == 0 and remote.counters.handshakes_refused == 500
+    clock.set(1.0)
+    operator.send(b"rekey now")
+    for _ in range(500):
+        b.inject(forged_init, a.address)
+    drain(remote)
+    drain(operator)
+    drain(remote)
+    assert operator.counters.rekeys == remote.counters.rekeys == 1
+    clock.set(1.6)  # past the first session's lifetime: the second carries on
+    operator.send(b"after")
+    assert drain(remote) == [b"after"]
+
+
+def test_one_poll_looks_at_a_bounded_number_of_dropped_datagrams_so_a_flood_cannot_hold_a_loop():
+    operator, remote, a, b, _ = make_pair()
+    connect(operator, remote)
+    for _ in range(1000):
+        b.inject(b"\xa0" + bytes(20), ("in-memory", 777))
+    operator.send(b"behind the flood")
+    assert remote.recv(0) is None
+    assert remote.counters.rejected_source == 256 and queued(remote) == 1000 - 256 + 1
+    assert drain(remote) == [b"behind the flood"]

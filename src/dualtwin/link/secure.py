@@ -145,6 +145,10 @@ class SecureCounters:
     """Application messages sealed and sent to the peer."""
     opened: int = 0
     """Application messages authenticated, fresh and handed to the caller."""
+    sealed_bytes: int = 0
+    """UDP payload of the sealed messages sent to the peer, the overhead included (not the copies)."""
+    opened_bytes: int = 0
+    """UDP payload of the opened messages, as they arrived (sealed)."""
     rejected_auth: int = 0
     """Datagrams (or Responses) whose tag did not verify under any key that could have sealed them."""
     rejected_replay: int = 0
@@ -335,8 +339,10 @@ class SecureTransport:
             if session is None:
                 self._counters.dropped_before_session += 1
             else:
-                self.inner.send_to(session.seal(data), session.address)
+                sealed = session.seal(data)
+                self.inner.send_to(sealed, session.address)
                 self._counters.sealed += 1
+                self._counters.sealed_bytes += len(sealed)
             for observer in self._observers.values():
                 try:
                     self.inner.send_to(observer.seal(data), observer.address)
@@ -513,8 +519,11 @@ class SecureTransport:
         if len(data) != INIT_BYTES:
             self._counters.rejected_malformed += 1
             return
-        # Before any cryptography or state: a flood of Inits costs a bucket look-up each.
-        if not self._buckets.take(source, now_s):
+        # Before any cryptography or state: a flood of Inits costs a bucket look-up each. The bound
+        # operator's own rekeys skip the buckets, so a flood with its address forged cannot starve them;
+        # such a flood costs one MAC a datagram, as forged data datagrams from that address already do.
+        bound = self._session is not None and self._session.source == source
+        if not bound and not self._buckets.take(source, now_s):
             self._counters.handshakes_rate_limited += 1
             return
         entry = self._keys_by_id.get(init_key_id(data))
@@ -648,7 +657,9 @@ class SecureTransport:
             counters.rejected_replay += 1
             return None
         session.last_authenticated_s = now_s
-        if any(p is session for p in self._pending) or self._pending_observers.get(source) is session:
+        if (self._pending and session in self._pending) or (
+            self._pending_observers and self._pending_observers.get(source) is session
+        ):
             self._confirm(session, source, now_s)
         if session.observer and self.role is LinkRole.RESPONDER:
             if kind is DatagramKind.DATA:
@@ -657,6 +668,7 @@ class SecureTransport:
         if kind is DatagramKind.CONFIRM:
             return None
         counters.opened += 1
+        counters.opened_bytes += len(data)
         return session.decrypt(data, index)
 
     def _candidates(self, source: tuple | None, phase: int) -> list[Session] | None:
