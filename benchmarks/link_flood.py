@@ -719,9 +719,8 @@ def main(argv: list[str] | None = None) -> None:
     print("checks:", json.dumps(results["checks"]))
     path = write_results("link_flood" if secure else "link_flood_insecure", results)
     print(f"wrote {path}")
-    if args.json:
-        with open(args.json, "w") as out:
-            json.dump(results, out, indent=2)
+    if args.json:  # the same as the results file: the figures, the commit, the machine
+        Path(args.json).write_text(path.read_text())
 
 
 def demo_config(run_s: float, pin_cores: bool, key) -> tuple[DemoConfig, object]:

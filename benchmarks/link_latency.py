@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import multiprocessing
 import os
 import sys
+from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -315,10 +315,10 @@ def main(argv: list[str] | None = None) -> None:
     results.update(count=args.count, block=args.block, period_us=args.period_us)
     bytes_line = ", ".join(f"{name} {size} B" for name, size in frame_bytes.items())
     print_table(f"Link one-way latency on 127.0.0.1, {args.count} pose frames each ({bytes_line})", rows)
-    print(f"wrote {write_results('link_latency', results)}")
-    if args.json:
-        with open(args.json, "w") as out:
-            json.dump(results, out, indent=2)
+    path = write_results("link_latency", results)
+    print(f"wrote {path}")
+    if args.json:  # the same as the results file: the figures, the commit, the machine
+        Path(args.json).write_text(path.read_text())
 
 
 if __name__ == "__main__":
