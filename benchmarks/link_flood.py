@@ -428,7 +428,7 @@ def run_once(
 
     `secure`: the link is the secure one, made by the sides from the demo config, or, for a build whose
     sides take no key, by wrapping their transports under wrap_key."""
-    run_s = warmup_s + (flood.duration_s if flood is not None else 30.0) + tail_s
+    run_s = warmup_s + (flood.duration_s if flood is not None else 0.0) + tail_s
     cores = plan_side_cores(usable_cores()) if demo.pin_cores else None
     context = multiprocessing.get_context("spawn")
     out = context.Queue()
