@@ -64,6 +64,8 @@ from dualtwin.runtime.logs import LogSettings, configure_logging  # noqa: E402
 CORPUS_SIZE = 4096  # distinct garbage datagrams the flooder cycles through
 MAX_BURST = 256  # datagrams sent back to back before the flooder looks at the clock again
 HOLD_SETTLE_S = 0.2  # a held robot comes to rest through its servoj smoothing within this
+PATH_WINDOW_S = 3.0  # the robot is on the operator's path if DT1's tip passed near it this recently
+SETTLE_S = 2.0  # the robot is led onto the operator's first pose meanwhile
 RESUME_SETTLE_S = 1.0  # and catches up with DT1 within this of a resume (the operator's twin glides back)
 REPORT_TIMEOUT_S = 60.0
 GOAL_MISSED_RATIO = 0.01
@@ -395,6 +397,26 @@ def following_error_mm(op, rem, lag_ms: float | None) -> tuple[float | None, int
     return (round(1000 * worst, 3) if count else None), count
 
 
+def off_path_mm(op, rem, window_s: float = PATH_WINDOW_S) -> float | None:
+    """Return the farthest (mm) the robot's measured-joint tip got from the path DT1's tip (at rest)
+    drew in the window_s before each tick it followed (every 5th tick looked at), whatever its lag: the
+    robot stayed on the real operator's path, however late, when this is small. None: no such tick."""
+    times, tips, holding = rem.tick_time_s, rem.measured_tip_m, rem.holding
+    n = min(len(times), len(tips), len(holding))
+    if n == 0 or len(op.time_s) < 2 or len(op.dt1_rest_tip_m) != len(op.time_s):
+        return None
+    worst, seen = 0.0, False
+    for i in range(0, n, 5):
+        if holding[i] or times[i] - times[0] < SETTLE_S:
+            continue
+        lo, hi = np.searchsorted(op.time_s, (times[i] - window_s, times[i] + 0.05))
+        if hi <= lo:
+            continue
+        distance = float(np.min(np.linalg.norm(op.dt1_rest_tip_m[lo:hi] - tips[i], axis=1)))
+        worst, seen = max(worst, distance), True
+    return round(1000 * worst, 3) if seen else None
+
+
 def rejected_counts(remote_json: dict) -> dict[str, int]:
     """Return every counter of the remote's report whose name says it dropped or rejected datagrams."""
     found: dict[str, int] = {}
@@ -561,6 +583,7 @@ def run_once(
         "held_motion_max_mm": round(held_motion_mm(rem.tick_time_s, rem.measured_tip_m, rem.holding), 3),
         "following_error_max_mm": following[0],
         "following_ticks": following[1],
+        "off_operator_path_max_mm": off_path_mm(op, rem),
         "held_ticks": int(np.count_nonzero(rem.holding)),
         "watchdog_holds": summary.watchdog_holds,
         "deadman_holds": summary.deadman_holds,
@@ -609,6 +632,10 @@ def verdict(flooded: dict, baseline: dict | None) -> dict:
         "no_fault": not flooded["fault"],
         "held_still": flooded["held_motion_max_mm"] < 1.0,
         "followed_the_operator": None if error is None else error < limit,
+        # However late: the robot's tip stayed near where DT1's had been in the last PATH_WINDOW_S.
+        "stayed_on_operator_path": None
+        if flooded["off_operator_path_max_mm"] is None
+        else flooded["off_operator_path_max_mm"] < 2.0,
         # Only key holders can make a datagram the remote opens: the operator's own, no more of them.
         "remote_opened_only_operator_frames": None
         if flooded["remote_secure_counters"] is None
@@ -695,6 +722,7 @@ def main(argv: list[str] | None = None) -> None:
         ("tracking RMS / max (mm)", f"{flooded['tracking_rms_mm']} / {flooded['tracking_max_mm']}", ""),
         ("robot moved while held (mm)", f"{flooded['held_motion_max_mm']:g}", "< 1"),
         ("robot off DT1 while following, max (mm)", str(flooded["following_error_max_mm"]), ""),
+        ("robot off DT1's recent path, max (mm)", str(flooded["off_operator_path_max_mm"]), "< 2"),
         ("servo ticks held / following", f"{flooded['held_ticks']} / {flooded['following_ticks']}", ""),
         (
             "watchdog / deadman / safety holds",
