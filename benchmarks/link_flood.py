@@ -81,6 +81,7 @@ class FloodConfig:
     secure: bool = False  # the remote speaks the secure link: forge frames of its layout
     spoof_share: float = 0.0  # this share of the datagrams claims the operator's address (a raw socket)
     nice: int = 0  # the flooder's nice level: above 0 it yields the cores to the sides (another host's CPU)
+    core: int | None = None  # pin the flooder to this core (None: the OS places it)
 
     def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= 10_000_000:
@@ -212,6 +213,8 @@ def _flood(address: tuple[str, int], config: FloodConfig, start, stop, operator_
     try:
         if config.nice:
             os.nice(config.nice)
+        if config.core is not None:
+            os.sched_setaffinity(0, {config.core})
         corpus, kinds = _make_corpus(config)
         out.put(("flooder_ready", None))
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -610,6 +613,7 @@ def run_once(
             "send_errors": result.send_errors,
             "spoofed_sent": result.spoofed_sent,
             "flooder_nice": flood.nice,
+            "flooder_core": flood.core,
             "corpus": result.corpus,
             "kernel_udp_rcvbuf_errors": (
                 None if rcvbuf_before is None or rcvbuf_after is None else rcvbuf_after - rcvbuf_before
@@ -664,6 +668,11 @@ def main(argv: list[str] | None = None) -> None:
     mode.add_argument("--secure", action="store_true", help="the secure link, under a key made for the run")
     mode.add_argument("--insecure", action="store_true", help="flood the unauthenticated link (default)")
     parser.add_argument("--flooder-nice", type=int, default=0, help="the flooder's nice level (0..19)")
+    parser.add_argument(
+        "--flooder-core",
+        type=int,
+        help="pin the flooder to this core: the operator's (0) leaves the remote's core to the remote alone",
+    )
     parser.add_argument("--baseline", action="store_true", help="first run the same without the flood")
     parser.add_argument("--probe-s", type=float, default=2.0, help="measure the send ceiling first (0: no)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin the sides to a core each")
@@ -688,6 +697,7 @@ def main(argv: list[str] | None = None) -> None:
         secure=secure,
         spoof_share=args.spoof_share,
         nice=args.flooder_nice,
+        core=args.flooder_core,
     )
     results: dict = {
         "link": "secure" if secure else "insecure",
