@@ -471,7 +471,9 @@ def test_hostile_datagrams_are_all_dropped_at_both_sockets_and_the_real_frames_g
 PLAIN_MESSAGES = (
     PoseFrame(seq=7, send_time_us=123, position_m=(0.3, 0.0, 0.2), deadman_held=True),
     RobotState(seq=0xFFFF_FFFF, send_time_us=2**63, joint_positions_rad=(0.1,) * 6),
-    Heartbeat(seq=1, send_time_us=1, role=Role.OPERATOR, uptime_ms=5, echo_send_time_us=3),
+    Heartbeat(
+        seq=1, send_time_us=1, role=Role.OPERATOR, origin_time_us=5, receive_time_us=3, has_estimate=True
+    ),
     messages.ObjectUpdate(
         object_id=1, class_id=2, confidence=0.5, position_m=(0.1, 0.2, 0.3), size_m=(0.01,) * 3
     ),

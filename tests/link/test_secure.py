@@ -647,5 +647,6 @@ def test_one_poll_looks_at_a_bounded_number_of_dropped_datagrams_so_a_flood_cann
         b.inject(b"\xa0" + bytes(20), ("in-memory", 777))
     operator.send(b"behind the flood")
     assert remote.recv(0) is None
-    assert remote.counters.rejected_source == 256 and queued(remote) == 1000 - 256 + 1
+    limit = remote.config.max_drops_per_recv
+    assert remote.counters.rejected_source == limit and queued(remote) == 1000 - limit + 1
     assert drain(remote) == [b"behind the flood"]

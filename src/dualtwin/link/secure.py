@@ -61,9 +61,6 @@ logger = logging.getLogger(__name__)
 assert SECURE_OVERHEAD_BYTES == LINK_OVERHEAD_BYTES, "messages.py must keep room for what sealing adds"
 
 _MAX_OUTSTANDING_INITS = 3  # Inits whose Response may still come (the retry interval can be below an RTT)
-_MAX_DRAIN_PER_RECV = (
-    256  # dropped datagrams one recv handles past its deadline: a flood cannot starve a loop
-)
 
 
 class LinkRole(enum.Enum):
@@ -105,6 +102,12 @@ class SecureConfig:
     """Observer sessions the responder serves at once (each gets a copy of every datagram it sends)."""
     replay_window: int = 1024
     """Packets the replay window spans (≥ 128)."""
+    max_drops_per_recv: int = 16
+    """Dropped datagrams one `recv` looks at past its deadline (a `recv(0)`: all it looks at) before it
+    returns None. A flood then costs a 500 Hz servo tick at most this many rejections (≈ 3–17 µs each
+    here: well under a millisecond) and the socket's buffer overflows in the kernel, where dropping is
+    free; the peer's datagrams queue behind the flood's, or are dropped with them (the link watchdog
+    then holds the robot), never worse. 256 cost the flooded servo loop 58 % of its ticks."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -133,6 +136,8 @@ class SecureConfig:
             raise ConfigError(f"rekey_after_messages must be in 1..2^32, got {self.rekey_after_messages}")
         if self.max_tracked_sources < 1 or self.max_observers < 0:
             raise ConfigError("max_tracked_sources must be ≥ 1 and max_observers ≥ 0")
+        if self.max_drops_per_recv < 1:
+            raise ConfigError(f"max_drops_per_recv must be ≥ 1, got {self.max_drops_per_recv}")
         if self.replay_window < MIN_WINDOW_SIZE:
             raise ConfigError(f"replay_window must be ≥ {MIN_WINDOW_SIZE}, got {self.replay_window}")
 
@@ -390,7 +395,7 @@ class SecureTransport:
                 return plaintext
             if deadline_s is not None and clock.now() >= deadline_s:
                 drained_past_deadline += 1
-                if drained_past_deadline >= _MAX_DRAIN_PER_RECV:
+                if drained_past_deadline >= self.config.max_drops_per_recv:
                     return None
 
     def close(self) -> None:
