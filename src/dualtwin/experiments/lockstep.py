@@ -12,13 +12,20 @@ system runs them within each millisecond:
 - perception (when it is on) at its rate, synchronously on the robot's world: a frame costs no
   simulated time, and its clouds are applied after the next servo tick, as `PerceptionProcess.poll` is.
 
+With a key (`config.security`, the default: an ephemeral one) each side's end is a `SecureTransport` on
+the simulated clock, the operator's the initiator (over the emulator), the remote's the responder, as
+the real demo's are; both sides poll them (`recv(0)`), so no call waits in real time. `--insecure`
+(`INSECURE`) keeps the plain in-memory link.
+
 After every event the emulator is pumped, so what a side sent is stamped with the time it sent it. The
 run is deterministic for a config (its seeds): every figure of the summary is exact on simulated time,
 but for the host's cost of a perception frame (`perception_frame_ms_median`), which is measured.
 
 `LockstepHooks` let an experiment act on a run as it goes (experiments/fault_eval.py injects faults):
-around each servo tick it may send datagrams straight into the remote's end of the link, wrap the
-remote's RMPflow or driver, take the remote side down or start a new one on the same robot. While the
+around each servo tick it may send datagrams straight into the remote's end of the link (or inject them
+at either end, from any source), wrap the remote's RMPflow or driver, take the remote side down or start
+a new one on the same robot; before the run it may wrap the endpoints under each side's secure layer
+(to tap the wire) and the transports the sides use (to audit what they send and get). While the
 remote side is down (a hook took it down, or a fatal fault ended it) the robot's own controller runs on
 alone, as a real one does when its streamer dies.
 """
@@ -41,7 +48,8 @@ from dualtwin.experiments.stylus_choice import stylus_device
 from dualtwin.haptics.device_loop import DeviceLoop, DeviceLoopConfig
 from dualtwin.haptics.replay import StylusRecorder
 from dualtwin.haptics.shm import HapticChannel
-from dualtwin.link.netem import NetworkEmulator, loopback_pair
+from dualtwin.link.netem import InMemoryTransport, NetworkEmulator, loopback_pair
+from dualtwin.link.secure import LinkRole, SecureTransport
 from dualtwin.link.transport import Transport
 from dualtwin.perception.live_loop import FramePipeline, PerceptionOptions
 from dualtwin.perception.live_process import PerceptionReport
@@ -148,18 +156,32 @@ class LockstepRun:
     world: PhysicalWorld  # SIMULATION ONLY: the robot's physical world (its ground truth is for scoring)
     robot: SimulatedUR3
     remote: RemoteSide | None  # None: the remote side is down and the robot's controller runs on alone
-    remote_transport: Transport  # the remote's end of the link
+    remote_transport: Transport  # the transport the remote side uses (its secure layer, on a keyed link)
     remote_inbound: Transport  # what is sent here arrives at the remote's end at once, past the emulator
     operator: OperatorSide
     config: DemoConfig
+    # The in-memory ends of the link (the wire): `inject(data, source)` there plays a host on the path.
+    operator_end: InMemoryTransport | None = None
+    remote_end: InMemoryTransport | None = None
+    operator_transport: Transport | None = None  # the transport the operator side uses
+    # Makes the transport of a new remote process on the same end (a fresh secure layer: no session).
+    new_remote_transport: Callable[[], Transport] | None = None
 
     def start_remote(self) -> RemoteSide:
         """Start a new remote side (a restarted process) on the same robot and link; return it.
 
-        A new process's socket starts empty: what queued for the old one is dropped.
+        A new process's socket starts empty: what queued for the old one is dropped. On a keyed link it
+        gets a new secure layer on the same end (the old one is dropped, not closed: closing it would
+        close the end), which knows no session: the operator must make a new one.
         """
-        while self.remote_transport.recv(0.0) is not None:
-            pass
+        if self.remote_end is not None:
+            while self.remote_end.recv_from(0.0) is not None:
+                pass
+        else:
+            while self.remote_transport.recv(0.0) is not None:
+                pass
+        if self.new_remote_transport is not None:
+            self.remote_transport = self.new_remote_transport()
         self.remote = RemoteSide(self.config.remote, self.remote_transport, self.robot, clock=self.clock)
         self.remote.start()
         return self.remote
@@ -172,6 +194,16 @@ class LockstepHooks:
         """Return the stylus factory the run uses (given the one its config names)."""
         return factory
 
+    def endpoint(self, side: str, endpoint):
+        """Return what side ("operator" or "remote") sends and receives datagrams through, given its end
+        of the link (the operator's in the emulator): what its secure layer sits on, or on an insecure
+        link the side's transport itself (a wrapper then passes `send` and `recv` on too)."""
+        return endpoint
+
+    def transport(self, side: str, transport: Transport) -> Transport:
+        """Return the transport side uses (called again for each restarted remote side)."""
+        return transport
+
     def started(self, run: LockstepRun) -> None:
         """Called once every part is built, before the first event."""
 
@@ -183,6 +215,10 @@ class LockstepHooks:
 
     def remote_raised(self, run: LockstepRun, error: Exception) -> bool:
         """The remote side's tick raised `error`: return True to go on with the remote side down."""
+        return False
+
+    def operator_raised(self, run: LockstepRun, error: Exception) -> bool:
+        """The operator side's tick raised `error`: return True to go on (its next tick runs as due)."""
         return False
 
     def remote_faulted(self, run: LockstepRun) -> None:
@@ -223,15 +259,35 @@ def run_lockstep(
         resources.enter_context(remote_end)
         netem = config.link.netem()
         emulator = NetworkEmulator(operator_end, netem, clock) if netem is not None else None
-        operator_transport: Transport = emulator if emulator is not None else operator_end
-        resources.enter_context(operator_transport)
+        resources.enter_context(emulator if emulator is not None else operator_end)
+        operator_wire = hooks.endpoint("operator", emulator if emulator is not None else operator_end)
+        remote_wire = hooks.endpoint("remote", remote_end)
+        operator_clock = OffsetClock(clock, config.operator_clock_offset_s)  # the operator host's wall clock
+        key = config.security.key
+        operator_transport: Transport = hooks.transport(
+            "operator",
+            operator_wire
+            if key is None
+            else SecureTransport(  # on the operator host's clock: its Inits carry its wall time
+                operator_wire, key, LinkRole.INITIATOR, peer=remote_end.address, clock=operator_clock
+            ),
+        )
+
+        def new_remote_transport() -> Transport:
+            secure = (
+                remote_wire
+                if key is None
+                else SecureTransport(remote_wire, key, LinkRole.RESPONDER, clock=clock)
+            )
+            return hooks.transport("remote", secure)
+
+        remote_transport = new_remote_transport()
         world = PhysicalWorld(config.remote.scene, config.physical, wall_time=clock.wall_time)
         world.reserve_tip_record(duration_s)
         robot = resources.enter_context(SimulatedUR3(config.robot, world))
-        remote = RemoteSide(config.remote, remote_end, robot, clock=clock)
+        remote = RemoteSide(config.remote, remote_transport, robot, clock=clock)
         remote.start()
         channel = resources.enter_context(HapticChannel.create(clock=clock))
-        operator_clock = OffsetClock(clock, config.operator_clock_offset_s)  # the operator host's wall clock
         operator = OperatorSide(config.operator, operator_transport, channel, clock=operator_clock)
         resources.callback(operator.close)
         if config.record_stylus is not None:
@@ -247,10 +303,14 @@ def run_lockstep(
             world=world,
             robot=robot,
             remote=remote,
-            remote_transport=remote_end,
+            remote_transport=remote_transport,
             remote_inbound=operator_end,
             operator=operator,
             config=config,
+            operator_end=operator_end,
+            remote_end=remote_end,
+            operator_transport=operator_transport,
+            new_remote_transport=new_remote_transport,
         )
         last_remote = remote
         device = factory(clock=clock)
@@ -297,7 +357,11 @@ def run_lockstep(
                     operator.calibrate()  # on the first sample, as the operator process does
                     calibrated = True
             elif kind == _OPERATOR:
-                operator.tick()
+                try:
+                    operator.tick()
+                except Exception as exc:
+                    if not hooks.operator_raised(run, exc):
+                        raise
                 if report is not None and t >= next_progress_s:
                     report(operator.progress_line(t))
                     next_progress_s += PROGRESS_EVERY_S
@@ -345,7 +409,7 @@ def run_lockstep(
         if teleop_from_tick is not None:
             stats.teleop_ticks = stats.ticks - teleop_from_tick
             stats.teleop_s = stats.teleop_ticks * servo_period_s
-        rem_report = build_remote_report(remote, remote_end, ran_s, log, world)
+        rem_report = build_remote_report(remote, run.remote_transport, ran_s, log, world)
         if perception is not None:
             rem_report.perception = perception.finish(ran_s)
     return summarise(config, op_report, rem_report), rem_report.ink_xy_m
