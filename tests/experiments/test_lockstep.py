@@ -62,8 +62,11 @@ def test_a_different_seed_gives_a_different_loss_pattern(seed_3):
 def test_the_summary_has_the_demos_figures_exact_on_simulated_time(clean_link):
     summary, _ = clean_link
     assert summary.duration_s == DURATION_S
-    # All but the first: it goes out with the first heartbeat, before the remote can judge its age.
-    assert summary.pose_frames_sent == summary.pose_frames_applied + 1 == 100 * DURATION_S
+    # All but the first six. On the secure link (the default) the first pose and the first heartbeat go
+    # out before the handshake is done: the secure layer drops them. The remote's first heartbeat is
+    # answered REPLY_MIN_INTERVAL_S (50 ms) after that lost one, so the poses of 10 to 50 ms reach the
+    # remote before it has estimated the operator's clock: dropped too.
+    assert summary.pose_frames_sent == summary.pose_frames_applied + 6 == 100 * DURATION_S
     assert summary.loop1_rate_hz == 1000.0 and summary.servo_rate_hz == 500.0
     assert summary.servo_missed_ratio == 0.0 and summary.watchdog_holds == 0
     # The protective layer is there and never needed: DT1 keeps to the remote's limits.
@@ -90,7 +93,10 @@ def test_the_robot_lags_dt1_by_the_one_way_delay_plus_the_controllers_lag(seed_3
     "link",
     [
         LinkOptions(rtt_ms=20.0, loss=0.10, seed=3),
-        LinkOptions(rtt_ms=20.0, burst_p_good_to_bad=0.03, burst_p_bad_to_good=0.2, seed=4),
+        # Seed 5: with the handshake on the link, seed 4's bursts take all five of the remote's first
+        # heartbeats (its only downlink before it answers), so the robot starts 1.2 s late, behind DT1,
+        # and its catch-up (not a lost pose) is the run's largest step.
+        LinkOptions(rtt_ms=20.0, burst_p_good_to_bad=0.03, burst_p_bad_to_good=0.2, seed=5),
     ],
     ids=["random-10%", "bursts-of-5"],
 )
@@ -103,10 +109,12 @@ def test_lost_poses_neither_make_the_robot_jump_nor_spoil_the_tracking(link):
 
 def test_frames_in_flight_when_the_run_ends_are_the_last_one_way_delays_worth():
     summary, _ = run_lockstep(DemoConfig(link=LinkOptions(rtt_ms=100.0), duration_s=DURATION_S))
-    # Poses every 10 ms, 50 ms on the way: the last five are still travelling. And the first 11 (0 to
-    # 100 ms) reach the remote before it has estimated the operator's clock, 1.5 round trips after the
-    # first heartbeat: they are dropped.
-    assert summary.pose_frames_sent - summary.pose_frames_applied == 5 + 11
+    # Poses every 10 ms, 50 ms on the way: the last five are still travelling. The first 11 (0 to 100 ms)
+    # are sent before the handshake's round trip is done: the secure layer drops them, and the first
+    # heartbeat with them. The remote then hears the operator's next heartbeat (the 200 ms one) before
+    # its own is answered (the 250 ms one, 50 ms later, reaches it at 300 ms), so the 15 poses of 110 to
+    # 250 ms arrive before it has estimated the operator's clock: dropped.
+    assert summary.pose_frames_sent - summary.pose_frames_applied == 5 + 11 + 15
 
 
 def test_a_cut_link_holds_the_robot_at_the_first_tick_past_the_timeout_and_resumes_without_a_jump():
