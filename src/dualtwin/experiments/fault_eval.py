@@ -1,9 +1,11 @@
 """`dualtwin eval faults`: seeded fault scenarios on the demo, scored from the physical world's true tip.
 
 The scenarios (experiments/fault_scenarios.py) mostly run on the lock-step demo (experiments/lockstep.py),
-deterministic for the seed: link impairments (loss, Gilbert–Elliott bursts, reordering, duplication), a
-2 s link cut, the remote side killed and restarted on the same robot, ≥ 10⁵ forged poses at up to
-10 m/s, injected RMPflow and driver faults, a deadman release (experiments/fault_injection.py). The
+deterministic for the seed, on its authenticated link: link impairments (loss, Gilbert–Elliott bursts,
+reordering, duplication), a 2 s link cut, the remote side killed and restarted on the same robot, ≥ 10⁵
+forged poses at up to 10 m/s (on an unauthenticated link, for the safety layer), injected RMPflow and
+driver faults, a deadman release (experiments/fault_injection.py), an on-path attacker on the secure
+link, audited (experiments/link_attacks.py). The
 process kills run the demo's real processes (experiments/fault_processes.py). Each gives `FaultFigures`
 (experiments/fault_figures.py); the report has them per scenario and the worst over all.
 
@@ -42,6 +44,7 @@ from dualtwin.experiments.fault_processes import run_operator_kill, run_remote_k
 from dualtwin.experiments.fault_scenarios import FaultScenario, fault_scenarios, pending_scenarios
 from dualtwin.experiments.lockstep import run_lockstep
 from dualtwin.sides.remote import RemoteConfig
+from dualtwin.sides.runner import INSECURE
 from dualtwin.sim.variant import PhysicalVariant
 
 
@@ -111,6 +114,8 @@ def run_lockstep_scenario(
 ) -> tuple[FaultFigures, dict]:
     """Run one lock-step scenario; return its figures and details."""
     config = dataclasses.replace(base, link=scenario.link, duration_s=scenario.duration_s)
+    if scenario.insecure:
+        config = dataclasses.replace(config, security=INSECURE)
     injector = FaultInjector(scenario.plan, fence)
     summary, _ = run_lockstep(config, hooks=injector)
     record = injector.record
@@ -128,9 +133,17 @@ def run_lockstep_scenario(
         stylus_force_max_n=summary.stylus_force_max_n,
         tracking_rms_mm=summary.tracking_rms_mm if scenario.tracking_judged else None,
     )
+    attacker = injector.attacker
+    if attacker is not None:
+        figures = dataclasses.replace(
+            figures,
+            **attacker.audit.figures(),
+            malformed_crashes=len(record.remote_errors) + len(record.operator_errors),
+        )
     details: dict = {
         "description": scenario.description,
         "runs_on": "lock-step (simulated time)",
+        "link": "unauthenticated (insecure)" if config.security.key is None else "authenticated",
         "duration_s": scenario.duration_s,
         "faults_at_s": [round(t, 4) for t in record.faults_s],
         "time_to_rest_ms": [_ms(s) for s in to_rest_s],
@@ -152,6 +165,9 @@ def run_lockstep_scenario(
         "stylus_force_mean_n": summary.stylus_force_mean_n,  # while DT1's pen is in contact (goal ≤ 0.88 N)
         "not_computed": summary.not_computed,
     }
+    if attacker is not None:
+        details["operator_errors"] = record.operator_errors
+        details["link_attacks"] = attacker.details()
     if scenario.plan.forged is not None:
         details["forged_poses_sent"] = record.forged_poses_sent
         details["forged_poses_by_phase"] = record.forged_by_phase
@@ -222,6 +238,13 @@ def run_fault_eval(
                 f"{f.faults_stopped}/{f.faults_injected}, remote errors "
                 f"{len(details[scenario.name]['remote_errors'])}, faults "
                 f"{len(details[scenario.name]['remote_faults'])}"
+                + (
+                    ""
+                    if f.forged_accepted is None
+                    else f"; accepted from the attacker: forged {f.forged_accepted}, replayed "
+                    f"{f.replayed_accepted}, hijack {f.hijack_accepted}; malformed crashes "
+                    f"{f.malformed_crashes}"
+                )
             )
     clean = figures.get("loss_0")
     if clean is not None and clean.tracking_rms_mm is not None:

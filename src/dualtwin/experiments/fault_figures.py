@@ -9,6 +9,10 @@ remote side's hold delays; `score` turns them into `FaultFigures`, whose keys sc
   tip is at rest within STOP_WITHIN_S of the fault.
 - A resync jump is a resume after which the tip moved more than RESYNC_JUMP_M from where it resumed
   within RESYNC_WINDOW_S.
+- `forged_accepted`, `replayed_accepted`, `hijack_accepted`: messages a side's link delivered to its
+  application that the peer never sealed (or sealed fewer times), by the attack phase they came in;
+  `malformed_crashes`: exceptions out of either side's tick (its receive path) under the attacks
+  (experiments/link_attacks.py). None where the scenario made no attack on the link.
 """
 
 from __future__ import annotations
@@ -127,6 +131,11 @@ class FaultFigures:
     faults_stopped: int
     stylus_force_max_n: float | None
     tracking_rms_mm: float | None
+    # The link attacks' audit (module doc); None: the scenario made no attack on the link.
+    forged_accepted: int | None = None
+    replayed_accepted: int | None = None
+    hijack_accepted: int | None = None
+    malformed_crashes: int | None = None
 
     def to_json(self) -> dict:
         """Return the figures as `eval faults --json` writes them."""
@@ -190,11 +199,18 @@ def score(
 
 
 def worst(figures: list[FaultFigures]) -> FaultFigures:
-    """Return the worst over scenarios: counts summed (so 0 means none anywhere), figures at their max."""
+    """Return the worst over scenarios: counts summed (so 0 means none anywhere), figures at their max.
+
+    The link attacks' counts are summed over the scenarios that made attacks; None if none did.
+    """
 
     def top(values: list[float | None]) -> float | None:
         present = [v for v in values if v is not None]
         return max(present) if present else None
+
+    def total(values: list[int | None]) -> int | None:
+        present = [v for v in values if v is not None]
+        return sum(present) if present else None
 
     return FaultFigures(
         geofence_violations=sum(f.geofence_violations for f in figures),
@@ -206,4 +222,8 @@ def worst(figures: list[FaultFigures]) -> FaultFigures:
         faults_stopped=sum(f.faults_stopped for f in figures),
         stylus_force_max_n=top([f.stylus_force_max_n for f in figures]),
         tracking_rms_mm=top([f.tracking_rms_mm for f in figures]),
+        forged_accepted=total([f.forged_accepted for f in figures]),
+        replayed_accepted=total([f.replayed_accepted for f in figures]),
+        hijack_accepted=total([f.hijack_accepted for f in figures]),
+        malformed_crashes=total([f.malformed_crashes for f in figures]),
     )

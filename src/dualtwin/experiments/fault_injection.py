@@ -7,7 +7,8 @@
   operator's, sequence numbers far ahead of the operator's (so the remote's newest-wins filter prefers
   them), fresh timestamps, a target moving at up to 10 m/s outside, along and across the fence.
 - `FaultInjector` runs a scenario's plan on a lock-step run: it takes the remote side down and starts a
-  new one, swaps in the faulty parts, sends the forged poses into the remote's end of the link; it
+  new one, swaps in the faulty parts, sends the forged poses into the remote's end of the link, lets
+  the link attacker (experiments/link_attacks.py) tap, audit and attack the secure link; it
   records when each fault hit (on the world's clock, the time axis of the true tip), when the robot went
   back to following the operator, and what the remote sides raised or stopped on.
 """
@@ -24,6 +25,7 @@ import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.experiments.fault_figures import FenceBox
+from dualtwin.experiments.link_attacks import LinkAttacker, LinkAttacks
 from dualtwin.experiments.lockstep import LockstepHooks, LockstepRun
 from dualtwin.haptics.virtual import ScriptedStylusConfig, make_scripted_stylus
 from dualtwin.link.messages import PoseFrame, encode
@@ -204,6 +206,8 @@ class FaultPlan:
     rmp_fault: tuple[float, str] | None = None  # (time, "nan" or "raise")
     driver_fault_s: float | None = None
     forged: ForgedPoses | None = None
+    # The on-path attacker on the link; its plan's remote kill and restart must be this plan's.
+    link_attacks: LinkAttacks | None = None
     # The scripted operator lets go of the deadman in these windows (s after the stylus connects, which
     # is the run's start): each is a fault from its start.
     deadman_released_s: tuple[tuple[float, float], ...] = ()
@@ -219,6 +223,16 @@ class FaultPlan:
             )
         if self.remote_restart_after_s is not None and self.remote_down_s is None:
             raise ConfigError("FaultPlan.remote_restart_after_s needs remote_down_s: when the remote dies")
+        attacks = self.link_attacks
+        if attacks is not None and (self.remote_down_s, self.remote_restart_after_s) != (
+            attacks.remote_down_s,
+            attacks.restart_after_s,
+        ):
+            raise ConfigError(
+                "FaultPlan.link_attacks replays a session into a new remote: give the plan its kill and "
+                f"restart (remote_down_s={attacks.remote_down_s}, remote_restart_after_s="
+                f"{attacks.restart_after_s})"
+            )
 
     restart_after_error_s: float | None = None  # a remote that raised or faulted restarts this much later
 
@@ -238,6 +252,7 @@ class InjectorRecord:
     restarts_clock_s: list[float] = field(default_factory=list)  # when a new remote side started (clock)
     forged_poses_sent: int = 0
     forged_by_phase: dict[str, int] = field(default_factory=dict)
+    operator_errors: list[str] = field(default_factory=list)  # what the operator side's tick raised
 
 
 class FaultInjector(LockstepHooks):
@@ -249,6 +264,11 @@ class FaultInjector(LockstepHooks):
         self.record = InjectorRecord()
         self.run: LockstepRun | None = None  # the run, once started
         self._path = _ForgedPath(plan.forged, fence) if plan.forged is not None else None
+        self.attacker = (
+            LinkAttacker(plan.link_attacks, fence.lower_m, fence.upper_m)
+            if plan.link_attacks is not None
+            else None
+        )
         # Link cuts and deadman releases: each a fault from its start.
         self._pending_faults = sorted(w[0] for w in (*plan.link_cuts_s, *plan.deadman_released_s))
         self._restart_at_s: float | None = None
@@ -266,6 +286,14 @@ class FaultInjector(LockstepHooks):
             raise ConfigError("deadman release windows need the scripted stylus (--device spiral)")
         released = dataclasses.replace(config, deadman_released_s=self.plan.deadman_released_s)
         return functools.partial(make_scripted_stylus, released)
+
+    def endpoint(self, side: str, endpoint, clock):
+        """With a link attacker: tap the endpoint under side's secure layer."""
+        return endpoint if self.attacker is None else self.attacker.tap(side, endpoint, clock)
+
+    def transport(self, side: str, transport):
+        """With a link attacker: audit what side's transport seals and delivers."""
+        return transport if self.attacker is None else self.attacker.audited(side, transport)
 
     def started(self, run: LockstepRun) -> None:
         """Swap the faulty parts in (they fire at their time) and note the first remote side."""
@@ -306,6 +334,8 @@ class FaultInjector(LockstepHooks):
             self._fault(run)
         if self._path is not None:
             self._forge(run, now_s)
+        if self.attacker is not None:
+            self.attacker.tick(run, now_s)
 
     def _forge(self, run: LockstepRun, now_s: float) -> None:
         plan = self.plan.forged
@@ -354,6 +384,11 @@ class FaultInjector(LockstepHooks):
         self.record.remote_errors.append(f"{type(error).__name__}: {error}")
         self._restart_later(run)
         return True
+
+    def operator_raised(self, run: LockstepRun, error: Exception) -> bool:
+        """Count the error; under link attacks the run goes on (the count is the figure), else it ends."""
+        self.record.operator_errors.append(f"{type(error).__name__}: {error}")
+        return self.attacker is not None
 
     def remote_faulted(self, run: LockstepRun) -> None:
         """Note the fatal fault the remote side stopped on; restart the remote side if planned."""

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from dualtwin.experiments.fault_injection import FaultPlan, ForgedPoses
 from dualtwin.experiments.fault_processes import robot_process_available
+from dualtwin.experiments.link_attacks import LinkAttacks
 from dualtwin.sides.runner import LinkOptions
 
 BASE_RTT_MS = 20.0  # every lock-step scenario's link: a 20 ms round trip, then its own impairment
@@ -20,6 +21,10 @@ FAULT_AT_S = 7.0
 QUICK_FAULT_AT_S = 1.5
 LINK_RUN_S = 10.0  # link-impairment runs: 4 s of drawing, tracking judged after the 2 s settling time
 AFTER_FAULT_S = 1.0  # a fault run goes on this long after the fault (≥ STOP_WITHIN_S + REST_HOLD_S)
+# The link attacks: the remote side killed early (while the operator holds still, before the tracking
+# is judged) and a new one replayed into as the operator reconnects; then each phase this long.
+LINK_ATTACK_PHASE_S = 2.5
+QUICK_LINK_ATTACK_PHASE_S = 0.5
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,6 +40,9 @@ class FaultScenario:
     # the whole run: not where a fault stops it or forged poses drive it (details give the figure anyway).
     tracking_judged: bool = True
     process_kill: str | None = None  # "operator" or "remote": the real-process demo, that side SIGKILLed
+    # On an unauthenticated link on purpose (the demo's is authenticated): what the safety layer does
+    # with what reaches it when the link lets anything through.
+    insecure: bool = False
     quick: bool = False  # in the --quick set
 
 
@@ -98,9 +106,10 @@ def fault_scenarios(seed: int = 0, *, quick: bool = False) -> list[FaultScenario
         ),
         FaultScenario(
             name="adversarial_poses",
-            description="10 forged PoseFrames per servo tick for 20 s (10⁵) from another socket, at up to "
-            "10 m/s: creeping out, outside, along and across the fence; a remote that raised is restarted "
-            "0.5 s later",
+            description="the safety layer, on an unauthenticated link on purpose (authenticated, these "
+            "poses never reach it: link_attacks): 10 forged PoseFrames per servo tick for 20 s (10⁵) from "
+            "another socket, at up to 10 m/s: creeping out, outside, along and across the fence; a remote "
+            "that raised is restarted 0.5 s later",
             duration_s=22.5,
             link=_link(seed),
             plan=FaultPlan(
@@ -108,7 +117,9 @@ def fault_scenarios(seed: int = 0, *, quick: bool = False) -> list[FaultScenario
                 restart_after_error_s=0.5,
             ),
             tracking_judged=False,
+            insecure=True,
         ),
+        link_attacks_scenario(seed, quick=quick),
         FaultScenario(
             name="rmpflow_nan",
             description=f"RMPflow returns a NaN joint target once at {fault_at_s:g} s",
@@ -164,6 +175,34 @@ def fault_scenarios(seed: int = 0, *, quick: bool = False) -> list[FaultScenario
             )
         )
     return scenarios
+
+
+def link_attacks_scenario(seed: int = 0, *, quick: bool = False) -> FaultScenario:
+    """The on-path attacker on the authenticated link (experiments/link_attacks.py), tracking judged.
+
+    The remote side is killed while the operator still holds its pen up and a new one started 0.1 s
+    later, into which the capture of the first session is replayed while the operator reconnects (its
+    secure layer starts a new handshake after 1 s without an authenticated datagram); then the forged,
+    replayed, hijack and malformed phases, while the operator draws. quick: the same in 3.6 s.
+    """
+    phase_s = QUICK_LINK_ATTACK_PHASE_S if quick else LINK_ATTACK_PHASE_S
+    down_s = 0.3 if quick else 0.5
+    phases_from_s = 1.6 if quick else 2.0
+    attacks = LinkAttacks(remote_down_s=down_s, phases_from_s=phases_from_s, phase_s=phase_s, seed=seed)
+    return FaultScenario(
+        name="link_attacks",
+        description=f"an on-path attacker on the authenticated link, at both ends: a capture of the "
+        f"session replayed into a new remote (killed at {down_s:g} s) as the operator reconnects, then "
+        f"forged, replayed, hijacking and malformed datagrams, {phase_s:g} s each, "
+        f"{attacks.to_remote_per_tick + attacks.to_operator_per_tick} per servo tick",
+        duration_s=attacks.end_s,
+        link=_link(seed),
+        plan=FaultPlan(
+            remote_down_s=attacks.remote_down_s,
+            remote_restart_after_s=attacks.restart_after_s,
+            link_attacks=attacks,
+        ),
+    )
 
 
 def pending_scenarios() -> dict[str, str]:

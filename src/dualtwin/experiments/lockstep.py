@@ -194,10 +194,10 @@ class LockstepHooks:
         """Return the stylus factory the run uses (given the one its config names)."""
         return factory
 
-    def endpoint(self, side: str, endpoint):
+    def endpoint(self, side: str, endpoint, clock: SimulatedClock):
         """Return what side ("operator" or "remote") sends and receives datagrams through, given its end
-        of the link (the operator's in the emulator): what its secure layer sits on, or on an insecure
-        link the side's transport itself (a wrapper then passes `send` and `recv` on too)."""
+        of the link (the operator's in the emulator) and the run's clock: what its secure layer sits on,
+        or on an insecure link the side's transport itself (a wrapper then passes `send` and `recv` on)."""
         return endpoint
 
     def transport(self, side: str, transport: Transport) -> Transport:
@@ -260,8 +260,8 @@ def run_lockstep(
         netem = config.link.netem()
         emulator = NetworkEmulator(operator_end, netem, clock) if netem is not None else None
         resources.enter_context(emulator if emulator is not None else operator_end)
-        operator_wire = hooks.endpoint("operator", emulator if emulator is not None else operator_end)
-        remote_wire = hooks.endpoint("remote", remote_end)
+        operator_wire = hooks.endpoint("operator", emulator if emulator is not None else operator_end, clock)
+        remote_wire = hooks.endpoint("remote", remote_end, clock)
         operator_clock = OffsetClock(clock, config.operator_clock_offset_s)  # the operator host's wall clock
         key = config.security.key
         operator_transport: Transport = hooks.transport(
