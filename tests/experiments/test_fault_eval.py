@@ -40,6 +40,10 @@ FIGURE_KEYS = {
     "faults_stopped",
     "stylus_force_max_n",
     "tracking_rms_mm",
+    "forged_accepted",
+    "replayed_accepted",
+    "hijack_accepted",
+    "malformed_crashes",
 }
 
 
@@ -104,6 +108,8 @@ def test_the_worst_sums_the_counts_and_takes_the_largest_figure(quick):
     assert top.faults_injected == 2
     assert top.max_tip_step_mm == max(f.max_tip_step_mm for f in quick.scenarios.values())
     assert top.max_hold_latency_ms == quick.scenarios["link_cut_2s"].max_hold_latency_ms
+    # No scenario of the quick set attacks the link: the attack counts are None, not 0.
+    assert top.forged_accepted is None and top.malformed_crashes is None
 
 
 def test_a_restarted_remote_side_takes_over_the_same_robot():
@@ -124,8 +130,12 @@ def test_forged_poses_are_sent_into_the_remotes_end_and_counted_per_phase():
         link=LinkOptions(rtt_ms=20.0),
         plan=FaultPlan(forged=ForgedPoses(start_s=1.5, end_s=2.0, per_tick=10), restart_after_error_s=0.2),
         tracking_judged=False,
+        insecure=True,  # authenticated, the forged poses never reach the safety layer under test
     )
     figures, details = run_lockstep_scenario(scenario, DemoConfig(), FenceBox())
+    assert details["link"] == "unauthenticated (insecure)"
+    # They reached the remote side: it took far more poses than the operator sent.
+    assert details["pose_frames_applied"] > details["pose_frames_sent"]
     assert details["forged_poses_sent"] == 2500  # 0.5 s of 500 Hz ticks, 10 each
     assert sum(details["forged_poses_by_phase"].values()) == 2500
     assert set(details["forged_poses_by_phase"]) == set(ADVERSARIAL_PHASES)
@@ -222,6 +232,12 @@ def test_figures_count_violations_and_faults_stopped():
     both = worst([figures, dataclasses.replace(figures, max_hold_latency_ms=None, tracking_rms_mm=0.1)])
     assert isinstance(both, FaultFigures)
     assert both.faults_injected == 4 and both.max_hold_latency_ms == 102.0 and both.tracking_rms_mm == 0.1
+    assert both.forged_accepted is None  # neither attacked the link
+    attacked = dataclasses.replace(figures, forged_accepted=2, replayed_accepted=0, hijack_accepted=1)
+    attacked = dataclasses.replace(attacked, malformed_crashes=0)
+    summed = worst([figures, attacked, attacked])  # summed over the scenarios that attacked
+    assert (summed.forged_accepted, summed.replayed_accepted, summed.hijack_accepted) == (4, 0, 2)
+    assert summed.malformed_crashes == 0
 
 
 def test_a_released_deadman_holds_the_robot_one_pose_after_the_last_it_followed_and_it_resumes():
