@@ -87,5 +87,9 @@ def test_a_skewed_operator_drives_the_lockstep_demo_as_an_unskewed_one(unskewed,
     skewed = lockstep(skew_s)
     assert skewed.pose_frames_applied == unskewed.pose_frames_applied > 250
     assert skewed.tracking_rms_mm == unskewed.tracking_rms_mm < 0.3
-    assert skewed.lag_ms == unskewed.lag_ms
+    # The lag is measured on DT1's log moved onto the remote's clock by the estimated offset (the
+    # unskewed run's resolves to 0), whose error is half the chosen heartbeat sample's asymmetry, at most
+    # the 5 ms jitter; on the secure link the first heartbeat goes before the handshake is done, so the
+    # samples (and that error: 2 ms) differ from an insecure link's. One lag step more for the search.
+    assert abs(skewed.lag_ms - unskewed.lag_ms) <= 5.0 + 1.0
     assert skewed.watchdog_holds == unskewed.watchdog_holds == 0 and skewed.reengaged == 0
