@@ -189,7 +189,21 @@ DemoSeed = Annotated[
 Scaling = Annotated[
     str, typer.Option("--scaling", help="Motion scaling: micro (1.3:1), normal, macro (0.7:1) or a ratio.")
 ]
-PoseRate = Annotated[float, typer.Option("--pose-rate-hz", help="Pose frames per second, 1–1000.")]
+PoseRate = Annotated[
+    float,
+    typer.Option(
+        "--pose-rate-hz",
+        help="The highest pose rate, 1–1000 frames per second; with --fixed-rate, the rate of every pose.",
+    ),
+]
+FixedRate = Annotated[
+    bool,
+    typer.Option(
+        "--fixed-rate",
+        help="Send every pose at --pose-rate-hz (the paper's stream) instead of the default send-on-delta "
+        "stream (a pose when DT1 leaves what the remote predicts, or a keepalive every 48 ms).",
+    ),
+]
 Duration = Annotated[
     float | None, typer.Option("--duration", help="Seconds to run (default: the whole scripted spiral).")
 ]
@@ -409,6 +423,7 @@ def demo(
     duration_s: Duration = None,
     scaling: Scaling = "normal",
     pose_rate_hz: PoseRate = 100.0,
+    fixed_rate: FixedRate = False,
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
@@ -482,6 +497,7 @@ def demo(
             scene=scene_config,
             scaling=_scaling(scaling),
             pose_rate_hz=pose_rate_hz,
+            fixed_rate=fixed_rate,
             deadman=_deadman(deadman, device, lockstep),
         ),
         remote=RemoteConfig(scene=scene_config, safety=_safety(scene, geofence)),
@@ -507,7 +523,7 @@ def demo(
     )
     typer.echo(
         f"DualTwin demo: {where}, RTT {rtt_ms:g} ms, loss {loss:g}, "
-        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}{looking}. Starting: building the twins (the "
+        f"poses {'at' if fixed_rate else 'on change, at most'} {pose_rate_hz:g} Hz, scaling {scaling}{looking}. Starting: building the twins (the "
         "first run also compiles the RMPflow kernel, ~20 s)…"
     )
     typer.echo(f"the remote enforces a {config.remote.safety.describe().splitlines()[0]}")
@@ -547,6 +563,7 @@ def operator(
     duration_s: Duration = None,
     scaling: Scaling = "normal",
     pose_rate_hz: PoseRate = 100.0,
+    fixed_rate: FixedRate = False,
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
@@ -577,6 +594,7 @@ def operator(
         scene=_load_scene(scene),
         scaling=_scaling(scaling),
         pose_rate_hz=pose_rate_hz,
+        fixed_rate=fixed_rate,
         deadman=_deadman(deadman, device),
     )
     factory, natural_s = stylus_device(device, config, speed_mm_s / 1000)

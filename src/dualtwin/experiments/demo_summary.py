@@ -24,6 +24,7 @@ from dualtwin.sides.reports import OperatorReport, RemoteReport
 if TYPE_CHECKING:
     from dualtwin.experiments.demo import DemoConfig
 
+IP_UDP_HEADER_BYTES = 28  # an IPv4 header (20 B, no options) and a UDP header (8 B) on every datagram
 SETTLE_S = 2.0  # tracking is judged after this much of the run
 MAX_LAG_S = 0.5  # the longest lag of the robot behind DT1 that the lag search tries
 
@@ -89,6 +90,14 @@ class DemoSummary:
     drift_max_mm: float | None = None
     drift_alerts: int = 0
     pose_stream_stops: int = 0  # times the operator's stylus fell silent and its pose stream stopped
+    # The pose stream: fixed-rate or send-on-delta, its frames per second, and the delta stream's counts
+    # (pose periods without a frame; keepalives among the frames sent).
+    fixed_rate: bool = False
+    pose_frames_per_s: float = 0.0
+    pose_frames_suppressed: int = 0
+    pose_keepalives: int = 0
+    # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
+    uplink_wire_bytes_per_s: float = 0.0
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -210,6 +219,13 @@ def summarise(
         drift_max_mm=round(stats.drift_max_mm, 3) if stats.robot_states_received else None,
         drift_alerts=stats.drift_alerts,
         pose_stream_stops=stats.pose_stream_stops,
+        fixed_rate=config.operator.fixed_rate,
+        pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
+        pose_frames_suppressed=stats.pose_frames_suppressed,
+        pose_keepalives=stats.pose_keepalives,
+        uplink_wire_bytes_per_s=round(
+            (stats.bytes_sent + IP_UDP_HEADER_BYTES * stats.datagrams_sent) / op.duration_s, 1
+        ),
         not_computed=not_computed,
     )
 
@@ -222,6 +238,9 @@ SUMMARY_LABELS = [
     ("pose_frames_sent", "pose frames sent", ""),
     ("pose_frames_applied", "pose frames applied by DT2", ""),
     ("uplink_bytes_per_s", "uplink (operator → remote)", "B/s"),
+    ("uplink_wire_bytes_per_s", "uplink on the wire (with IP/UDP headers)", "B/s"),
+    ("pose_frames_per_s", "pose frames per second", "/s"),
+    ("pose_keepalives", "pose keepalives (send-on-delta)", ""),
     ("downlink_bytes_per_s", "downlink (remote → operator)", "B/s"),
     ("lag_ms", "robot behind DT1 (best-aligned lag)", "ms"),
     ("tracking_rms_mm", "robot vs DT1 after the lag, RMS", "mm"),

@@ -1,10 +1,11 @@
 """OperatorSide: loop 1 (stylus → DT1 at 1 kHz, DT1's contact → stylus force) and its end of loop 2.
 
 Each tick: read the newest stylus sample from shared memory, map it (home, clutch, scaling) to a tool
-target, run RMPflow and DT1's physics one step, write DT1's pen-tip force back for the device loop; every
-1/pose_rate_hz send DT1's commanded tool pose as a PoseFrame; take in the RobotState that came back and
-keep the measured robot's tool pose beside DT1's (the drift an operator should see). Loop 1 never waits
-on the network.
+target, run RMPflow and DT1's physics one step, write DT1's pen-tip force back for the device loop; send
+DT1's commanded tool pose as a PoseFrame when the send-on-delta stream says so (sides/pose_stream.py: DT1
+off the remote's prediction, a discrete field changed, or the keepalive is due; at most pose_rate_hz), or
+with fixed_rate every 1/pose_rate_hz; take in the RobotState that came back and keep the measured robot's
+tool pose beside DT1's (the drift an operator should see). Loop 1 never waits on the network.
 
 Re-engaging after a hold: when the remote reports that its watchdog holds the robot (the link was cut),
 the operator side acts as if the clutch were pressed with DT1's target on the robot's measured tool pose:
@@ -59,6 +60,7 @@ from dualtwin.perception.foreign import voxel_downsample
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
+from dualtwin.sides.pose_stream import PoseStream, PoseStreamConfig, SendReason
 from dualtwin.spatial import Pose, matrix_to_quat, quat_z_axis
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -81,11 +83,14 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True, kw_only=True)
 class OperatorConfig:
-    """How the operator side runs: loop-1 rate, pose stream rate, motion scaling, evaluation log size."""
+    """How the operator side runs: loop-1 rate, pose stream, motion scaling, evaluation log size."""
 
     scene: SceneConfig = field(default_factory=SceneConfig)
     loop_rate_hz: float = 1000.0
-    pose_rate_hz: float = 100.0
+    pose_rate_hz: float = 100.0  # the highest pose rate; with fixed_rate, the rate of every pose
+    # Send every pose at pose_rate_hz (the paper's stream; the experiments' choice) instead of on change.
+    fixed_rate: bool = False
+    pose_stream: PoseStreamConfig = field(default_factory=PoseStreamConfig)  # the send-on-delta thresholds
     scaling: str | float = "normal"
     force: ForceRendererConfig = field(default_factory=ForceRendererConfig)  # its geofence stops DT1 too
     log_capacity_s: float = 900.0  # how much of the run the evaluation log keeps (DT1 tip at loop rate)
@@ -109,6 +114,12 @@ class OperatorConfig:
                 f"pose_rate_hz ({self.pose_rate_hz}) must divide loop_rate_hz ({self.loop_rate_hz}): "
                 "e.g. 100, 125, 200, 250, 500 or 1000 at 1 kHz"
             )
+        if not self.fixed_rate and 1.0 / self.pose_rate_hz > self.pose_stream.keepalive_s + 1e-9:
+            raise ConfigError(
+                f"at pose_rate_hz {self.pose_rate_hz:g} a pose goes at most every "
+                f"{1000 / self.pose_rate_hz:g} ms, longer than the keepalive the remote's watchdog needs "
+                f"({1000 * self.pose_stream.keepalive_s:g} ms): raise pose_rate_hz, or send at a fixed rate"
+            )
         MotionMapperConfig(scaling=self.scaling)  # validates the scaling
         if not 0.005 <= self.stylus_timeout_s <= 1.0:
             raise ConfigError(f"stylus_timeout_s must be in [0.005, 1] s, got {self.stylus_timeout_s}")
@@ -125,6 +136,14 @@ class OperatorStats:
     ticks: int = 0
     missed_ticks: int = 0
     pose_frames_sent: int = 0
+    # The send-on-delta stream: pose periods in which no frame went (a fixed-rate stream sends one in each),
+    # and why the frames that went were sent (a first frame, a fault or a fixed-rate frame is none of these).
+    pose_frames_suppressed: int = 0
+    pose_keepalives: int = 0
+    pose_sends_position: int = 0  # DT1 off the remote's prediction
+    pose_sends_axis: int = 0  # the pen axis turned
+    pose_sends_discrete: int = 0  # gripper, clutch, deadman or scaling preset changed
+    datagrams_sent: int = 0  # every datagram this side sent (the wire's per-datagram headers count these)
     bytes_sent: int = 0
     bytes_received: int = 0
     robot_states_received: int = 0
@@ -185,6 +204,8 @@ class OperatorSide:
         self._pose_every = round(config.loop_rate_hz / config.pose_rate_hz)
         self._preset = _PRESET_INDEX.get(config.scaling, 3) if isinstance(config.scaling, str) else 3
         self._seq = 0
+        self._pose_stream = PoseStream(config.pose_stream, min_interval_s=1.0 / config.pose_rate_hz)
+        self._sent_in_period = False  # a frame went in this pose period (the suppressed count)
         self.deadman = config.deadman.open()
         # A Touch button that is the deadman is not also the gripper or the clutch.
         self._deadman_button = config.deadman.touch_button_mask
@@ -264,6 +285,7 @@ class OperatorSide:
             self._last_new_sample_s = now_s
             if self._stream_stopped:
                 self._stream_stopped = False
+                self._pose_stream.reset()
                 logger.warning("stylus samples again: the pose stream goes on")
         self._last_stylus_seen = state.timestamp_s
         self._last_stylus = state
@@ -322,8 +344,8 @@ class OperatorSide:
             stats.contact_ticks += 1
             stats.stylus_force_sum_in_contact_n += felt_n
         rest_tip = self.twin.tool_tip_rest_position(out=self._tip_ring[stats.ticks % _TIP_RING_TICKS])
-        if stats.ticks % self._pose_every == 0 and not self._stream_stopped:
-            self._send_pose(target.gripper, target.clutch)
+        if not self._stream_stopped:
+            self._stream_pose(target.gripper, target.clutch)
         self._receive()
         if self.log_count < len(self.log_time_s):
             i = self.log_count
@@ -346,7 +368,38 @@ class OperatorSide:
         for _ in range(FAULT_FRAME_COPIES):
             self._send_pose(0, False, fault=True)
 
-    def _send_pose(self, gripper: int, clutch: bool, fault: bool = False) -> None:
+    def _stream_pose(self, gripper: int, clutch: bool) -> None:
+        """Send this tick's pose if the stream says so: every pose period at a fixed rate, else on change."""
+        stats = self.stats
+        on_grid = stats.ticks % self._pose_every == 0
+        if self.config.fixed_rate:
+            if on_grid:
+                self._send_pose(gripper, clutch)
+            return
+        if on_grid:
+            if not self._sent_in_period and stats.pose_frames_sent:
+                stats.pose_frames_suppressed += 1
+            self._sent_in_period = False
+        discrete = gripper | clutch << 8 | self._deadman_held << 9 | self._preset << 10
+        position = self.rmp.tip_position()
+        axis = self.twin.data.site_xmat[self._tip_site].reshape(3, 3)[:, 2]  # the pen axis
+        now_s = self.clock.now()
+        reason = self._pose_stream.decide(now_s, position, axis, discrete)
+        if reason is SendReason.NONE:
+            return
+        if reason is SendReason.KEEPALIVE:
+            stats.pose_keepalives += 1
+        elif reason is SendReason.POSITION:
+            stats.pose_sends_position += 1
+        elif reason is SendReason.AXIS:
+            stats.pose_sends_axis += 1
+        elif reason is SendReason.DISCRETE:
+            stats.pose_sends_discrete += 1
+        frame = self._send_pose(gripper, clutch)
+        self._pose_stream.sent(now_s, frame.send_time_us, frame.position_m, axis, discrete)
+        self._sent_in_period = True
+
+    def _send_pose(self, gripper: int, clutch: bool, fault: bool = False) -> PoseFrame:
         seq = self._seq
         slot = seq % _SEQ_RING
         self._seq_tick[slot] = self.stats.ticks
@@ -366,7 +419,9 @@ class OperatorSide:
         self.transport.send(data)
         self._seq = (self._seq + 1) & 0xFFFF_FFFF
         self.stats.pose_frames_sent += 1
+        self.stats.datagrams_sent += 1
         self.stats.bytes_sent += len(data)
+        return frame
 
     def _receive(self) -> None:
         while (data := self.transport.recv(0.0)) is not None:

@@ -3,7 +3,11 @@
 Each servo tick: take every datagram that arrived; keep a PoseFrame only if it is newer than the last
 one applied (duplicates and out-of-order frames are dropped) and not older than max_pose_age_ms (stale);
 RMPflow (on DT2's model) turns the newest pose into joint targets streamed to the RobotDriver; DT2
-mirrors the measured robot; every 1/state_rate_hz a RobotState goes back.
+mirrors the measured robot; every 1/state_rate_hz a RobotState goes back. Between frames the target is
+predicted (sides/pose_stream.py): the last applied pose carried along the velocity of the last two frames,
+which is what the operator side's send-on-delta stream expects the remote to do; a new frame's prediction
+starts where the last one's had got to, and the difference fades out over CORRECTION_FADE_S. Every
+servo tick's target, predicted or not, goes through the safety filter.
 
 The protective layer (motion/safety.py): every applied pose goes through the SafetyFilter (geofence,
 keep-out boxes, tilt cone, tip speed and acceleration, pen-axis rate, singularity slowdown, contact force,
@@ -35,6 +39,7 @@ its runner writes the report and the command exits non-zero.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,12 +66,12 @@ from dualtwin.robot.driver import JointState, RobotDriver
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
+from dualtwin.sides.pose_stream import CORRECTION_FADE_S, frame_velocity, predict_position
 from dualtwin.small_vectors import all_finite
 from dualtwin.spatial import quat_z_axis
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
-MAX_TARGET_SPEED_M_S = 0.5  # a faster pose-to-pose velocity estimate is a glitch, not a motion
 CLOUD_KEEPALIVE_S = 1.0  # the foreign-object cloud goes to the operator on change and at least this often
 CLOUD_CHUNKS_PER_TICK = 4  # pace the cloud's datagrams so one update never floods a servo tick
 SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's start and this often after
@@ -182,6 +187,15 @@ class RemoteSide:
         self._last_pose: PoseFrame | None = None
         self._last_valid_rx_s: float | None = None  # the clock's time of the last applied pose
         self._target_velocity = np.zeros(3)
+        # The last applied frame, which the target's prediction starts from, and the correction fading out.
+        self._predicting = False
+        self._anchor_position = np.zeros(3)
+        self._anchor_velocity = np.zeros(3)
+        self._anchor_axis = np.array([0.0, 0.0, -1.0])
+        self._anchor_gripper = 0
+        self._anchor_s = 0.0
+        self._correction = np.zeros(3)
+        self._aim = np.zeros(3)
         self._q_command = np.zeros(6)
         self._gripper = 0
         self._tip_site = self.twin.model.site("pen_tip").id
@@ -346,6 +360,7 @@ class RemoteSide:
                     self.config.perception_timeout_s,
                 )
         if not stats.holding:
+            self._predict_target(now_s)
             q = self.rmp.step(self._dt_s)
             if not all_finite(q):
                 self.fault(f"RMPflow returned a non-finite joint target {q}")
@@ -438,38 +453,71 @@ class RemoteSide:
             else:
                 logger.info("first pose applied: the robot follows DT2")
             last = None
-        if last is not None:
-            dt_s = (frame.send_time_us - last.send_time_us) / 1e6
-            velocity = (position - np.array(last.position_m)) / dt_s if dt_s > 0 else np.zeros(3)
-            if not dt_s < 0.05 or np.linalg.norm(velocity) > MAX_TARGET_SPEED_M_S:
-                velocity = np.zeros(3)  # a gap or a glitch: do not extrapolate from it
-            self._target_velocity = velocity
+        if last is not None:  # a gap or a glitch gives no velocity: nothing to extrapolate from
+            self._target_velocity = frame_velocity(
+                last.position_m, last.send_time_us, position, frame.send_time_us
+            )
         else:
             self._target_velocity = np.zeros(3)
+        # The new frame's prediction starts where the last one's has got to (no step): the gap between them,
+        # the correction, fades out over CORRECTION_FADE_S.
+        if last is not None and self._predicting:
+            self._correction[:] = self._aim_at(now_s, out=self._aim) - position
+        else:
+            self._correction[:] = 0.0
+        self._anchor_position[:] = position
+        self._anchor_velocity[:] = self._target_velocity
+        self._anchor_axis[:] = axis
+        self._anchor_gripper = frame.gripper
+        self._anchor_s = now_s
+        self._predicting = True
+        if not self._aim_target(now_s, "the filter refused a pose"):
+            return
+        self._applied_seq = frame.seq
+        self.last_pose_applied_at_s = now_s
+        self._pose_rx_s = self.clock.now()
+        stats.pose_frames_applied += 1
+
+    def _aim_at(self, now_s: float, out: np.ndarray) -> np.ndarray:
+        """The target by now: the last frame's prediction (sides/pose_stream.py) plus what is left of the
+        correction from the frame before."""
+        elapsed_s = now_s - self._anchor_s
+        predict_position(self._anchor_position, self._anchor_velocity, elapsed_s, out=out)
+        out += self._correction * math.exp(-elapsed_s / CORRECTION_FADE_S)
+        return out
+
+    def _aim_target(self, now_s: float, refused: str) -> bool:
+        """Aim RMPflow at the target by now, through the safety filter; False: the filter held the robot.
+
+        Every servo tick's target passes the filter, so its rate limits see the prediction's own steps
+        whatever the frame rate."""
+        aim = self._aim_at(now_s, out=self._aim)
         contact = self.twin.tool_tip_contact()
         safe = self.safety.filter_target(
-            position,
-            axis,
-            self._target_velocity,
-            frame.gripper,
+            aim,
+            self._anchor_axis,
+            self._anchor_velocity,
+            self._anchor_gripper,
             contact.force_vector_n,
             self.twin.joint_positions(),
             now_s,
         )
         self._note_safety(safe.rules)
         if safe.hold:
-            if not stats.holding:
-                logger.warning("safety hold: the filter refused a pose (%s)", safe.rules)
+            if not self.stats.holding:
+                logger.warning("safety hold: %s (%s)", refused, safe.rules)
             self._set_hold(HoldReason.SAFETY)
-            return
+            return False
         self.rmp.set_target(safe.position_m, axis=safe.axis, velocity_m_s=safe.velocity_m_s)
         if safe.gripper != self._gripper:
             self._gripper = safe.gripper
             self.robot.command_gripper(safe.gripper)
-        self._applied_seq = frame.seq
-        self.last_pose_applied_at_s = now_s
-        self._pose_rx_s = self.clock.now()
-        stats.pose_frames_applied += 1
+        return True
+
+    def _predict_target(self, now_s: float) -> None:
+        """Between frames: aim at the predicted target (the frame's own tick aimed in _take_pose)."""
+        if self._predicting and now_s != self._anchor_s:
+            self._aim_target(now_s, "the filter refused the predicted target")
 
     def _reset_safety(self, now_s: float, start: bool = False) -> None:
         """Restart the filter's rate limits from the held robot.

@@ -1,0 +1,160 @@
+"""The send-on-delta pose stream: when the operator side sends a pose, and the predictor both sides share.
+
+Both sides extrapolate the target the same way between frames (`predict_position`): from the last frame's
+position along the velocity of the last two frames (`frame_velocity`, from their send times), for at most
+PREDICTION_HORIZON_S. The remote aims RMPflow at that prediction every servo tick; the operator side runs
+the same prediction on the frames it sent and sends a new pose only when DT1 is off it by more than the
+position threshold, when the pen axis turned by more than the axis threshold, when a discrete field
+(gripper, clutch, deadman, scaling preset) changed, or when the keepalive interval passed, so the remote's
+watchdog always has a fresh pose. Nothing is sent faster than the pose rate (its highest rate).
+
+A frame lost on the way leaves the remote predicting from an older frame than the operator believes; the
+next frame (at the latest one keepalive later) puts both back on the same prediction.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dualtwin.errors import ConfigError
+
+# A faster frame-to-frame velocity is a glitch (a jump, a resync), not a motion: predict no motion then.
+MAX_TARGET_SPEED_M_S = 0.5
+# Frames further apart than this span a gap (frames lost, the stream stopped): their difference is not the
+# target's velocity. The remote's watchdog (100 ms by default) holds the robot after such a gap anyway;
+# below it, two keepalives with one lost between (2 × 48 ms) still give the velocity.
+VELOCITY_GAP_S = 0.1
+# The prediction goes on this long after a frame at most, then the target waits: the watchdog's default, by
+# which time a frame must have come.
+PREDICTION_HORIZON_S = 0.1
+# The remote starts a new frame's prediction where the last one's had got to and fades the difference (at
+# most about the position threshold) out with this time constant: a step at the threshold's 0.1 mm in one
+# 2 ms servo tick would be 50 mm/s on top of the motion, past the safety filter's free speed.
+CORRECTION_FADE_S = 0.008
+
+
+def frame_velocity(
+    previous_position_m, previous_send_us: int, position_m, send_us: int, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Return the target's velocity (m/s) between two frames from their send times; zero across a gap
+    (more than VELOCITY_GAP_S, or not later) or above MAX_TARGET_SPEED_M_S."""
+    velocity = np.zeros(3) if out is None else out
+    dt_s = (send_us - previous_send_us) / 1e6
+    if not 0.0 < dt_s <= VELOCITY_GAP_S:
+        velocity[:] = 0.0
+        return velocity
+    for i in range(3):
+        velocity[i] = (position_m[i] - previous_position_m[i]) / dt_s
+    if math.sqrt(velocity @ velocity) > MAX_TARGET_SPEED_M_S:
+        velocity[:] = 0.0
+    return velocity
+
+
+def predict_position(position_m, velocity_m_s, elapsed_s: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Return the predicted target elapsed_s after its frame: along the velocity, for PREDICTION_HORIZON_S
+    at most (and never backwards)."""
+    predicted = np.zeros(3) if out is None else out
+    tau = min(max(elapsed_s, 0.0), PREDICTION_HORIZON_S)
+    for i in range(3):
+        predicted[i] = position_m[i] + velocity_m_s[i] * tau
+    return predicted
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseStreamConfig:
+    """When the operator side sends a pose on change (see the module doc)."""
+
+    # DT1 this far off the remote's prediction: send. 0.1 mm: on the demo's spiral the robot's tracking RMS
+    # stays under 0.2 mm (docs/architecture.md has the measured table); the paper's spiral line is 1 mm.
+    position_threshold_m: float = 1e-4
+    # The pen axis turned this far from the last frame's (the remote holds the axis between frames): send.
+    axis_threshold_deg: float = 0.5
+    # No frame for this long: send one anyway. The remote's watchdog holds after 100 ms without a valid pose:
+    # 48 ms puts two frames in each watchdog period, so one lost keepalive (a 96 ms gap) does not hold, and
+    # leaves the stream at about 21 frames/s, which with 46 B sealed frames and the clock heartbeats keeps
+    # the uplink under 1,100 B/s.
+    keepalive_s: float = 0.048
+
+    def __post_init__(self) -> None:
+        if not 1e-6 <= self.position_threshold_m <= 0.01:
+            raise ConfigError(
+                f"position_threshold_m must be in [1e-6, 0.01] m, got {self.position_threshold_m}"
+            )
+        if not 0.001 <= self.axis_threshold_deg <= 10.0:
+            raise ConfigError(f"axis_threshold_deg must be in [0.001, 10] deg, got {self.axis_threshold_deg}")
+        if not 0.001 <= self.keepalive_s <= PREDICTION_HORIZON_S:
+            raise ConfigError(
+                f"keepalive_s must be in [0.001, {PREDICTION_HORIZON_S:g}] s (the prediction's horizon, "
+                f"within the remote's watchdog), got {self.keepalive_s}"
+            )
+
+
+class SendReason(enum.IntEnum):
+    """Why the stream sends a pose now (NONE: it does not)."""
+
+    NONE = 0
+    FIRST = 1  # nothing sent yet
+    DISCRETE = 2  # gripper, clutch, deadman or scaling preset changed
+    POSITION = 3  # DT1 is off the remote's prediction by more than the threshold
+    AXIS = 4  # the pen axis turned by more than the threshold
+    KEEPALIVE = 5  # the keepalive interval passed
+
+
+class PoseStream:
+    """The operator side's send decision: `decide` each loop tick, `sent` after each frame it sends.
+
+    `min_interval_s` is the pose rate's period: nothing goes out faster. Times are the side's clock (s);
+    send times are the frames' `send_time_us`, from which the velocity is estimated as the remote does.
+    """
+
+    def __init__(self, config: PoseStreamConfig, min_interval_s: float) -> None:
+        self.config = config
+        self._min_interval_s = min_interval_s
+        self._cos_axis = math.cos(math.radians(config.axis_threshold_deg))
+        self._sent_s: float | None = None
+        self._send_us = 0
+        self._position = np.zeros(3)
+        self._velocity = np.zeros(3)
+        self._axis = np.zeros(3)
+        self._discrete = -1
+        self._predicted = np.zeros(3)
+
+    def reset(self) -> None:
+        """Forget what was sent (the stream stopped): the next decision sends at once."""
+        self._sent_s = None
+
+    def decide(self, now_s: float, position_m: np.ndarray, axis: np.ndarray, discrete: int) -> SendReason:
+        """Return why a pose goes now: DT1 at position_m, its pen axis, its discrete fields packed in an int."""
+        if self._sent_s is None:
+            return SendReason.FIRST
+        elapsed_s = now_s - self._sent_s
+        # Within a microsecond of the rate's period counts as the period: clock times are floats.
+        if elapsed_s < self._min_interval_s - 1e-6:
+            return SendReason.NONE
+        if discrete != self._discrete:
+            return SendReason.DISCRETE
+        predicted = predict_position(self._position, self._velocity, elapsed_s, out=self._predicted)
+        d = position_m - predicted
+        if d @ d > self.config.position_threshold_m**2:
+            return SendReason.POSITION
+        if float(axis @ self._axis) < self._cos_axis:
+            return SendReason.AXIS
+        if elapsed_s >= self.config.keepalive_s - 1e-6:
+            return SendReason.KEEPALIVE
+        return SendReason.NONE
+
+    def sent(self, now_s: float, send_us: int, position_m, axis: np.ndarray, discrete: int) -> None:
+        """Take the frame just sent (its position as on the wire): the prediction starts from it."""
+        if self._sent_s is None:
+            self._velocity[:] = 0.0  # the remote predicts no motion from a first frame
+        else:
+            frame_velocity(self._position, self._send_us, position_m, send_us, out=self._velocity)
+        self._sent_s = now_s
+        self._send_us = send_us
+        self._position[:] = position_m
+        self._axis[:] = axis
+        self._discrete = discrete
