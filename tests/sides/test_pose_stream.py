@@ -1,0 +1,120 @@
+"""The send-on-delta decision and the shared prediction, on scripted trajectories: exact counts."""
+
+import math
+
+import numpy as np
+import pytest
+
+from dualtwin.errors import ConfigError
+from dualtwin.sides.pose_stream import (
+    PREDICTION_HORIZON_S,
+    PoseStream,
+    PoseStreamConfig,
+    SendReason,
+    frame_velocity,
+    predict_position,
+)
+
+DOWN = np.array([0.0, 0.0, -1.0])
+TICK_S = 0.001  # loop 1
+POSE_PERIOD_S = 0.01  # the highest rate, 100 Hz
+
+
+def run(trajectory, ticks, config=PoseStreamConfig(), axis=lambda t: DOWN, discrete=lambda t: 0):
+    """Drive a stream tick by tick at 1 kHz along trajectory(t); return [(tick, reason)] of the sends and
+    the largest distance, over all ticks, between the trajectory and what the remote predicts."""
+    stream = PoseStream(config, min_interval_s=POSE_PERIOD_S)
+    sends, worst = [], 0.0
+    anchor = None
+    for i in range(ticks):
+        t = i * TICK_S
+        p = trajectory(t)
+        reason = stream.decide(t, p, axis(t), discrete(t))
+        if reason is not SendReason.NONE:
+            send_us = round(t * 1e6)
+            position = p.astype(np.float32).astype(float)  # as on the wire
+            velocity = (
+                np.zeros(3) if anchor is None else frame_velocity(anchor[0], anchor[1], position, send_us)
+            )
+            anchor = (position, send_us, velocity, t)
+            stream.sent(t, send_us, position, axis(t), discrete(t))
+            sends.append((i, reason))
+        predicted = predict_position(anchor[0], anchor[2], t - anchor[3])
+        worst = max(worst, float(np.linalg.norm(p - predicted)))
+    return sends, worst
+
+
+def test_a_still_pen_sends_only_keepalives_every_48_ms():
+    sends, worst = run(lambda t: np.array([0.1, 0.0, 0.05]), 1000)
+    assert [i for i, _ in sends] == list(range(0, 1000, 48))  # 0, 48, …, 960: 21 frames in 1 s
+    assert sends[0][1] is SendReason.FIRST
+    assert {r for _, r in sends[1:]} == {SendReason.KEEPALIVE}
+    assert worst < 1e-8  # the float32 of the wire
+
+
+def test_a_straight_line_needs_one_frame_for_the_velocity_then_keepalives():
+    # 30 mm/s: 0.1 mm from the first frame's no-motion prediction after 3.3 ms, sent at the first tick
+    # past the pose period (10 ms); from then on both sides predict the line exactly.
+    speed = np.array([0.03, 0.0, 0.0])
+    sends, worst = run(lambda t: np.array([0.1, 0.0, 0.05]) + speed * t, 1000)
+    assert [(i, r) for i, r in sends[:3]] == [
+        (0, SendReason.FIRST),
+        (10, SendReason.POSITION),
+        (58, SendReason.KEEPALIVE),
+    ]
+    assert [i for i, _ in sends[2:]] == list(range(58, 1000, 48))
+    assert len(sends) == 22
+    assert worst == pytest.approx(0.03 * 0.009, rel=1e-5)  # only before the second frame: 0.27 mm
+
+
+def test_on_a_circle_the_remote_is_never_off_by_more_than_the_threshold_and_a_tick():
+    radius, speed = 0.01, 0.02  # the demo spiral's pace on a tight 10 mm turn
+    omega = speed / radius
+
+    def circle(t):
+        return np.array([radius * math.cos(omega * t), radius * math.sin(omega * t), 0.05])
+
+    sends, worst = run(circle, 5000)
+    after_start = [i for i, _ in sends if i > 20]
+    threshold = PoseStreamConfig().position_threshold_m
+    assert worst <= threshold + speed * POSE_PERIOD_S  # the threshold, and one pose period of motion at most
+    assert 5 * 21 <= len(sends) <= 5 * 40  # keepalives and the corrections a 10 mm turn needs
+    assert min(np.diff(after_start)) >= 10  # never faster than the pose rate
+    assert max(np.diff([i for i, _ in sends])) <= 48  # never a longer gap than the keepalive
+
+
+def test_a_discrete_change_is_sent_at_the_next_pose_period():
+    sends, _ = run(lambda t: np.zeros(3), 100, discrete=lambda t: 1 if t >= 0.0305 else 0)
+    assert sends[:2] == [(0, SendReason.FIRST), (31, SendReason.DISCRETE)]
+    sends, _ = run(lambda t: np.zeros(3), 100, discrete=lambda t: 1 if t >= 0.0045 else 0)
+    assert sends[:2] == [(0, SendReason.FIRST), (10, SendReason.DISCRETE)]  # not before the pose period
+
+
+def test_turning_the_pen_past_the_axis_threshold_sends():
+    def tilted(t):  # 0.1°/ms from t = 20 ms: past 0.5° at 25.x ms
+        angle = math.radians(max(t - 0.02, 0.0) * 100.0)
+        return np.array([math.sin(angle), 0.0, -math.cos(angle)])
+
+    sends, _ = run(lambda t: np.zeros(3), 40, axis=tilted)
+    assert sends[:2] == [(0, SendReason.FIRST), (26, SendReason.AXIS)]
+
+
+def test_frame_velocity_is_zero_across_a_gap_or_a_glitch_and_the_prediction_stops_at_the_horizon():
+    a, b = np.zeros(3), np.array([0.001, 0.0, 0.0])
+    np.testing.assert_allclose(frame_velocity(a, 0, b, 50_000), [0.02, 0, 0])
+    np.testing.assert_allclose(frame_velocity(a, 0, b, 100_000), [0.01, 0, 0])  # one lost keepalive
+    assert not frame_velocity(a, 0, b, 100_001).any()  # a gap
+    assert not frame_velocity(a, 0, b, 1_000).any()  # 1 m/s: a jump, not a motion
+    assert not frame_velocity(a, 5, b, 5).any()
+    v = np.array([0.02, 0.0, 0.0])
+    np.testing.assert_allclose(predict_position(a, v, 1.0), v * PREDICTION_HORIZON_S)
+    np.testing.assert_allclose(predict_position(a, v, -1.0), a)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"position_threshold_m": 0.0}, {"axis_threshold_deg": 20.0}, {"keepalive_s": 0.2}, {"keepalive_s": 0.0}],
+)
+def test_config_refuses_thresholds_out_of_range(kwargs):
+    with pytest.raises(ConfigError):
+        PoseStreamConfig(**kwargs)
