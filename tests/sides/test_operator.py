@@ -19,10 +19,10 @@ def rig():
         yield channel, operator_end
 
 
-def make_side(rig, scaling="normal"):
+def make_side(rig, scaling="normal", fixed_rate=False):
     channel, transport = rig
     channel.write_state(HapticState(np.zeros(3), LEVEL, 0, 0.0))
-    side = OperatorSide(OperatorConfig(scaling=scaling), transport, channel)
+    side = OperatorSide(OperatorConfig(scaling=scaling, fixed_rate=fixed_rate), transport, channel)
     side.calibrate()
     return side
 
@@ -141,7 +141,11 @@ def test_the_drift_monitor_compares_the_robot_with_dt1_as_it_was_when_the_pose_w
     assert side.stats.drift_max_mm > 3.0 and "ROBOT OFF DT1" not in side.progress_line(1.5)
 
 
-def test_a_silent_stylus_stops_the_pose_stream_and_samples_start_it_again(rig):
+# Frames in 100 ms of a still stylus, in the 400 ms it falls silent (it stops after 200 ms), in 100 ms after:
+# a fixed-rate stream sends every 10 ms; the send-on-delta one a keepalive every 48 ms, and its first
+# frame at once when the samples come again.
+@pytest.mark.parametrize("fixed_rate, frames", [(True, (10, 20, 10)), (False, (3, 4, 3))])
+def test_a_silent_stylus_stops_the_pose_stream_and_samples_start_it_again(rig, fixed_rate, frames):
     from dualtwin.link.messages import PoseFrame, decode
 
     channel, _ = rig
@@ -150,7 +154,7 @@ def test_a_silent_stylus_stops_the_pose_stream_and_samples_start_it_again(rig):
     from dualtwin.runtime.clock import SimulatedClock
 
     clock = SimulatedClock(5.0)
-    side = OperatorSide(OperatorConfig(), operator_end, channel, clock=clock)
+    side = OperatorSide(OperatorConfig(fixed_rate=fixed_rate), operator_end, channel, clock=clock)
     side.calibrate()
 
     def run(ticks, fresh):
@@ -164,11 +168,11 @@ def test_a_silent_stylus_stops_the_pose_stream_and_samples_start_it_again(rig):
                 frames += isinstance(decode(data), PoseFrame)
         return frames
 
-    assert run(100, fresh=True) == 10
+    assert run(100, fresh=True) == frames[0]
     # The device falls silent: 200 ms of stale samples, then the stream stops.
-    assert run(400, fresh=False) == 20
+    assert run(400, fresh=False) == frames[1]
     assert side.stats.pose_stream_stops == 1 and "NO STYLUS" in side.progress_line(0.3)
-    assert run(100, fresh=True) == 10
+    assert run(100, fresh=True) == frames[2]
 
 
 def test_a_fault_in_loop_1_is_sent_to_the_remote_before_it_propagates(rig):
@@ -268,7 +272,7 @@ def test_a_hand_faster_than_the_remotes_tip_speed_drags_dt1_at_that_speed_and_fe
 
 def test_the_drift_monitor_ignores_poses_sent_while_the_robot_was_held(rig):
     channel, _ = rig
-    side = make_side(rig)
+    side = make_side(rig, fixed_rate=True)  # a pose every 10 ticks, whatever the (real) clock says
     hold(side, channel, [0, 0, 0], ticks=200)
     seq = side._seq - 1
     far = side.twin.joint_positions().copy()
