@@ -19,12 +19,16 @@ from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.scene_objects import SceneObject
 
 DURATION_S = 3.0  # the summary judges tracking after 2 s
+# The figures below that count frames are the paper's fixed-rate stream's (a pose every 10 ms), as the
+# experiments run it; the default send-on-delta stream has tests of its own at the end.
+FIXED_RATE = OperatorConfig(fixed_rate=True)
 LAG_STEP_MS = 1.0  # the lag search's resolution
 
 
 def lossy(seed: int) -> DemoConfig:
     """100 ms round trip, 5 % loss each way; the seed seeds the link and the physical world."""
     return DemoConfig(
+        operator=FIXED_RATE,
         link=LinkOptions(rtt_ms=100.0, loss=0.05, seed=seed),
         physical=PhysicalVariant(seed=seed),
         duration_s=DURATION_S,
@@ -38,7 +42,7 @@ def seed_3():
 
 @pytest.fixture(scope="module")
 def clean_link():
-    return run_lockstep(DemoConfig(duration_s=DURATION_S))
+    return run_lockstep(DemoConfig(operator=FIXED_RATE, duration_s=DURATION_S))
 
 
 def test_the_same_seed_gives_the_same_summary(seed_3):
@@ -101,7 +105,9 @@ def test_lost_poses_neither_make_the_robot_jump_nor_spoil_the_tracking(link):
 
 
 def test_frames_in_flight_when_the_run_ends_are_the_last_one_way_delays_worth():
-    summary, _ = run_lockstep(DemoConfig(link=LinkOptions(rtt_ms=100.0), duration_s=DURATION_S))
+    summary, _ = run_lockstep(
+        DemoConfig(operator=FIXED_RATE, link=LinkOptions(rtt_ms=100.0), duration_s=DURATION_S)
+    )
     # Poses every 10 ms, 50 ms on the way: the last five are still travelling.
     assert summary.pose_frames_sent - summary.pose_frames_applied == 5
 
@@ -154,3 +160,16 @@ def test_perception_runs_in_step_at_its_rate_and_its_cloud_reaches_dt1():
     assert summary.clouds_sent >= 1 and summary.clouds_received >= 1
     (centroid,) = summary.foreign_object_centroids_m
     assert np.linalg.norm(np.subtract(centroid, box.pos_m)) < 0.03  # the box's visible faces
+
+
+def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
+    summary, _ = run_lockstep(DemoConfig(duration_s=DURATION_S))
+    assert not summary.fixed_rate
+    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time.
+    assert summary.pose_frames_sent == summary.pose_frames_applied == 64
+    assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 235
+    # Sealed (46 B a frame) with two 45 B clock heartbeats a second: within the 1,100 B/s of issue 10.
+    assert summary.pose_frames_per_s * 46 + 2 * 45 <= 1100
+    assert summary.uplink_wire_bytes_per_s == round((34 + 28) * 64 / DURATION_S, 1)
+    assert summary.tracking_rms_mm < 0.2 and summary.max_tip_step_mm < 0.1
+    assert summary.safety_interventions == 0 and summary.watchdog_holds == 0

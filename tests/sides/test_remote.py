@@ -317,3 +317,35 @@ def test_poses_far_outside_the_fence_at_10_m_s_leave_the_robot_inside_at_the_spe
     assert side.stats.safety_interventions > 100 and not side.faulted
     state = last_state(op)
     assert state.safety_limited and 100 < state.safety_interventions <= side.stats.safety_interventions
+
+
+def test_between_frames_the_target_is_predicted_along_the_last_two_frames_and_a_new_frame_never_steps_it(
+    link,
+):
+    from dualtwin.sides.pose_stream import CORRECTION_FADE_S
+
+    side, op = link
+    clock = side.clock
+    a = home_tip(side)
+    b = a + np.array([50e-6, -20e-6, 0.0])  # 50 ms later: 1 mm/s, -0.4 mm/s
+    sent_a = now_us(clock)
+    op.send(pose(0, a, clock, sent_us=sent_a))
+    side.tick()
+    assert not side.stats.holding
+    for _ in range(25):  # 50 ms without a frame: the first frame predicts no motion
+        clock.advance(SERVO_TICK_S)
+        side.tick()
+    np.testing.assert_allclose(side.rmp._target_pos, np.float32(a), atol=1e-9)
+    op.send(pose(1, b, clock, sent_us=sent_a + 50_000))
+    side.tick()  # the new frame's prediction starts where the last one's had got to: still a
+    np.testing.assert_allclose(side.rmp._target_pos, np.float32(a), atol=1e-9)
+    b32, a32 = np.float32(b).astype(float), np.float32(a).astype(float)
+    velocity = (b32 - a32) / 0.05
+    for k in range(1, 45):  # up to 90 ms after it (the watchdog holds at 102 ms)
+        clock.advance(SERVO_TICK_S)
+        side.tick()
+        tau = k * SERVO_TICK_S
+        expected = b32 + velocity * tau + (a32 - b32) * np.exp(-tau / CORRECTION_FADE_S)
+        np.testing.assert_allclose(side.rmp._target_pos, expected, atol=1e-12)
+        np.testing.assert_allclose(side.rmp._target_vel, velocity, atol=1e-12)
+    assert side.stats.safety_interventions == 0 and not side.stats.holding
