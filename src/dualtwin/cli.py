@@ -523,7 +523,8 @@ def demo(
     )
     typer.echo(
         f"DualTwin demo: {where}, RTT {rtt_ms:g} ms, loss {loss:g}, "
-        f"poses {'at' if fixed_rate else 'on change, at most'} {pose_rate_hz:g} Hz, scaling {scaling}{looking}. Starting: building the twins (the "
+        f"poses {'at' if fixed_rate else 'on change, at most'} {pose_rate_hz:g} Hz, "
+        f"scaling {scaling}{looking}. Starting: building the twins (the "
         "first run also compiles the RMPflow kernel, ~20 s)…"
     )
     typer.echo(f"the remote enforces a {config.remote.safety.describe().splitlines()[0]}")

@@ -20,7 +20,10 @@ TICK_S = 0.001  # loop 1
 POSE_PERIOD_S = 0.01  # the highest rate, 100 Hz
 
 
-def run(trajectory, ticks, config=PoseStreamConfig(), axis=lambda t: DOWN, discrete=lambda t: 0):
+DEFAULT = PoseStreamConfig()
+
+
+def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda t: 0):
     """Drive a stream tick by tick at 1 kHz along trajectory(t); return [(tick, reason)] of the sends and
     the largest distance, over all ticks, between the trajectory and what the remote predicts."""
     stream = PoseStream(config, min_interval_s=POSE_PERIOD_S)

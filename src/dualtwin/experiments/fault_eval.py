@@ -41,6 +41,7 @@ from dualtwin.experiments.fault_injection import FaultInjector
 from dualtwin.experiments.fault_processes import run_operator_kill, run_remote_kill
 from dualtwin.experiments.fault_scenarios import FaultScenario, fault_scenarios, pending_scenarios
 from dualtwin.experiments.lockstep import run_lockstep
+from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sim.variant import PhysicalVariant
 
@@ -184,7 +185,9 @@ def run_fault_eval(
     (the default demo, the scripted spiral operator).
     """
     started = time.perf_counter()
-    base = base or DemoConfig(physical=PhysicalVariant(seed=seed))
+    # The paper's fixed-rate pose stream: the scenarios' 30 % loss would take two keepalives in a row
+    # from the send-on-delta stream every ~11 keepalive periods, and each such gap holds the robot.
+    base = base or DemoConfig(operator=OperatorConfig(fixed_rate=True), physical=PhysicalVariant(seed=seed))
     fence, fence_source = remote_fence(base.remote)
     scenarios = fault_scenarios(seed, quick=quick)
     pending = pending_scenarios()

@@ -129,7 +129,7 @@ class PoseStream:
         self._sent_s = None
 
     def decide(self, now_s: float, position_m: np.ndarray, axis: np.ndarray, discrete: int) -> SendReason:
-        """Return why a pose goes now: DT1 at position_m, its pen axis, its discrete fields packed in an int."""
+        """Return why a pose goes now: DT1 at position_m, its pen axis, its discrete fields in one int."""
         if self._sent_s is None:
             return SendReason.FIRST
         elapsed_s = now_s - self._sent_s
