@@ -91,11 +91,15 @@ class DemoSummary:
     drift_alerts: int = 0
     pose_stream_stops: int = 0  # times the operator's stylus fell silent and its pose stream stopped
     # The pose stream: fixed-rate or send-on-delta, its frames per second, and the delta stream's counts
-    # (pose periods without a frame; keepalives among the frames sent).
+    # (pose periods without a frame; why the frames sent went: keepalive, DT1 off the remote's prediction,
+    # the pen axis turned, a discrete field changed).
     fixed_rate: bool = False
     pose_frames_per_s: float = 0.0
     pose_frames_suppressed: int = 0
     pose_keepalives: int = 0
+    pose_sends_position: int = 0
+    pose_sends_axis: int = 0
+    pose_sends_discrete: int = 0
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
@@ -223,6 +227,9 @@ def summarise(
         pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
         pose_frames_suppressed=stats.pose_frames_suppressed,
         pose_keepalives=stats.pose_keepalives,
+        pose_sends_position=stats.pose_sends_position,
+        pose_sends_axis=stats.pose_sends_axis,
+        pose_sends_discrete=stats.pose_sends_discrete,
         uplink_wire_bytes_per_s=round(
             (stats.bytes_sent + IP_UDP_HEADER_BYTES * stats.datagrams_sent) / op.duration_s, 1
         ),

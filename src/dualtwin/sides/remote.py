@@ -5,7 +5,8 @@ one applied (duplicates and out-of-order frames are dropped) and not older than 
 RMPflow (on DT2's model) turns the newest pose into joint targets streamed to the RobotDriver; DT2
 mirrors the measured robot; every 1/state_rate_hz a RobotState goes back. Between frames the target is
 predicted (sides/pose_stream.py): the last applied pose carried along the velocity of the last two frames,
-which is what the operator side's send-on-delta stream expects the remote to do; a new frame's prediction
+which is what the operator side's send-on-delta stream expects the remote to do, timed from the frame's
+send time (a constant delay behind the operator's clock, whatever the jitter); a new frame's prediction
 starts where the last one's had got to, and the difference fades out over CORRECTION_FADE_S. Every
 servo tick's target, predicted or not, goes through the safety filter.
 
@@ -74,7 +75,12 @@ from dualtwin.twin.twin import DigitalTwin
 
 CLOUD_KEEPALIVE_S = 1.0  # the foreign-object cloud goes to the operator on change and at least this often
 CLOUD_CHUNKS_PER_TICK = 4  # pace the cloud's datagrams so one update never floods a servo tick
-SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's start and this often after
+SAFETY_LIMITS_EVERY_S = 1.0
+# The prediction's clock (RemoteSide._lateness_s): the least transit lately creeps up this fast (5 ms a
+# second: a jittered link's floor is back within its jitter in well under a second), and a frame counts as
+# this much late at most (beyond, a lasting change of the link the floor has not caught up with yet).
+TRANSIT_FLOOR_CREEP = 0.005
+MAX_LATENESS_S = 0.02  # the limits go to the operator at the session's start and this often after
 
 logger = logging.getLogger(__name__)
 
@@ -193,7 +199,10 @@ class RemoteSide:
         self._anchor_velocity = np.zeros(3)
         self._anchor_axis = np.array([0.0, 0.0, -1.0])
         self._anchor_gripper = 0
-        self._anchor_s = 0.0
+        self._anchor_s = 0.0  # when the frame would have come with the least transit seen (module doc)
+        self._aimed_s = float("nan")  # the tick's time the target was last aimed at
+        self._transit_floor_s: float | None = None
+        self._transit_floor_at_s = 0.0
         self._correction = np.zeros(3)
         self._aim = np.zeros(3)
         self._q_command = np.zeros(6)
@@ -469,7 +478,7 @@ class RemoteSide:
         self._anchor_velocity[:] = self._target_velocity
         self._anchor_axis[:] = axis
         self._anchor_gripper = frame.gripper
-        self._anchor_s = now_s
+        self._anchor_s = now_s - self._lateness_s(frame, now_s)
         self._predicting = True
         if not self._aim_target(now_s, "the filter refused a pose"):
             return
@@ -477,6 +486,23 @@ class RemoteSide:
         self.last_pose_applied_at_s = now_s
         self._pose_rx_s = self.clock.now()
         stats.pose_frames_applied += 1
+
+    def _lateness_s(self, frame: PoseFrame, now_s: float) -> float:
+        """How much later than the quickest recent frame this one came (s, at most MAX_LATENESS_S).
+
+        The transit (our wall clock less its send time: the link's delay, the wait for this servo tick, and
+        any offset between the hosts' clocks) is compared with its floor, the least transit lately (it
+        creeps up TRANSIT_FLOOR_CREEP s per s, so a lasting change of delay or clock drift is followed):
+        the prediction then runs on the operator's send times, a constant delay behind, unshaken by the
+        link's jitter and the servo tick's phase."""
+        transit_s = self.clock.wall_time() - frame.send_time_us / 1e6
+        floor = self._transit_floor_s
+        if floor is not None:
+            floor += (now_s - self._transit_floor_at_s) * TRANSIT_FLOOR_CREEP
+        if floor is None or transit_s < floor:
+            floor = transit_s
+        self._transit_floor_s, self._transit_floor_at_s = floor, now_s
+        return min(transit_s - floor, MAX_LATENESS_S)
 
     def _aim_at(self, now_s: float, out: np.ndarray) -> np.ndarray:
         """The target by now: the last frame's prediction (sides/pose_stream.py) plus what is left of the
@@ -491,6 +517,7 @@ class RemoteSide:
 
         Every servo tick's target passes the filter, so its rate limits see the prediction's own steps
         whatever the frame rate."""
+        self._aimed_s = now_s
         aim = self._aim_at(now_s, out=self._aim)
         contact = self.twin.tool_tip_contact()
         safe = self.safety.filter_target(
@@ -516,7 +543,7 @@ class RemoteSide:
 
     def _predict_target(self, now_s: float) -> None:
         """Between frames: aim at the predicted target (the frame's own tick aimed in _take_pose)."""
-        if self._predicting and now_s != self._anchor_s:
+        if self._predicting and now_s != self._aimed_s:
             self._aim_target(now_s, "the filter refused the predicted target")
 
     def _reset_safety(self, now_s: float, start: bool = False) -> None:
