@@ -174,6 +174,9 @@ def test_demo_rejects_bad_flags_with_what_to_do():
     assert result.exit_code == 2 and "micro" in result.output
     result = runner.invoke(app, ["demo", "--pose-rate-hz", "300"])
     assert result.exit_code == 2 and "divide" in result.output
+    # 10 Hz at most cannot keep the remote's watchdog fed on change; at a fixed rate it is the user's choice.
+    result = runner.invoke(app, ["demo", "--pose-rate-hz", "10"])
+    assert result.exit_code == 2 and "keepalive" in result.output and "fixed rate" in result.output
     result = runner.invoke(app, ["operator", "--remote", "nohost"])
     assert result.exit_code == 2 and "HOST:PORT" in result.output
 
@@ -385,3 +388,17 @@ def test_a_demo_whose_robot_a_fatal_fault_stopped_writes_its_summary_and_exits_3
     assert result.exit_code == 3, result.output
     assert "fatal fault" in result.output and "non-finite" in result.output
     assert json.loads(out.read_text())["fault"] == "RMPflow returned a non-finite joint target"
+
+
+def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_change(tmp_path):
+    figures = {}
+    for flags in ([], ["--fixed-rate"]):
+        out = tmp_path / f"demo{len(flags)}.json"
+        args = ["demo", "--lockstep", "--headless", "--duration", "3", "--json", str(out), *flags]
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        figures[bool(flags)] = json.loads(out.read_text())
+    fixed, delta = figures[True], figures[False]
+    assert fixed["fixed_rate"] and fixed["pose_frames_sent"] == 300 and fixed["pose_keepalives"] == 0
+    assert fixed["uplink_bytes_per_s"] == 100 * 34 and fixed["uplink_wire_bytes_per_s"] == 100 * (34 + 28)
+    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 64 and delta["pose_keepalives"] == 61
