@@ -618,8 +618,13 @@ def operator(
     stats = report.stats
     _write_report(report, json_out, log_out)
     typer.echo(
-        f"done: {stats.pose_frames_sent} poses sent, "
-        f"{stats.robot_states_received} robot states received, "
+        f"done: {stats.pose_frames_sent} poses sent"
+        + (
+            ""
+            if fixed_rate
+            else f" ({stats.pose_keepalives} keepalives, {stats.pose_frames_suppressed} suppressed)"
+        )
+        + f", {stats.robot_states_received} robot states received, "
         f"loop 1 at {report.loop_rate_hz:.0f} Hz (stylus → DT1 p99 {report.latency_p99_ms:.2f} ms)"
     )
     if stats.remote_fault:

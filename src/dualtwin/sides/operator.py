@@ -395,11 +395,13 @@ class OperatorSide:
             stats.pose_sends_axis += 1
         elif reason is SendReason.DISCRETE:
             stats.pose_sends_discrete += 1
-        frame = self._send_pose(gripper, clutch)
+        frame = self._send_pose(gripper, clutch, position_m=position)
         self._pose_stream.sent(now_s, frame.send_time_us, frame.position_m, axis, discrete)
         self._sent_in_period = True
 
-    def _send_pose(self, gripper: int, clutch: bool, fault: bool = False) -> PoseFrame:
+    def _send_pose(
+        self, gripper: int, clutch: bool, fault: bool = False, position_m: np.ndarray | None = None
+    ) -> PoseFrame:
         seq = self._seq
         slot = seq % _SEQ_RING
         self._seq_tick[slot] = self.stats.ticks
@@ -407,7 +409,7 @@ class OperatorSide:
         frame = PoseFrame(
             seq=self._seq,
             send_time_us=now_us(self.clock),
-            position_m=tuple(self.rmp.tip_position()),
+            position_m=tuple(self.rmp.tip_position() if position_m is None else position_m),
             orientation=tuple(self.twin.tool_tip_pose().quaternion),
             gripper=gripper,
             clutch_engaged=clutch,
