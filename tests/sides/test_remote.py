@@ -349,3 +349,32 @@ def test_between_frames_the_target_is_predicted_along_the_last_two_frames_and_a_
         np.testing.assert_allclose(side.rmp._target_pos, expected, atol=1e-12)
         np.testing.assert_allclose(side.rmp._target_vel, velocity, atol=1e-12)
     assert side.stats.safety_interventions == 0 and not side.stats.holding
+
+
+def test_a_frame_that_came_late_is_predicted_from_its_send_time_without_a_step(link):
+    from dualtwin.sides.pose_stream import CORRECTION_FADE_S
+    from dualtwin.sides.remote import TRANSIT_FLOOR_CREEP
+
+    side, op = link
+    clock = side.clock
+    a = home_tip(side)
+    b = a + np.array([50e-6, 0.0, 0.0])
+    sent_a = now_us(clock)
+    op.send(pose(0, a, clock, sent_us=sent_a))
+    side.tick()
+    for _ in range(27):  # b, sent 50 ms after a, comes 4 ms later than a's transit
+        clock.advance(SERVO_TICK_S)
+        side.tick()
+    op.send(pose(1, b, clock, sent_us=sent_a + 50_000))
+    side.tick()
+    np.testing.assert_allclose(side.rmp._target_pos, np.float32(a), atol=1e-9)  # no step
+    a32, b32 = np.float32(a).astype(float), np.float32(b).astype(float)
+    velocity = (b32 - a32) / 0.05
+    late_s = 0.004 - 0.054 * TRANSIT_FLOOR_CREEP  # the least transit (a's) crept up meanwhile
+    correction = a32 - (b32 + velocity * late_s)
+    for k in range(1, 20):
+        clock.advance(SERVO_TICK_S)
+        side.tick()
+        tau = k * SERVO_TICK_S
+        expected = b32 + velocity * (tau + late_s) + correction * np.exp(-tau / CORRECTION_FADE_S)
+        np.testing.assert_allclose(side.rmp._target_pos, expected, atol=1e-9)  # send times are whole µs

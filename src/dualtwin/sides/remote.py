@@ -75,12 +75,12 @@ from dualtwin.twin.twin import DigitalTwin
 
 CLOUD_KEEPALIVE_S = 1.0  # the foreign-object cloud goes to the operator on change and at least this often
 CLOUD_CHUNKS_PER_TICK = 4  # pace the cloud's datagrams so one update never floods a servo tick
-SAFETY_LIMITS_EVERY_S = 1.0
+SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's start and this often after
 # The prediction's clock (RemoteSide._lateness_s): the least transit lately creeps up this fast (5 ms a
 # second: a jittered link's floor is back within its jitter in well under a second), and a frame counts as
 # this much late at most (beyond, a lasting change of the link the floor has not caught up with yet).
 TRANSIT_FLOOR_CREEP = 0.005
-MAX_LATENESS_S = 0.02  # the limits go to the operator at the session's start and this often after
+MAX_LATENESS_S = 0.02
 
 logger = logging.getLogger(__name__)
 
@@ -204,7 +204,9 @@ class RemoteSide:
         self._transit_floor_s: float | None = None
         self._transit_floor_at_s = 0.0
         self._correction = np.zeros(3)
+        self._correction_s = 0.0
         self._aim = np.zeros(3)
+        self._aim_before = np.zeros(3)
         self._q_command = np.zeros(6)
         self._gripper = 0
         self._tip_site = self.twin.model.site("pen_tip").id
@@ -469,16 +471,19 @@ class RemoteSide:
         else:
             self._target_velocity = np.zeros(3)
         # The new frame's prediction starts where the last one's has got to (no step): the gap between them,
-        # the correction, fades out over CORRECTION_FADE_S.
-        if last is not None and self._predicting:
-            self._correction[:] = self._aim_at(now_s, out=self._aim) - position
-        else:
-            self._correction[:] = 0.0
+        # the correction, fades out over CORRECTION_FADE_S from now.
+        continued = last is not None and self._predicting
+        if continued:
+            self._aim_at(now_s, out=self._aim_before)
         self._anchor_position[:] = position
         self._anchor_velocity[:] = self._target_velocity
         self._anchor_axis[:] = axis
         self._anchor_gripper = frame.gripper
         self._anchor_s = now_s - self._lateness_s(frame, now_s)
+        self._correction[:] = 0.0
+        self._correction_s = now_s
+        if continued:
+            self._correction[:] = self._aim_before - self._aim_at(now_s, out=self._aim)
         self._predicting = True
         if not self._aim_target(now_s, "the filter refused a pose"):
             return
@@ -507,9 +512,8 @@ class RemoteSide:
     def _aim_at(self, now_s: float, out: np.ndarray) -> np.ndarray:
         """The target by now: the last frame's prediction (sides/pose_stream.py) plus what is left of the
         correction from the frame before."""
-        elapsed_s = now_s - self._anchor_s
-        predict_position(self._anchor_position, self._anchor_velocity, elapsed_s, out=out)
-        out += self._correction * math.exp(-elapsed_s / CORRECTION_FADE_S)
+        predict_position(self._anchor_position, self._anchor_velocity, now_s - self._anchor_s, out=out)
+        out += self._correction * math.exp(-(now_s - self._correction_s) / CORRECTION_FADE_S)
         return out
 
     def _aim_target(self, now_s: float, refused: str) -> bool:
