@@ -123,6 +123,24 @@ def test_the_summary_finds_the_lag_and_rounds_as_the_table_shows():
     assert "perception frames per second                  off" in table
 
 
+def test_the_uplink_counts_what_the_link_sent_and_on_the_wire_28_b_of_headers_a_datagram():
+    import dataclasses
+
+    from dualtwin.sides.reports import LinkSent
+
+    op, rem = _reports(6.0)
+    op.stats.datagrams_sent = 100
+    summary = summarise(DemoConfig(), op, rem)  # an in-memory link counts nothing: the side's messages
+    assert summary.uplink_bytes_per_s == round(4600 / 6.0, 1)
+    assert summary.uplink_wire_bytes_per_s == round((4600 + 28 * 100) / 6.0, 1)
+    # A secure link: 100 frames of 46 B sealed and 3 handshake/heartbeat datagrams of 60 B.
+    sealed = dataclasses.replace(op, link_sent=LinkSent(datagrams=103, bytes=100 * 46 + 3 * 60))
+    summary = summarise(DemoConfig(), sealed, rem)
+    assert summary.uplink_bytes_per_s == round(4780 / 6.0, 1)
+    assert summary.uplink_wire_bytes_per_s == round((4780 + 28 * 103) / 6.0, 1)
+    assert summary.pose_frames_per_s == round(100 / 6.0, 2)
+
+
 def test_a_run_shorter_than_the_settling_time_reports_what_it_has_and_why_tracking_is_missing():
     summary = summarise(DemoConfig(duration_s=1.0), *_reports(1.0))
     assert summary.tracking_rms_mm is None and summary.tracking_max_mm is None and summary.lag_ms is None

@@ -43,7 +43,7 @@ class DemoSummary:
     pose_frame_bytes: int
     pose_frames_sent: int
     pose_frames_applied: int
-    uplink_bytes_per_s: float
+    uplink_bytes_per_s: float  # UDP payload (sealed, tags and handshakes included, where the link counts it)
     downlink_bytes_per_s: float
     tracking_rms_mm: float | None  # the robot's true pen tip against DT1's, after the best lag
     tracking_max_mm: float | None
@@ -168,6 +168,12 @@ def summarise(
     if not math.isfinite(op.latency_p50_ms):
         not_computed["loop1_latency"] = "loop 1 never ticked"
     stats, rstats = op.stats, rem.stats
+    # The uplink as the network saw it (sealed datagrams, handshakes and heartbeats included) where the
+    # link counts it; else (an in-memory link) the messages the operator side sent.
+    sent = op.link_sent
+    uplink_bytes, uplink_datagrams = (
+        (sent.bytes, sent.datagrams) if sent is not None else (stats.bytes_sent, stats.datagrams_sent)
+    )
     p = rem.perception
     return DemoSummary(
         duration_s=round(op.duration_s, 3),
@@ -176,7 +182,7 @@ def summarise(
         pose_frame_bytes=POSE_FRAME_BYTES,
         pose_frames_sent=stats.pose_frames_sent,
         pose_frames_applied=rstats.pose_frames_applied,
-        uplink_bytes_per_s=round(stats.bytes_sent / op.duration_s, 1),
+        uplink_bytes_per_s=round(uplink_bytes / op.duration_s, 1),
         downlink_bytes_per_s=round(stats.bytes_received / op.duration_s, 1),
         tracking_rms_mm=None if tracking is None else round(tracking.rms_m * 1000, 3),
         tracking_max_mm=None if tracking is None else round(tracking.max_m * 1000, 3),
@@ -231,7 +237,7 @@ def summarise(
         pose_sends_axis=stats.pose_sends_axis,
         pose_sends_discrete=stats.pose_sends_discrete,
         uplink_wire_bytes_per_s=round(
-            (stats.bytes_sent + IP_UDP_HEADER_BYTES * stats.datagrams_sent) / op.duration_s, 1
+            (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
         ),
         not_computed=not_computed,
     )
