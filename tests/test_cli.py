@@ -400,7 +400,10 @@ def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_c
         figures[bool(flags)] = json.loads(out.read_text())
     fixed, delta = figures[True], figures[False]
     assert fixed["fixed_rate"] and fixed["pose_frames_sent"] == 300 and fixed["pose_keepalives"] == 0
-    assert fixed["uplink_bytes_per_s"] == 100 * 34 and fixed["uplink_wire_bytes_per_s"] == 100 * (34 + 28)
+    frame = fixed["pose_frame_bytes"]
+    assert fixed["uplink_bytes_per_s"] == 100 * frame and fixed["uplink_wire_bytes_per_s"] == 100 * (
+        frame + 28
+    )
     assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 64 and delta["pose_keepalives"] == 61
 
 

@@ -27,6 +27,7 @@ from dualtwin.experiments.fault_figures import (
 )
 from dualtwin.experiments.fault_injection import ADVERSARIAL_PHASES, FaultPlan, ForgedPoses, _ForgedPath
 from dualtwin.experiments.fault_scenarios import FaultScenario, fault_scenarios
+from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.runner import LinkOptions
 
@@ -226,7 +227,9 @@ def test_figures_count_violations_and_faults_stopped():
 
 def test_a_released_deadman_holds_the_robot_one_pose_after_the_last_it_followed_and_it_resumes():
     scenario = next(s for s in fault_scenarios(quick=True) if s.name == "deadman_release")
-    figures, details = run_lockstep_scenario(scenario, DemoConfig(), FenceBox())
+    # The evaluation's own stream, the fixed-rate one (run_fault_eval's base).
+    base = DemoConfig(operator=OperatorConfig(fixed_rate=True))
+    figures, details = run_lockstep_scenario(scenario, base, FenceBox())
     # The first pose with the deadman released comes one pose period (10 ms) after the last followed.
     assert details["deadman_hold_delays_ms"] == [10.0] and figures.max_hold_latency_ms == 10.0
     assert details["deadman_holds"] == 1

@@ -10,6 +10,7 @@ import pytest
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.demo import DemoConfig, run_demo
 from dualtwin.experiments.lockstep import run_lockstep
+from dualtwin.link.messages import POSE_FRAME_BYTES
 from dualtwin.perception.live_loop import PerceptionOptions
 from dualtwin.sides.operator import SAMPLE_READ_OFFSET_S, OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
@@ -170,6 +171,6 @@ def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
     assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 235
     # Sealed (46 B a frame) with two 45 B clock heartbeats a second: within the 1,100 B/s of issue 10.
     assert summary.pose_frames_per_s * 46 + 2 * 45 <= 1100
-    assert summary.uplink_wire_bytes_per_s == round((34 + 28) * 64 / DURATION_S, 1)
+    assert summary.uplink_wire_bytes_per_s == round((POSE_FRAME_BYTES + 28) * 64 / DURATION_S, 1)
     assert summary.tracking_rms_mm < 0.2 and summary.max_tip_step_mm < 0.1
     assert summary.safety_interventions == 0 and summary.watchdog_holds == 0
