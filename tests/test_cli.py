@@ -404,7 +404,7 @@ def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_c
     assert fixed["uplink_bytes_per_s"] == 100 * frame and fixed["uplink_wire_bytes_per_s"] == 100 * (
         frame + 28
     )
-    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 64 and delta["pose_keepalives"] == 61
+    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 65 and delta["pose_keepalives"] == 61
 
 
 def test_operator_and_remote_refuse_to_start_without_a_key_or_insecure_and_say_how():

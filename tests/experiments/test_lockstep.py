@@ -167,10 +167,10 @@ def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
     summary, _ = run_lockstep(DemoConfig(duration_s=DURATION_S))
     assert not summary.fixed_rate
     # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time.
-    assert summary.pose_frames_sent == summary.pose_frames_applied == 64
-    assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 235
+    assert summary.pose_frames_sent == summary.pose_frames_applied == 65
+    assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 234
     # Sealed (46 B a frame) with two 45 B clock heartbeats a second: within the 1,100 B/s of issue 10.
     assert summary.pose_frames_per_s * 46 + 2 * 45 <= 1100
-    assert summary.uplink_wire_bytes_per_s == round((POSE_FRAME_BYTES + 28) * 64 / DURATION_S, 1)
+    assert summary.uplink_wire_bytes_per_s == round((POSE_FRAME_BYTES + 28) * 65 / DURATION_S, 1)
     assert summary.tracking_rms_mm < 0.2 and summary.max_tip_step_mm < 0.1
     assert summary.safety_interventions == 0 and summary.watchdog_holds == 0

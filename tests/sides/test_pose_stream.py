@@ -8,6 +8,7 @@ import pytest
 from dualtwin.errors import ConfigError
 from dualtwin.sides.pose_stream import (
     PREDICTION_HORIZON_S,
+    FrameHistory,
     PoseStream,
     PoseStreamConfig,
     SendReason,
@@ -121,3 +122,17 @@ def test_frame_velocity_is_zero_across_a_gap_or_a_glitch_and_the_prediction_stop
 def test_config_refuses_thresholds_out_of_range(kwargs):
     with pytest.raises(ConfigError):
         PoseStreamConfig(**kwargs)
+
+
+def test_the_velocity_is_taken_over_20_ms_at_least_so_a_frame_10_ms_after_the_last_does_not_set_it_alone():
+    history = FrameHistory()
+    assert not history.velocity(np.zeros(3), 0).any()  # nothing kept: no motion
+    history.push(np.zeros(3), 0)
+    history.push(np.array([0.001, 0.0, 0.0]), 48_000)  # 48 ms later: 20.8 mm/s
+    # 10 ms after that, 0.3 mm further (a jittered 30 mm/s): over the 58 ms since the first frame.
+    v = history.velocity(np.array([0.0013, 0.0, 0.0]), 58_000)
+    np.testing.assert_allclose(v, [0.0013 / 0.058, 0, 0])
+    # 20 ms after the 48 ms frame: from it.
+    np.testing.assert_allclose(history.velocity(np.array([0.0015, 0.0, 0.0]), 68_000), [0.025, 0, 0])
+    history.clear()
+    assert not history.velocity(np.ones(3), 100_000).any()

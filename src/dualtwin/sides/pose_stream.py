@@ -1,12 +1,13 @@
 """The send-on-delta pose stream: when the operator side sends a pose, and the predictor both sides share.
 
 Both sides extrapolate the target the same way between frames (`predict_position`): from the last frame's
-position along the velocity of the last two frames (`frame_velocity`, from their send times), for at most
-PREDICTION_HORIZON_S. The remote aims RMPflow at that prediction every servo tick; the operator side runs
-the same prediction on the frames it sent and sends a new pose only when DT1 is off it by more than the
-position threshold, when the pen axis turned by more than the axis threshold, when a discrete field
-(gripper, clutch, deadman, scaling preset) changed, or when the keepalive interval passed, so the remote's
-watchdog always has a fresh pose. Nothing is sent faster than the pose rate (its highest rate).
+position along the velocity since a recent frame at least VELOCITY_BASELINE_S older (`FrameHistory`,
+`frame_velocity`, from their send times), for at most PREDICTION_HORIZON_S. The remote aims RMPflow at
+that prediction every servo tick; the operator side runs the same prediction on the frames it sent and
+sends a new pose only when DT1 is off it by more than the position threshold, when the pen axis turned
+by more than the axis threshold, when a discrete field (gripper, clutch, deadman, scaling preset)
+changed, or when the keepalive interval passed, so the remote's watchdog always has a fresh pose. Nothing
+is sent faster than the pose rate (its highest rate).
 
 A frame lost on the way leaves the remote predicting from an older frame than the operator believes; the
 next frame (at the latest one keepalive later) puts both back on the same prediction.
@@ -28,6 +29,11 @@ MAX_TARGET_SPEED_M_S = 0.5
 # target's velocity. The remote's watchdog (100 ms by default) holds the robot after such a gap anyway;
 # below it, two keepalives with one lost between (2 × 48 ms) still give the velocity.
 VELOCITY_GAP_S = 0.1
+# The velocity is taken over this much time at least: against the newest earlier frame sent this long
+# before, so that a frame sent one pose period (10 ms) after the last does not give a velocity that a
+# millisecond of the loops' timing (in the send times) throws off by a tenth.
+VELOCITY_BASELINE_S = 0.02
+HISTORY_FRAMES = 8  # the recent frames kept for that (the oldest serves when none is old enough)
 # The prediction goes on this long after a frame at most, then the target waits: the watchdog's default, by
 # which time a frame must have come.
 PREDICTION_HORIZON_S = 0.1
@@ -52,6 +58,46 @@ def frame_velocity(
     if math.sqrt(velocity @ velocity) > MAX_TARGET_SPEED_M_S:
         velocity[:] = 0.0
     return velocity
+
+
+class FrameHistory:
+    """The last frames' positions and send times, and the target's velocity from them (`velocity`).
+
+    Both sides keep one over the frames the prediction runs on: the operator side over those it sent,
+    the remote over those it applied."""
+
+    def __init__(self) -> None:
+        self._positions = np.zeros((HISTORY_FRAMES, 3))
+        self._send_us = np.zeros(HISTORY_FRAMES, dtype=np.int64)
+        self._count = 0  # frames pushed since the last clear
+
+    def clear(self) -> None:
+        """Forget every frame (a new start: the next frame predicts no motion)."""
+        self._count = 0
+
+    def velocity(self, position_m, send_us: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Return the velocity from the newest kept frame sent VELOCITY_BASELINE_S or more before send_us
+        (or the oldest kept) to this one, as `frame_velocity` gives it; zero with none kept."""
+        velocity = np.zeros(3) if out is None else out
+        kept = min(self._count, HISTORY_FRAMES)
+        if kept == 0:
+            velocity[:] = 0.0
+            return velocity
+        baseline_us = round(VELOCITY_BASELINE_S * 1e6)
+        for back in range(1, kept + 1):
+            slot = (self._count - back) % HISTORY_FRAMES
+            if send_us - int(self._send_us[slot]) >= baseline_us or back == kept:
+                break
+        return frame_velocity(
+            self._positions[slot], int(self._send_us[slot]), position_m, send_us, out=velocity
+        )
+
+    def push(self, position_m, send_us: int) -> None:
+        """Keep this frame (the newest)."""
+        slot = self._count % HISTORY_FRAMES
+        self._positions[slot] = position_m
+        self._send_us[slot] = send_us
+        self._count += 1
 
 
 def predict_position(position_m, velocity_m_s, elapsed_s: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -117,7 +163,7 @@ class PoseStream:
         self._min_interval_s = min_interval_s
         self._cos_axis = math.cos(math.radians(config.axis_threshold_deg))
         self._sent_s: float | None = None
-        self._send_us = 0
+        self._history = FrameHistory()
         self._position = np.zeros(3)
         self._velocity = np.zeros(3)
         self._axis = np.zeros(3)
@@ -127,6 +173,7 @@ class PoseStream:
     def reset(self) -> None:
         """Forget what was sent (the stream stopped): the next decision sends at once."""
         self._sent_s = None
+        self._history.clear()
 
     def decide(self, now_s: float, position_m: np.ndarray, axis: np.ndarray, discrete: int) -> SendReason:
         """Return why a pose goes now: DT1 at position_m, its pen axis, its discrete fields in one int."""
@@ -150,12 +197,9 @@ class PoseStream:
 
     def sent(self, now_s: float, send_us: int, position_m, axis: np.ndarray, discrete: int) -> None:
         """Take the frame just sent (its position as on the wire): the prediction starts from it."""
-        if self._sent_s is None:
-            self._velocity[:] = 0.0  # the remote predicts no motion from a first frame
-        else:
-            frame_velocity(self._position, self._send_us, position_m, send_us, out=self._velocity)
+        self._history.velocity(position_m, send_us, out=self._velocity)  # zero for a first frame
+        self._history.push(position_m, send_us)
         self._sent_s = now_s
-        self._send_us = send_us
         self._position[:] = position_m
         self._axis[:] = axis
         self._discrete = discrete

@@ -4,7 +4,7 @@ Each servo tick: take every datagram that arrived; keep a PoseFrame only if it i
 one applied (duplicates and out-of-order frames are dropped) and not older than max_pose_age_ms (stale);
 RMPflow (on DT2's model) turns the newest pose into joint targets streamed to the RobotDriver; DT2
 mirrors the measured robot; every 1/state_rate_hz a RobotState goes back. Between frames the target is
-predicted (sides/pose_stream.py): the last applied pose carried along the velocity of the last two frames,
+predicted (sides/pose_stream.py): the last applied pose carried along the velocity of the recent frames,
 which is what the operator side's send-on-delta stream expects the remote to do, timed from the frame's
 send time (a constant delay behind the operator's clock, whatever the jitter); a new frame's prediction
 starts where the last one's had got to, and the difference fades out over CORRECTION_FADE_S. Every
@@ -67,7 +67,7 @@ from dualtwin.robot.driver import JointState, RobotDriver
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
-from dualtwin.sides.pose_stream import CORRECTION_FADE_S, frame_velocity, predict_position
+from dualtwin.sides.pose_stream import CORRECTION_FADE_S, FrameHistory, predict_position
 from dualtwin.small_vectors import all_finite
 from dualtwin.spatial import quat_z_axis
 from dualtwin.twin.scene_config import SceneConfig
@@ -195,6 +195,7 @@ class RemoteSide:
         self._target_velocity = np.zeros(3)
         # The last applied frame, which the target's prediction starts from, and the correction fading out.
         self._predicting = False
+        self._frames = FrameHistory()  # the applied frames the velocity is taken over
         self._anchor_position = np.zeros(3)
         self._anchor_velocity = np.zeros(3)
         self._anchor_axis = np.array([0.0, 0.0, -1.0])
@@ -464,12 +465,11 @@ class RemoteSide:
             else:
                 logger.info("first pose applied: the robot follows DT2")
             last = None
-        if last is not None:  # a gap or a glitch gives no velocity: nothing to extrapolate from
-            self._target_velocity = frame_velocity(
-                last.position_m, last.send_time_us, position, frame.send_time_us
-            )
-        else:
-            self._target_velocity = np.zeros(3)
+        if last is None:  # a (re)start: nothing to extrapolate from
+            self._frames.clear()
+        # A gap or a glitch gives no velocity either (pose_stream.frame_velocity).
+        self._target_velocity = self._frames.velocity(position, frame.send_time_us)
+        self._frames.push(position, frame.send_time_us)
         # The new frame's prediction starts where the last one's has got to (no step): the gap between them,
         # the correction, fades out over CORRECTION_FADE_S from now.
         continued = last is not None and self._predicting
