@@ -114,9 +114,10 @@ def predict_position(position_m, velocity_m_s, elapsed_s: float, out: np.ndarray
 class PoseStreamConfig:
     """When the operator side sends a pose on change (see the module doc)."""
 
-    # DT1 this far off the remote's prediction: send. Measured on the lock-step demo (30 s, spiral): 0.05 mm
-    # 22.3 frames/s, tracking RMS 0.153 mm; 0.07 mm 21.6/s, 0.158 mm; 0.1 mm 21.3/s, 0.168 mm but the
-    # overshoot at the pen's touch-down made 9 safety interventions (none at 0.07 mm). docs/architecture.md.
+    # DT1 this far off the remote's prediction: send. On the lock-step demo's spiral (docs/architecture.md)
+    # 0.07 mm gives 21.7 frames/s (mostly keepalives) and a tracking RMS of 0.162 mm, under the 0.2 mm the
+    # issue asks; 0.05 mm saves little tracking for more frames, and its prediction's overshoot where the pen
+    # touches down made 10 safety interventions.
     position_threshold_m: float = 7e-5
     # The pen axis turned this far from the last frame's (the remote holds the axis between frames): send.
     axis_threshold_deg: float = 0.5
