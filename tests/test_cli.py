@@ -400,10 +400,11 @@ def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_c
         figures[bool(flags)] = json.loads(out.read_text())
     fixed, delta = figures[True], figures[False]
     assert fixed["fixed_rate"] and fixed["pose_frames_sent"] == 300 and fixed["pose_keepalives"] == 0
+    # 100 poses a second, and the clock heartbeats beside them; on the wire 28 B more a datagram.
     frame = fixed["pose_frame_bytes"]
-    assert fixed["uplink_bytes_per_s"] == 100 * frame and fixed["uplink_wire_bytes_per_s"] == 100 * (
-        frame + 28
-    )
+    heartbeats_per_s = fixed["uplink_bytes_per_s"] - 100 * frame
+    assert 0 < heartbeats_per_s < 200
+    assert fixed["uplink_wire_bytes_per_s"] > fixed["uplink_bytes_per_s"] + 100 * 28
     assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 65 and delta["pose_keepalives"] == 61
 
 
@@ -469,5 +470,9 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     assert op["link_security"]["handshakes_completed"] >= 1 and op["stats"]["robot_states_received"] > 50
     assert rem["stats"]["pose_frames_applied"] > 40  # the send-on-delta stream: some 20 a second, 3 s
     assert rem["link_security"]["handshakes_refused"] >= 1  # the stranger's Inits
-    # Every message on the wire was sealed: what the operator's socket sent is its messages plus 13 B each.
-    assert op["link_sent"]["bytes"] >= op["stats"]["bytes_sent"] + 13 * op["link_security"]["sealed"]
+    # Every datagram the operator's socket sent was sealed, or a handshake's (a 45 B Init, a 13 B Confirm
+    # per session), and none of the sealed ones (poses, heartbeats) was over 46 B.
+    security = op["link_security"]
+    handshake_bytes = 45 * security["handshakes_sent"] + 13 * security["handshakes_completed"]
+    assert op["link_sent"]["bytes"] == security["sealed_bytes"] + handshake_bytes
+    assert security["sealed_bytes"] <= 46 * security["sealed"]

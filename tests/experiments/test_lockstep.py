@@ -67,7 +67,8 @@ def test_a_different_seed_gives_a_different_loss_pattern(seed_3):
 def test_the_summary_has_the_demos_figures_exact_on_simulated_time(clean_link):
     summary, _ = clean_link
     assert summary.duration_s == DURATION_S
-    assert summary.pose_frames_sent == summary.pose_frames_applied == 100 * DURATION_S
+    # All but the first: it goes out with the first heartbeat, before the remote can judge its age.
+    assert summary.pose_frames_sent == summary.pose_frames_applied + 1 == 100 * DURATION_S
     assert summary.loop1_rate_hz == 1000.0 and summary.servo_rate_hz == 500.0
     assert summary.servo_missed_ratio == 0.0 and summary.watchdog_holds == 0
     # The protective layer is there and never needed: DT1 keeps to the remote's limits.
@@ -109,8 +110,10 @@ def test_frames_in_flight_when_the_run_ends_are_the_last_one_way_delays_worth():
     summary, _ = run_lockstep(
         DemoConfig(operator=FIXED_RATE, link=LinkOptions(rtt_ms=100.0), duration_s=DURATION_S)
     )
-    # Poses every 10 ms, 50 ms on the way: the last five are still travelling.
-    assert summary.pose_frames_sent - summary.pose_frames_applied == 5
+    # Poses every 10 ms, 50 ms on the way: the last five are still travelling. And the first 11 (0 to
+    # 100 ms) reach the remote before it has estimated the operator's clock, 1.5 round trips after the
+    # first heartbeat: they are dropped.
+    assert summary.pose_frames_sent - summary.pose_frames_applied == 5 + 11
 
 
 def test_a_cut_link_holds_the_robot_at_the_first_tick_past_the_timeout_and_resumes_without_a_jump():
@@ -166,11 +169,14 @@ def test_perception_runs_in_step_at_its_rate_and_its_cloud_reaches_dt1():
 def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
     summary, _ = run_lockstep(DemoConfig(duration_s=DURATION_S))
     assert not summary.fixed_rate
-    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time.
-    assert summary.pose_frames_sent == summary.pose_frames_applied == 65
+    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time. The first
+    # frame reaches the remote before it has an estimate of the operator's clock: dropped.
+    assert summary.pose_frames_sent == 65 and summary.pose_frames_applied == 64
     assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 234
     # Sealed (46 B a frame) with two 45 B clock heartbeats a second: within the 1,100 B/s of issue 10.
     assert summary.pose_frames_per_s * 46 + 2 * 45 <= 1100
-    assert summary.uplink_wire_bytes_per_s == round((POSE_FRAME_BYTES + 28) * 65 / DURATION_S, 1)
+    # The wire: the poses and the heartbeats, each with its 28 B of IP and UDP headers.
+    poses_per_s = (POSE_FRAME_BYTES + 28) * 65 / DURATION_S
+    assert 0 < summary.uplink_wire_bytes_per_s - poses_per_s < 200
     assert summary.tracking_rms_mm < 0.2 and summary.max_tip_step_mm < 0.1
     assert summary.safety_interventions == 0 and summary.watchdog_holds == 0

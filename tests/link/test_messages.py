@@ -113,7 +113,12 @@ def video_chunks(draw):
 
 
 heartbeats = st.builds(
-    m.Heartbeat, role=st.sampled_from(m.Role), uptime_ms=u32, echo_send_time_us=u64, **headers()
+    m.Heartbeat,
+    role=st.sampled_from(m.Role),
+    origin_time_us=u64,
+    receive_time_us=u64,
+    has_estimate=st.booleans(),
+    **headers(),
 )
 f32_box = st.lists(st.floats(-10, 10, width=32), min_size=6, max_size=6).map(
     lambda v: tuple(x for i in range(3) for x in sorted((v[2 * i], v[2 * i] + 1.0)))
@@ -147,7 +152,7 @@ def one_of_each():
         ),
         ch.split_point_cloud(np.random.default_rng(0).uniform(-0.5, 0.5, (400, 3)), cloud_id=9)[0],
         m.VideoChunk(frame_id=1, chunk_index=0, chunk_count=1, codec=m.VideoCodec.JPEG, data=b"\xff" * 100),
-        m.Heartbeat(role=m.Role.REMOTE, uptime_ms=1234, echo_send_time_us=99),
+        m.Heartbeat(role=m.Role.REMOTE, origin_time_us=1234, receive_time_us=99),
         m.SafetyLimits(
             fence_box_m=(-0.15, 0.15, -0.11, 0.11, -0.005, 0.15),
             tip_speed_m_s=0.25,
@@ -182,7 +187,7 @@ def test_pose_frame_sealed_by_the_secure_link_fits_the_46_byte_datagram():
 )
 def test_fixed_size_messages_have_their_documented_size(msg, size):
     assert len(m.encode(msg)) == size
-    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (85, 49, 26)
+    assert (m.ROBOT_STATE_BYTES, m.OBJECT_UPDATE_BYTES, m.HEARTBEAT_BYTES) == (85, 49, 31)
 
 
 def test_full_chunks_sealed_fit_a_1200_byte_datagram():
@@ -306,6 +311,8 @@ def test_wrong_version_unknown_type_and_short_datagrams_raise_link_error():
         m.decode(bytes([(m.WIRE_VERSION + 1) << 4 | m.MessageType.POSE_FRAME]) + good[1:])
     with pytest.raises(LinkError, match="unknown message type"):
         m.decode(bytes([m.WIRE_VERSION << 4 | 0x0F]) + good[1:])
+    with pytest.raises(LinkError, match="--key"):
+        m.decode(bytes([m.SECURE_LINK_NIBBLE << 4]) + good[1:])
     with pytest.raises(LinkError, match="header"):
         m.decode(b"")
     with pytest.raises(LinkError, match="bytes"):
@@ -333,6 +340,10 @@ def test_nan_position_on_the_wire_raises_link_error():
 def test_reserved_flag_bits_and_impossible_quaternions_raise_link_error():
     data = bytearray(m.encode(m.RobotState(joint_positions_rad=(0.0,) * 6)))
     data[m.HEADER_BYTES + 61] |= 0x80  # the status byte's one reserved bit
+    with pytest.raises(LinkError, match="reserved"):
+        m.decode(bytes(data))
+    data = bytearray(m.encode(m.Heartbeat(role=m.Role.OPERATOR, has_estimate=True)))
+    data[m.HEADER_BYTES + 1] |= 0x02  # the heartbeat's flags: bit 0 only
     with pytest.raises(LinkError, match="reserved"):
         m.decode(bytes(data))
     data = bytearray(m.encode(a_pose()))

@@ -10,6 +10,7 @@ from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import SimulatedClock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
+from fakes.clock_peer import sync_clocks
 
 DOWN = (0.0, 1.0, 0.0, 0.0)  # pen pointing down: 180° about x
 SERVO_TICK_S = 0.002
@@ -19,7 +20,8 @@ LINK_TIMEOUT_MS = 101.0
 
 
 @pytest.fixture
-def link():
+def unsynced_link():
+    """A started remote side and the operator's end of its link: no datagram has passed yet."""
     operator_end, remote_end = loopback_pair()
     robot = SimulatedUR3()
     side = RemoteSide(
@@ -28,6 +30,14 @@ def link():
     side.start()
     yield side, operator_end
     robot.close()
+
+
+@pytest.fixture
+def link(unsynced_link):
+    """The same once the remote has estimated the operator's clock (5 servo ticks of heartbeats)."""
+    side, operator_end = unsynced_link
+    sync_clocks(operator_end, side.clock, side.tick)
+    return side, operator_end
 
 
 def pose(seq, position, clock, sent_us=None, orientation=DOWN, **flags):
@@ -80,7 +90,7 @@ def test_duplicate_old_and_stale_poses_are_dropped(link):
     assert (s.pose_frames_received, s.pose_frames_applied) == (4, 1)
     assert s.dropped_duplicate_or_old == 2 and s.dropped_stale == 1 and s.bad_datagrams == 1
     # The robot state goes back to the sender once it has spoken.
-    state = decode(op.recv(1.0))
+    state = last_state(op)
     assert isinstance(state, RobotState) and not state.watchdog_holding
 
 
@@ -134,8 +144,8 @@ def test_watchdog_holds_at_the_first_tick_past_the_timeout_and_resumes_only_near
     assert np.linalg.norm(truth.tool_tip_pose().position - rest) > 0.001  # and it moves again
 
 
-def test_robot_waits_for_the_first_pose(link):
-    side, _ = link
+def test_robot_waits_for_the_first_pose(unsynced_link):
+    side, _ = unsynced_link
     truth = side.robot.world.ground_truth  # evaluation only
     start = truth.tool_tip_pose().position
     for _ in range(50):
@@ -145,8 +155,8 @@ def test_robot_waits_for_the_first_pose(link):
     assert side.stats.robot_states_sent == 0  # nothing was sent: no peer to answer
 
 
-def test_a_simulated_robots_time_keeps_to_the_loops_clock_when_servo_ticks_are_missed(link):
-    side, _ = link
+def test_a_simulated_robots_time_keeps_to_the_loops_clock_when_servo_ticks_are_missed(unsynced_link):
+    side, _ = unsynced_link
     robot = side.robot
     stalls = 0
 
@@ -271,10 +281,11 @@ def test_perception_falling_behind_holds_and_it_resumes_when_frames_come_again(l
     assert not side.stats.holding and side.stats.perception_holds == 1
 
 
-def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(link):
+def test_the_remote_sends_its_limits_at_the_start_of_a_session_and_every_second(unsynced_link):
     from dualtwin.link.messages import SafetyLimits
 
-    side, op = link
+    side, op = unsynced_link
+    sync_clocks(op, side.clock, side.tick)  # heartbeats only: the first state follows the first pose
     loop = DeadlineLoop(500.0, side.clock)
     received = []
     seq = 0
@@ -378,3 +389,32 @@ def test_a_frame_that_came_late_is_predicted_from_its_send_time_without_a_step(l
         tau = k * SERVO_TICK_S
         expected = b32 + velocity * (tau + late_s) + correction * np.exp(-tau / CORRECTION_FADE_S)
         np.testing.assert_allclose(side.rmp._target_pos, expected, atol=1e-9)  # send times are whole µs
+
+
+def test_until_it_has_estimated_the_operators_clock_every_pose_is_dropped_and_the_robot_held(unsynced_link):
+    side, op = unsynced_link
+    loop = DeadlineLoop(500.0, side.clock)
+    follow(side, op, loop, 0, 100)  # 20 poses, no heartbeat
+    s = side.stats
+    assert (s.pose_frames_received, s.dropped_no_clock_offset, s.pose_frames_applied) == (20, 20, 0)
+    assert s.holding and s.hold_reason == "link" and s.watchdog_holds == 0
+    # It answers with heartbeats only, and waits for the operator's.
+    assert s.robot_states_sent == 0 and last_state(op) is None
+    assert s.heartbeats_sent == 1 and s.heartbeats_received == 0
+
+
+def test_a_pose_from_the_future_beyond_half_the_rtt_plus_the_margin_is_stale(link):
+    side, op = link
+    # Over the loopback link the estimate's round trip is 0: the tolerance is the 5 ms margin exactly.
+    assert (side.stats.clock_offset_ms, side.stats.clock_rtt_ms) == (0.0, 0.0)
+    tip = home_tip(side)
+    now = now_us(side.clock)
+    op.send(pose(1, tip, side.clock, sent_us=2**63 - 1))  # forged far in the future
+    op.send(pose(2, tip, side.clock, sent_us=2**64 - 1))
+    op.send(pose(3, tip, side.clock, sent_us=now + 5_001))
+    side.tick()
+    s = side.stats
+    assert (s.dropped_from_future, s.dropped_stale, s.pose_frames_applied) == (3, 3, 0)
+    op.send(pose(4, tip, side.clock, sent_us=now + 5_000))  # within the tolerance
+    side.tick()
+    assert (s.dropped_from_future, s.pose_frames_applied) == (3, 1) and not s.holding

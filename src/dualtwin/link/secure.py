@@ -90,7 +90,7 @@ class SecureConfig:
     """After a rekey, the previous session's keys still open datagrams (those in flight) this long."""
     pending_timeout_s: float = 5.0
     """The responder forgets a session that no datagram confirmed within this long."""
-    handshake_after_silence_s: float | None = 2.0
+    handshake_after_silence_s: float | None = 1.0
     """The initiator starts a new handshake when nothing authenticated arrived for this long (the
     responder restarted and lost the session); None: never."""
     handshakes_per_s: float = 20.0
@@ -145,6 +145,10 @@ class SecureCounters:
     """Application messages sealed and sent to the peer."""
     opened: int = 0
     """Application messages authenticated, fresh and handed to the caller."""
+    sealed_bytes: int = 0
+    """UDP payload of the sealed messages sent to the peer, the overhead included (not the copies)."""
+    opened_bytes: int = 0
+    """UDP payload of the opened messages, as they arrived (sealed)."""
     rejected_auth: int = 0
     """Datagrams (or Responses) whose tag did not verify under any key that could have sealed them."""
     rejected_replay: int = 0
@@ -172,6 +176,10 @@ class SecureCounters:
     """Copies of sent messages sealed for observers."""
     send_errors: int = 0
     """Handshake datagrams and observer copies the inner transport failed to send."""
+
+    def to_json(self) -> dict[str, int]:
+        """Return the counters for a side's `--json` (keys are added to, never renamed)."""
+        return dataclasses.asdict(self)
 
 
 @runtime_checkable
@@ -244,6 +252,7 @@ class SecureTransport:
         else:
             raise ConfigError(f"role must be a LinkRole, got {role!r}")
         self._peer = peer
+        self._peer_source = _address_key(peer)
         # Sessions: the current one, the previous one (open only, until its grace ends), and on the
         # responder the one being confirmed and the observers'.
         self._session: Session | None = None
@@ -330,8 +339,10 @@ class SecureTransport:
             if session is None:
                 self._counters.dropped_before_session += 1
             else:
-                self.inner.send_to(session.seal(data), session.address)
+                sealed = session.seal(data)
+                self.inner.send_to(sealed, session.address)
                 self._counters.sealed += 1
+                self._counters.sealed_bytes += len(sealed)
             for observer in self._observers.values():
                 try:
                     self.inner.send_to(observer.seal(data), observer.address)
@@ -370,9 +381,8 @@ class SecureTransport:
                 if deadline_s is not None and clock.now() >= deadline_s:
                     return None
                 if wait_s and clock.now() == now_s:
-                    clock.sleep_until(
-                        now_s + wait_s
-                    )  # a simulated clock under a transport that waits in real time
+                    # A simulated clock over a transport that waited in real time: the wait happens here.
+                    clock.sleep_until(now_s + wait_s)
                 continue
             with self._lock:
                 plaintext = self._receive(got[0], got[1], clock.now())
@@ -506,11 +516,15 @@ class SecureTransport:
     # --- the responder's handshake ----------------------------------------------------------------
 
     def _on_init(self, data: bytes, address: tuple, source: tuple, now_s: float) -> None:
-        if not self._buckets.take(source, now_s):
-            self._counters.handshakes_rate_limited += 1
-            return
         if len(data) != INIT_BYTES:
             self._counters.rejected_malformed += 1
+            return
+        # Before any cryptography or state: a flood of Inits costs a bucket look-up each. The bound
+        # operator's own rekeys skip the buckets, so a flood with its address forged cannot starve them;
+        # such a flood costs one MAC a datagram, as forged data datagrams from that address already do.
+        bound = self._session is not None and self._session.source == source
+        if not bound and not self._buckets.take(source, now_s):
+            self._counters.handshakes_rate_limited += 1
             return
         entry = self._keys_by_id.get(init_key_id(data))
         init = None if entry is None else verify_init(data, entry[1])
@@ -574,7 +588,7 @@ class SecureTransport:
             return
         self._pending.clear()
         old = self._session
-        moved = old is not None and _address_key(old.address) != source
+        moved = old is not None and old.source != source
         if moved:
             logger.warning(
                 "operator session moved from %s to %s (a new session authenticated with the operator key)",
@@ -585,9 +599,8 @@ class SecureTransport:
             logger.info("operator session from %s", session.address)
         self._install(session, now_s)
         if moved:
-            self._previous = (
-                None  # the grace is for datagrams in flight across a rekey, not a second operator
-            )
+            # The grace is for datagrams in flight across a rekey, not for a second operator.
+            self._previous = None
 
     # --- receipt --------------------------------------------------------------------------------------
 
@@ -612,7 +625,7 @@ class SecureTransport:
                 counters.rejected_malformed += 1  # an initiator never receives one: its own, reflected
             return None
         if self.role is LinkRole.INITIATOR:
-            if source != _address_key(self._peer):
+            if source != self._peer_source:
                 counters.rejected_source += 1
                 self._audit.dropped(source, now_s, "not the session's peer")
                 return None
@@ -644,7 +657,9 @@ class SecureTransport:
             counters.rejected_replay += 1
             return None
         session.last_authenticated_s = now_s
-        if any(p is session for p in self._pending) or self._pending_observers.get(source) is session:
+        if (self._pending and session in self._pending) or (
+            self._pending_observers and self._pending_observers.get(source) is session
+        ):
             self._confirm(session, source, now_s)
         if session.observer and self.role is LinkRole.RESPONDER:
             if kind is DatagramKind.DATA:
@@ -653,6 +668,7 @@ class SecureTransport:
         if kind is DatagramKind.CONFIRM:
             return None
         counters.opened += 1
+        counters.opened_bytes += len(data)
         return session.decrypt(data, index)
 
     def _candidates(self, source: tuple | None, phase: int) -> list[Session] | None:
@@ -661,17 +677,10 @@ class SecureTransport:
         if self.role is LinkRole.INITIATOR:
             bound = [s for s in (self._session, self._previous) if s is not None]
         else:
-            bound = [
-                s
-                for s in (
-                    *reversed(self._pending),
-                    self._session,
-                    self._previous,
-                    self._observers.get(source),
-                    self._pending_observers.get(source),
-                )
-                if s is not None and _address_key(s.address) == source
-            ]
+            bound = [s for s in (*reversed(self._pending), self._session, self._previous) if s is not None]
+            if self._observers or self._pending_observers:
+                bound += [s for s in (self._observers.get(source), self._pending_observers.get(source)) if s]
+            bound = [s for s in bound if s.source == source]
         if not bound:
             return None
         return [s for s in bound if s.phase == phase]
