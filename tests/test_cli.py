@@ -174,6 +174,9 @@ def test_demo_rejects_bad_flags_with_what_to_do():
     assert result.exit_code == 2 and "micro" in result.output
     result = runner.invoke(app, ["demo", "--pose-rate-hz", "300"])
     assert result.exit_code == 2 and "divide" in result.output
+    # 10 Hz at most cannot keep the remote's watchdog fed on change; at a fixed rate it is the user's choice.
+    result = runner.invoke(app, ["demo", "--pose-rate-hz", "10"])
+    assert result.exit_code == 2 and "keepalive" in result.output and "fixed rate" in result.output
     result = runner.invoke(app, ["operator", "--remote", "nohost"])
     assert result.exit_code == 2 and "HOST:PORT" in result.output
 
@@ -340,7 +343,8 @@ def test_ctrl_c_stops_the_demo_early_and_it_still_prints_and_writes_its_summary(
     assert demo.returncode == 0, output
     assert "stopped early" in output and "Summary" in output
     summary = json.loads(out.read_text())
-    assert 2.0 < summary["duration_s"] < 30.0 and summary["pose_frames_applied"] > 100
+    # The send-on-delta stream: a keepalive every 48 ms at least, some 40 frames in 2 s.
+    assert 2.0 < summary["duration_s"] < 30.0 and summary["pose_frames_applied"] > 40
 
 
 def test_the_deadman_flag_is_explained_and_bad_forms_are_refused_naming_the_valid_ones():
@@ -384,6 +388,24 @@ def test_a_demo_whose_robot_a_fatal_fault_stopped_writes_its_summary_and_exits_3
     assert result.exit_code == 3, result.output
     assert "fatal fault" in result.output and "non-finite" in result.output
     assert json.loads(out.read_text())["fault"] == "RMPflow returned a non-finite joint target"
+
+
+def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_change(tmp_path):
+    figures = {}
+    for flags in ([], ["--fixed-rate"]):
+        out = tmp_path / f"demo{len(flags)}.json"
+        args = ["demo", "--lockstep", "--headless", "--duration", "3", "--json", str(out), *flags]
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        figures[bool(flags)] = json.loads(out.read_text())
+    fixed, delta = figures[True], figures[False]
+    assert fixed["fixed_rate"] and fixed["pose_frames_sent"] == 300 and fixed["pose_keepalives"] == 0
+    # 100 poses a second, and the clock heartbeats beside them; on the wire 28 B more a datagram.
+    frame = fixed["pose_frame_bytes"]
+    heartbeats_per_s = fixed["uplink_bytes_per_s"] - 100 * frame
+    assert 0 < heartbeats_per_s < 200
+    assert fixed["uplink_wire_bytes_per_s"] > fixed["uplink_bytes_per_s"] + 100 * 28
+    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 65 and delta["pose_keepalives"] == 61
 
 
 def test_operator_and_remote_refuse_to_start_without_a_key_or_insecure_and_say_how():
@@ -446,7 +468,7 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     op = json.loads((tmp_path / "operator.json").read_text())
     rem = json.loads(remote_json.read_text())
     assert op["link_security"]["handshakes_completed"] >= 1 and op["stats"]["robot_states_received"] > 50
-    assert rem["stats"]["pose_frames_applied"] > 50
+    assert rem["stats"]["pose_frames_applied"] > 40  # the send-on-delta stream: some 20 a second, 3 s
     assert rem["link_security"]["handshakes_refused"] >= 1  # the stranger's Inits
     # Every datagram the operator's socket sent was sealed, or a handshake's (a 45 B Init, a 13 B Confirm
     # per session), and none of the sealed ones (poses, heartbeats) was over 46 B.

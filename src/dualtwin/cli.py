@@ -226,7 +226,21 @@ DemoSeed = Annotated[
 Scaling = Annotated[
     str, typer.Option("--scaling", help="Motion scaling: micro (1.3:1), normal, macro (0.7:1) or a ratio.")
 ]
-PoseRate = Annotated[float, typer.Option("--pose-rate-hz", help="Pose frames per second, 1–1000.")]
+PoseRate = Annotated[
+    float,
+    typer.Option(
+        "--pose-rate-hz",
+        help="The highest pose rate, 1–1000 frames per second; with --fixed-rate, the rate of every pose.",
+    ),
+]
+FixedRate = Annotated[
+    bool,
+    typer.Option(
+        "--fixed-rate",
+        help="Send every pose at --pose-rate-hz (the paper's stream) instead of the default send-on-delta "
+        "stream (a pose when DT1 leaves what the remote predicts, or a keepalive every 48 ms).",
+    ),
+]
 Duration = Annotated[
     float | None, typer.Option("--duration", help="Seconds to run (default: the whole scripted spiral).")
 ]
@@ -480,6 +494,7 @@ def demo(
     duration_s: Duration = None,
     scaling: Scaling = "normal",
     pose_rate_hz: PoseRate = 100.0,
+    fixed_rate: FixedRate = False,
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
@@ -554,6 +569,7 @@ def demo(
             scene=scene_config,
             scaling=_scaling(scaling),
             pose_rate_hz=pose_rate_hz,
+            fixed_rate=fixed_rate,
             deadman=_deadman(deadman, device, lockstep),
         ),
         remote=RemoteConfig(scene=scene_config, safety=_safety(scene, geofence)),
@@ -580,7 +596,8 @@ def demo(
     )
     typer.echo(
         f"DualTwin demo: {where}, RTT {rtt_ms:g} ms, loss {loss:g}, "
-        f"poses at {pose_rate_hz:g} Hz, scaling {scaling}{looking}. Starting: building the twins (the "
+        f"poses {'at' if fixed_rate else 'on change, at most'} {pose_rate_hz:g} Hz, "
+        f"scaling {scaling}{looking}. Starting: building the twins (the "
         "first run also compiles the RMPflow kernel, ~20 s)…"
     )
     typer.echo(f"the remote enforces a {config.remote.safety.describe().splitlines()[0]}")
@@ -625,6 +642,7 @@ def operator(
     duration_s: Duration = None,
     scaling: Scaling = "normal",
     pose_rate_hz: PoseRate = 100.0,
+    fixed_rate: FixedRate = False,
     speed_mm_s: Annotated[
         float, typer.Option("--speed-mm-s", help="Scripted pen speed on the paper.")
     ] = 20.0,
@@ -656,6 +674,7 @@ def operator(
         scene=_load_scene(scene),
         scaling=_scaling(scaling),
         pose_rate_hz=pose_rate_hz,
+        fixed_rate=fixed_rate,
         deadman=_deadman(deadman, device),
     )
     factory, natural_s = stylus_device(device, config, speed_mm_s / 1000)
@@ -686,8 +705,13 @@ def operator(
     stats = report.stats
     _write_report(report, json_out, log_out)
     typer.echo(
-        f"done: {stats.pose_frames_sent} poses sent, "
-        f"{stats.robot_states_received} robot states received, "
+        f"done: {stats.pose_frames_sent} poses sent"
+        + (
+            ""
+            if fixed_rate
+            else f" ({stats.pose_keepalives} keepalives, {stats.pose_frames_suppressed} suppressed)"
+        )
+        + f", {stats.robot_states_received} robot states received, "
         f"loop 1 at {report.loop_rate_hz:.0f} Hz (stylus → DT1 p99 {report.latency_p99_ms:.2f} ms)"
     )
     if stats.remote_fault:

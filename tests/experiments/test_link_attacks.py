@@ -50,7 +50,8 @@ def test_on_the_secure_link_nothing_the_attacker_sends_is_accepted_at_either_end
     assert attacks["receive_errors"] == 0 and details["remote_errors"] == details["operator_errors"] == []
     assert attacks["remote_replies_elsewhere"] == 0  # the feedback never went to the hijacker
     # The genuine messages did get through: the audit is not vacuous.
-    assert attacks["messages_delivered"][UPLINK] > 200 and attacks["messages_delivered"][DOWNLINK] > 200
+    # (The uplink is the send-on-delta stream: about 22 poses a second and the heartbeats.)
+    assert attacks["messages_delivered"][UPLINK] > 50 and attacks["messages_delivered"][DOWNLINK] > 200
     operator, (first_remote, new_remote) = attacks["operator_secure"], attacks["remote_secure"]
     # The new remote's session is the operator's reconnection, never the replayed one.
     assert operator["handshakes_completed"] == 2 and new_remote["handshakes_completed"] == 1

@@ -85,7 +85,9 @@ def unskewed():
 @pytest.mark.parametrize("skew_s", SKEWS_S, ids=["operator+120s", "operator-120s"])
 def test_a_skewed_operator_drives_the_lockstep_demo_as_an_unskewed_one(unskewed, skew_s):
     skewed = lockstep(skew_s)
-    assert skewed.pose_frames_applied == unskewed.pose_frames_applied > 250
+    # The send-on-delta stream: some 21 frames a second for 3 s (its prediction runs on the frames' send
+    # times, which the skew moves by 120 s: it sees only their differences).
+    assert skewed.pose_frames_applied == unskewed.pose_frames_applied > 55
     assert skewed.tracking_rms_mm == unskewed.tracking_rms_mm < 0.3
     # The lag is measured on DT1's log moved onto the remote's clock by the estimated offset (the
     # unskewed run's resolves to 0), whose error is half the chosen heartbeat sample's asymmetry, at most

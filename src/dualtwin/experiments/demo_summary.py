@@ -17,13 +17,14 @@ import numpy as np
 
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.tracking import TrackingResult, best_lag_tracking
-from dualtwin.link.messages import POSE_FRAME_BYTES
+from dualtwin.link.messages import LINK_OVERHEAD_BYTES, POSE_FRAME_BYTES
 from dualtwin.perception.cloud_updates import cloud_centroids
 from dualtwin.sides.reports import OperatorReport, RemoteReport
 
 if TYPE_CHECKING:
     from dualtwin.experiments.demo import DemoConfig
 
+IP_UDP_HEADER_BYTES = 28  # an IPv4 header (20 B, no options) and a UDP header (8 B) on every datagram
 SETTLE_S = 2.0  # tracking is judged after this much of the run
 MAX_LAG_S = 0.5  # the longest lag of the robot behind DT1 that the lag search tries
 
@@ -42,7 +43,7 @@ class DemoSummary:
     pose_frame_bytes: int
     pose_frames_sent: int
     pose_frames_applied: int
-    uplink_bytes_per_s: float
+    uplink_bytes_per_s: float  # UDP payload (sealed, tags and handshakes included, where the link counts it)
     downlink_bytes_per_s: float
     tracking_rms_mm: float | None  # the robot's true pen tip against DT1's, after the best lag
     tracking_max_mm: float | None
@@ -89,6 +90,18 @@ class DemoSummary:
     drift_max_mm: float | None = None
     drift_alerts: int = 0
     pose_stream_stops: int = 0  # times the operator's stylus fell silent and its pose stream stopped
+    # The pose stream: fixed-rate or send-on-delta, its frames per second, and the delta stream's counts
+    # (pose periods without a frame; why the frames sent went: keepalive, DT1 off the remote's prediction,
+    # the pen axis turned, a discrete field changed).
+    fixed_rate: bool = False
+    pose_frames_per_s: float = 0.0
+    pose_frames_suppressed: int = 0
+    pose_keepalives: int = 0
+    pose_sends_position: int = 0
+    pose_sends_axis: int = 0
+    pose_sends_discrete: int = 0
+    # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
+    uplink_wire_bytes_per_s: float = 0.0
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -157,15 +170,22 @@ def summarise(
     if not math.isfinite(op.latency_p50_ms):
         not_computed["loop1_latency"] = "loop 1 never ticked"
     stats, rstats = op.stats, rem.stats
+    # The uplink as the network saw it (sealed datagrams, handshakes and heartbeats included) where the
+    # link counts it; else (an in-memory link) the messages the operator side sent.
+    sent = op.link_sent
+    uplink_bytes, uplink_datagrams = (
+        (sent.bytes, sent.datagrams) if sent is not None else (stats.bytes_sent, stats.datagrams_sent)
+    )
     p = rem.perception
     return DemoSummary(
         duration_s=round(op.duration_s, 3),
         rtt_ms=config.link.rtt_ms,
         loss=config.link.loss,
-        pose_frame_bytes=POSE_FRAME_BYTES,
+        # A pose on the wire: sealed (its tag, counter and first byte) where the link is authenticated.
+        pose_frame_bytes=POSE_FRAME_BYTES + (LINK_OVERHEAD_BYTES if op.link_security is not None else 0),
         pose_frames_sent=stats.pose_frames_sent,
         pose_frames_applied=rstats.pose_frames_applied,
-        uplink_bytes_per_s=round(stats.bytes_sent / op.duration_s, 1),
+        uplink_bytes_per_s=round(uplink_bytes / op.duration_s, 1),
         downlink_bytes_per_s=round(stats.bytes_received / op.duration_s, 1),
         tracking_rms_mm=None if tracking is None else round(tracking.rms_m * 1000, 3),
         tracking_max_mm=None if tracking is None else round(tracking.max_m * 1000, 3),
@@ -212,6 +232,16 @@ def summarise(
         drift_max_mm=round(stats.drift_max_mm, 3) if stats.robot_states_received else None,
         drift_alerts=stats.drift_alerts,
         pose_stream_stops=stats.pose_stream_stops,
+        fixed_rate=config.operator.fixed_rate,
+        pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
+        pose_frames_suppressed=stats.pose_frames_suppressed,
+        pose_keepalives=stats.pose_keepalives,
+        pose_sends_position=stats.pose_sends_position,
+        pose_sends_axis=stats.pose_sends_axis,
+        pose_sends_discrete=stats.pose_sends_discrete,
+        uplink_wire_bytes_per_s=round(
+            (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
+        ),
         not_computed=not_computed,
     )
 
@@ -224,6 +254,9 @@ SUMMARY_LABELS = [
     ("pose_frames_sent", "pose frames sent", ""),
     ("pose_frames_applied", "pose frames applied by DT2", ""),
     ("uplink_bytes_per_s", "uplink (operator → remote)", "B/s"),
+    ("uplink_wire_bytes_per_s", "uplink on the wire (with IP/UDP headers)", "B/s"),
+    ("pose_frames_per_s", "pose frames per second", "/s"),
+    ("pose_keepalives", "pose keepalives (send-on-delta)", ""),
     ("downlink_bytes_per_s", "downlink (remote → operator)", "B/s"),
     ("lag_ms", "robot behind DT1 (best-aligned lag)", "ms"),
     ("tracking_rms_mm", "robot vs DT1 after the lag, RMS", "mm"),

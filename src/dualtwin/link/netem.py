@@ -486,6 +486,8 @@ class InMemoryTransport:
         self.address: tuple = ("in-memory", next(self._addresses))
         """This end's pseudo-address: the source its datagrams carry to the other end."""
         self.datagrams_sent = 0
+        self.bytes_sent = 0
+        """Payload bytes of the datagrams sent (as a socket's UDP payload)."""
         self.datagrams_received = 0
         self.datagrams_dropped = 0
         """Arrived while this end's queue was full or it was closed (a full socket buffer drops too)."""
@@ -512,6 +514,7 @@ class InMemoryTransport:
         if self._peer is None:
             raise LinkError("InMemoryTransport has no peer: make pairs with loopback_pair()")
         self.datagrams_sent += 1
+        self.bytes_sent += len(data)
         self._peer._deliver(bytes(data), self.address)
 
     def send_to(self, data: bytes, address: tuple) -> None:
@@ -527,6 +530,7 @@ class InMemoryTransport:
             self.datagrams_unroutable += 1
             return
         self.datagrams_sent += 1
+        self.bytes_sent += len(data)
         peer._deliver(bytes(data), self.address)
 
     def inject(self, data: bytes, source: tuple) -> None:

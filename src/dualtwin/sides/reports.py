@@ -67,9 +67,10 @@ class LinkSent:
                 counters = layer.outgoing_counters
                 return cls(datagrams=counters.offered, bytes=counters.bytes_offered)
         for layer in _stack(transport):
-            udp_counters = getattr(layer, "counters", None)
-            if hasattr(udp_counters, "bytes_sent") and hasattr(udp_counters, "datagrams_sent"):
-                return cls(datagrams=udp_counters.datagrams_sent, bytes=udp_counters.bytes_sent)
+            # A socket's counters, or an in-memory end's own (the lock-step link).
+            counted = getattr(layer, "counters", layer)
+            if isinstance(getattr(counted, "bytes_sent", None), int) and hasattr(counted, "datagrams_sent"):
+                return cls(datagrams=counted.datagrams_sent, bytes=counted.bytes_sent)
         return None
 
 
