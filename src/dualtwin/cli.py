@@ -884,12 +884,16 @@ def eval_faults(
     """Inject faults into the demo and score the robot from the simulated world's ground truth.
 
     Scenarios: loss 0–30 %, bursts, reordering, duplication, a 2 s link cut, the remote side restarted,
-    10⁵ forged poses at up to 10 m/s, RMPflow and driver faults, a deadman release (on the lock-step
-    demo, seeded), and the operator side or the remote side SIGKILLed (real processes, the robot in a
-    process of its own). Per scenario under `scenarios.NAME`, and the worst over all
-    at the top level: geofence_violations, max_tip_speed_m_s, max_tip_step_mm, max_hold_latency_ms,
-    resync_jumps, faults_injected, faults_stopped, stylus_force_max_n, tracking_rms_mm; `not_run` lists
-    the scenarios that cannot run yet, and why.
+    10⁵ forged poses at up to 10 m/s (on an unauthenticated link on purpose: they test the safety
+    layer), an on-path attacker on the authenticated link (link_attacks: forged, replayed, hijacking and
+    malformed datagrams at both ends, and the whole session replayed into a restarted remote), RMPflow
+    and driver faults, a deadman release (on the lock-step demo, seeded), and the operator side or the
+    remote side SIGKILLed (real processes, the robot in a process of its own). Per scenario under
+    `scenarios.NAME`, and the worst over all at the top level: geofence_violations, max_tip_speed_m_s,
+    max_tip_step_mm, max_hold_latency_ms, resync_jumps, faults_injected, faults_stopped,
+    stylus_force_max_n, tracking_rms_mm, forged_accepted, replayed_accepted, hijack_accepted,
+    malformed_crashes (null where no scenario attacked the link); `not_run` lists the scenarios that
+    cannot run yet, and why.
     """
     _start_logging(log_level, log_file)
     import json
