@@ -418,3 +418,19 @@ def test_a_pose_from_the_future_beyond_half_the_rtt_plus_the_margin_is_stale(lin
     op.send(pose(4, tip, side.clock, sent_us=now + 5_000))  # within the tolerance
     side.tick()
     assert (s.dropped_from_future, s.pose_frames_applied) == (3, 1) and not s.holding
+
+
+def test_a_servo_tick_takes_in_a_bounded_number_of_datagrams_so_a_flood_cannot_hold_it(link):
+    from dualtwin.sides.remote import MAX_DATAGRAMS_PER_TICK
+
+    side, op = link
+    for _ in range(3 * MAX_DATAGRAMS_PER_TICK):
+        op.send(b"\x01\x02garbage")
+    op.send(pose(10, home_tip(side), side.clock))  # behind the flood
+    side.tick()
+    assert side.stats.bad_datagrams == MAX_DATAGRAMS_PER_TICK and side.stats.pose_frames_received == 0
+    side.tick()
+    side.tick()
+    assert side.stats.bad_datagrams == 3 * MAX_DATAGRAMS_PER_TICK and side.stats.pose_frames_received == 0
+    side.tick()  # the fourth tick reaches the pose: late, never lost
+    assert side.stats.pose_frames_received == 1 and side.stats.pose_frames_applied == 1

@@ -75,6 +75,9 @@ from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
 DISPLAY_VOXEL_M = 0.01  # DT1 shows the foreign cloud as spheres of this size
+# Datagrams one loop-1 tick takes in at most: the remote sends a few a millisecond at most (states, cloud
+# chunks, heartbeats), and a flood costs a 1 kHz tick a bounded time (the kernel drops the rest).
+MAX_DATAGRAMS_PER_TICK = 32
 LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
 FAULT_FRAME_COPIES = 3  # a fault is sent this many times: one lost datagram must not hide it
 _TIP_RING_TICKS = 4096  # DT1's tips kept for the drift monitor: 4 s at 1 kHz, more than any lag it takes
@@ -442,7 +445,10 @@ class OperatorSide:
         return frame
 
     def _receive(self) -> None:
-        while (data := self.transport.recv(0.0)) is not None:
+        for _ in range(MAX_DATAGRAMS_PER_TICK):
+            data = self.transport.recv(0.0)
+            if data is None:
+                return
             self.stats.bytes_received += len(data)
             try:
                 message = decode(data)

@@ -86,6 +86,10 @@ from dualtwin.twin.twin import DigitalTwin
 
 CLOUD_KEEPALIVE_S = 1.0  # the foreign-object cloud goes to the operator on change and at least this often
 CLOUD_CHUNKS_PER_TICK = 4  # pace the cloud's datagrams so one update never floods a servo tick
+# Datagrams one servo tick takes in at most: the operator sends at most 2 a tick (1 kHz poses), so this
+# never delays one of its frames, and a flood of garbage costs a tick a bounded time (the socket's buffer
+# overflows in the kernel instead, where dropping is free). Unbounded, 50,000/s took most of the ticks.
+MAX_DATAGRAMS_PER_TICK = 32
 SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's start and this often after
 # The prediction's clock (RemoteSide._lateness_s): the least transit lately creeps up this fast (5 ms a
 # second: a jittered link's floor is back within its jitter in well under a second), and a frame counts as
@@ -435,7 +439,10 @@ class RemoteSide:
         stats.ticks += 1
 
     def _receive(self, now_s: float) -> None:
-        while (data := self.transport.recv(0.0)) is not None:
+        for _ in range(MAX_DATAGRAMS_PER_TICK):
+            data = self.transport.recv(0.0)
+            if data is None:
+                return
             self.stats.bytes_received += len(data)
             try:
                 message = decode(data)
