@@ -102,12 +102,14 @@ class SecureConfig:
     """Observer sessions the responder serves at once (each gets a copy of every datagram it sends)."""
     replay_window: int = 1024
     """Packets the replay window spans (≥ 128)."""
-    max_drops_per_recv: int = 16
+    max_drops_per_recv: int = 8
     """Dropped datagrams one `recv` looks at past its deadline (a `recv(0)`: all it looks at) before it
     returns None. A flood then costs a 500 Hz servo tick at most this many rejections (≈ 3–17 µs each
-    here: well under a millisecond) and the socket's buffer overflows in the kernel, where dropping is
-    free; the peer's datagrams queue behind the flood's, or are dropped with them (the link watchdog
-    then holds the robot), never worse. 256 cost the flooded servo loop 58 % of its ticks."""
+    here) and the socket's buffer overflows in the kernel, where dropping is free; the peer's datagrams
+    queue behind the flood's, or are dropped with it (the link watchdog then holds the robot), never
+    worse. Measured with benchmarks/link_flood.py (50,000/s, half of them with the operator's address
+    forged, on this 2-core machine with the flooder on it): 256 cost the servo loop 58 % of its ticks,
+    16 cost 1.6 %, 8 cost 0.57 % (the robot held, or followed the operator within 0.31 mm)."""
 
     def __post_init__(self) -> None:
         for name in (
