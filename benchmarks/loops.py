@@ -27,6 +27,8 @@ KEYS = (
     "servo_rate_hz",
     "servo_missed_ratio",
     "uplink_bytes_per_s",
+    "uplink_wire_bytes_per_s",
+    "pose_frames_per_s",
     "downlink_bytes_per_s",
     "lag_ms",
     "tracking_rms_mm",

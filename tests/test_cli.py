@@ -274,6 +274,23 @@ def test_a_malformed_physical_table_is_refused_naming_its_line(tmp_path):
         assert "scene.toml:5: [physical]" in result.output and "base_offset_m" in result.output, result.output
 
 
+def _listening_remote(port: int, *args: str) -> tuple[subprocess.Popen, list[str]]:
+    """Start `dualtwin remote` on 127.0.0.1:port; return it once it listens, and the lines it printed."""
+    remote = subprocess.Popen(
+        [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    before: list[str] = []
+    while "listening on 127.0.0.1:" not in (line := remote.stdout.readline()):
+        if not line:
+            remote.kill()
+            raise AssertionError("".join(before))
+        before.append(line)
+    return remote, before
+
+
 def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
     import signal
     import socket
@@ -286,18 +303,19 @@ def test_sigterm_stops_the_remote_side_and_it_still_writes_its_report(tmp_path):
     # tip computed from the measured joints does not.
     scene = tmp_path / "scene.toml"
     scene.write_text("[physical]\nbase_offset_m = [0.003, 0.0, 0.0]\n")
-    remote = subprocess.Popen(
-        [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", "--duration", "120"]
-        + ["--json", str(out), "--log", str(tmp_path / "remote.npz"), "--scene", str(scene), "--insecure"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    remote, before = _listening_remote(
+        port,
+        "--duration",
+        "120",
+        "--json",
+        str(out),
+        "--log",
+        str(tmp_path / "remote.npz"),
+        "--scene",
+        str(scene),
+        "--insecure",
     )
     try:
-        before = []
-        while "listening on 127.0.0.1:" not in (line := remote.stdout.readline()):
-            assert line, "".join(before)
-            before.append(line)
         # It says what it enforces, and that its link is not authenticated, before it listens.
         assert any("the remote enforces" in b for b in before) and any("geofence" in b for b in before)
         assert any("--insecure: the link is not authenticated" in b for b in before)
@@ -428,18 +446,10 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     remote_json = tmp_path / "remote.json"
-    remote = subprocess.Popen(
-        [sys.executable, "-m", "dualtwin", "remote", "--listen", f"127.0.0.1:{port}", "--duration", "60"]
-        + ["--key", str(key), "--json", str(remote_json)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+    remote, before = _listening_remote(
+        port, "--duration", "60", "--key", str(key), "--json", str(remote_json)
     )
     try:
-        before = []
-        while "listening on 127.0.0.1:" not in (line := remote.stdout.readline()):
-            assert line, "".join(before)
-            before.append(line)
         assert any("authenticated and encrypted with key" in b for b in before), before
         operator = [sys.executable, "-m", "dualtwin", "operator", "--remote", f"127.0.0.1:{port}"]
         # First an operator with another key: refused at the handshake, it moves nothing.
