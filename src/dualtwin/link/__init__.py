@@ -2,7 +2,8 @@
 
 `messages` defines every datagram; `Transport` is the interface that `UdpTransport`, the in-memory
 `loopback_pair` and the impairing `NetworkEmulator` share; `SecureTransport` seals the datagrams of any
-of them from a pre-shared `LinkKey` (`keys`, `handshake`, `session`, `replay_window`).
+of them from a pre-shared `LinkKey` (`keys`, `handshake`, `session`, `replay_window`);
+`HeartbeatExchange` and `ClockOffsetEstimator` estimate the peer's clock (NTP's four timestamps).
 """
 
 from dualtwin.link.chunks import (
@@ -11,6 +12,8 @@ from dualtwin.link.chunks import (
     split_point_cloud,
     split_video_frame,
 )
+from dualtwin.link.clock_offset import ClockOffsetEstimator
+from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.keys import KeyRole, LinkKey, generate_key, load_key_file, observer_key, write_key_file
 from dualtwin.link.messages import (
     LINK_OVERHEAD_BYTES,
@@ -57,6 +60,8 @@ from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpCounters, UdpTransport
 
 __all__ = [
+    "ClockOffsetEstimator",
+    "HeartbeatExchange",
     "LINK_OVERHEAD_BYTES",
     "MAX_DATAGRAM_BYTES",
     "MAX_POINTS_PER_CHUNK",
