@@ -650,3 +650,28 @@ def test_one_poll_looks_at_a_bounded_number_of_dropped_datagrams_so_a_flood_cann
     limit = remote.config.max_drops_per_recv
     assert remote.counters.rejected_source == limit and queued(remote) == 1000 - limit + 1
     assert drain(remote) == [b"behind the flood"]
+
+
+def test_a_captured_init_replayed_at_any_rate_into_a_restarted_remote_cannot_keep_the_operator_out():
+    key = generate_key()
+    operator, remote, ta, tb, clock = make_tapped_pair(key=key)
+    connect(operator, remote)
+    (captured_init,) = [d for d in ta.sent if len(d) == 45]  # the session's Init, off the wire
+    # The remote restarts (a fresh responder, as a new process, on the same address); the attacker
+    # replays the Init 1000 times with the operator's own address forged, more than any bucket holds.
+    restarted = SecureTransport(tb, key, LinkRole.RESPONDER, clock=clock)
+    for _ in range(1000):
+        tb.inject(captured_init, ta.address)
+    assert drain(restarted) == []
+    c = restarted.counters
+    # The first copy is answered (a fresh remote cannot know it is old: its Response goes nowhere
+    # useful); every later copy is refused before the buckets, which stay full for the real operator.
+    assert c.handshakes_sent == 1 and c.handshakes_refused == 999 and c.handshakes_rate_limited == 0
+    clock.advance(SecureConfig().handshake_after_silence_s)  # the operator hears nothing: it handshakes
+    operator.recv(0)
+    assert restarted.recv(0) is None
+    assert operator.recv(0) is None
+    assert restarted.recv(0) is None
+    assert restarted.connected and operator.counters.handshakes_completed == 2
+    operator.send(b"back")
+    assert drain(restarted) == [b"back"]

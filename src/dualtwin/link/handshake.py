@@ -128,6 +128,13 @@ def init_key_id(data: bytes) -> bytes | None:
     return bytes(data[1 : 1 + KEY_ID_BYTES])
 
 
+def init_timestamp_us(data: bytes) -> int | None:
+    """Return the timestamp an Init claims (unauthenticated: only for refusing a replay before any work)."""
+    if len(data) != INIT_BYTES:
+        return None
+    return _INIT_BODY.unpack_from(data)[3]
+
+
 def verify_init(data: bytes, hs_key: bytes) -> Init | None:
     """Return the Init in data if it is one and its MAC verifies under hs_key (constant time), else None."""
     if len(data) != INIT_BYTES:

@@ -45,6 +45,7 @@ from dualtwin.link.handshake import (
     encode_response,
     handshake_key,
     init_key_id,
+    init_timestamp_us,
     parse_first_byte,
     verify_init,
     verify_response,
@@ -252,6 +253,7 @@ class SecureTransport:
                     f"{key!r} is an observer key"
                 )
             observer = observer_key(key)
+            self._operator_key_id = key.key_id
             self._keys_by_id = {
                 key.key_id: (key, handshake_key(key)),
                 observer.key_id: (observer, handshake_key(observer)),
@@ -530,10 +532,19 @@ class SecureTransport:
         # operator's own rekeys skip the buckets, so a flood with its address forged cannot starve them;
         # such a flood costs one MAC a datagram, as forged data datagrams from that address already do.
         bound = self._session is not None and self._session.source == source
+        # An operator Init no newer than the newest accepted is a replay (or a forgery claiming one):
+        # refused before the buckets, so replaying a captured Init at any rate, its source forged as the
+        # operator's, cannot drain the operator's bucket and keep a restarted remote from reconnecting.
+        # (The claim is unauthenticated; it is only used to refuse, which the MAC check would do too.)
+        key_id = init_key_id(data)
+        if key_id == self._operator_key_id and init_timestamp_us(data) <= self._newest_operator_init_us:
+            self._counters.handshakes_refused += 1
+            self._audit.dropped(source, now_s, "a replayed handshake")
+            return
         if not bound and not self._buckets.take(source, now_s):
             self._counters.handshakes_rate_limited += 1
             return
-        entry = self._keys_by_id.get(init_key_id(data))
+        entry = self._keys_by_id.get(key_id)
         init = None if entry is None else verify_init(data, entry[1])
         if init is None:
             self._counters.handshakes_refused += 1
