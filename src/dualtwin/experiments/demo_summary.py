@@ -97,6 +97,11 @@ class DemoSummary:
     pose_frames_per_s: float = 0.0
     pose_frames_suppressed: int = 0
     pose_keepalives: int = 0
+    # Of the keepalives, those sent as the small PoseKeepalive (not in pose_frames_sent), per second; and
+    # those the remote took based on another frame than its last applied one (a full frame was lost).
+    pose_keepalive_messages: int = 0
+    pose_keepalive_messages_per_s: float = 0.0
+    pose_keepalives_unmatched: int = 0
     pose_sends_position: int = 0
     pose_sends_axis: int = 0
     pose_sends_discrete: int = 0
@@ -236,6 +241,9 @@ def summarise(
         pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
         pose_frames_suppressed=stats.pose_frames_suppressed,
         pose_keepalives=stats.pose_keepalives,
+        pose_keepalive_messages=stats.pose_keepalive_messages,
+        pose_keepalive_messages_per_s=round(stats.pose_keepalive_messages / op.duration_s, 2),
+        pose_keepalives_unmatched=rstats.pose_keepalives_unmatched,
         pose_sends_position=stats.pose_sends_position,
         pose_sends_axis=stats.pose_sends_axis,
         pose_sends_discrete=stats.pose_sends_discrete,
@@ -257,6 +265,7 @@ SUMMARY_LABELS = [
     ("uplink_wire_bytes_per_s", "uplink on the wire (with IP/UDP headers)", "B/s"),
     ("pose_frames_per_s", "pose frames per second", "/s"),
     ("pose_keepalives", "pose keepalives (send-on-delta)", ""),
+    ("pose_keepalive_messages_per_s", "small keepalives per second", "/s"),
     ("downlink_bytes_per_s", "downlink (remote → operator)", "B/s"),
     ("lag_ms", "robot behind DT1 (best-aligned lag)", "ms"),
     ("tracking_rms_mm", "robot vs DT1 after the lag, RMS", "mm"),

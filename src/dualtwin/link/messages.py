@@ -79,6 +79,7 @@ class MessageType(enum.IntEnum):
     VIDEO_CHUNK = 5
     HEARTBEAT = 6
     SAFETY_LIMITS = 7
+    POSE_KEEPALIVE = 8
 
 
 class Role(enum.IntEnum):
@@ -258,6 +259,59 @@ class PoseFrame(_Message):
 
 POSE_FRAME_BYTES = HEADER_BYTES + _POSE.size
 """33: sealed with the secure link's 13 bytes, the pose datagram is the paper's 46 bytes."""
+
+_KEEPALIVE = struct.Struct("<IB")
+_KEEPALIVE_DEADMAN = 1 << 0
+_KEEPALIVE_FAULT = 1 << 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseKeepalive(_Message):
+    """ "DT1 is where the prediction from pose frame `based_on_seq` says; nothing else changed": the
+    send-on-delta stream's keepalive (sides/pose_stream.py), 18 B where a PoseFrame is 33.
+
+    Body: based-on seq u32 (the full PoseFrame whose prediction the operator side runs), flags u8 (bit 0
+    deadman held, bit 1 operator fault). The header's seq is in the pose frames' own sequence.
+
+    Safety: a keepalive carries no position, orientation or gripper, so it can never move the robot
+    beyond what an applied full frame and its prediction (at most PREDICTION_HORIZON_S of that frame's
+    velocity) already allow. It keeps the remote's link watchdog alive and brings the flags that must act
+    at once (a released deadman holds, a fault stops); it never resumes a hold (that takes a full frame
+    near the held tip) and never changes the target.
+    """
+
+    TYPE: ClassVar[MessageType] = MessageType.POSE_KEEPALIVE
+    based_on_seq: int = 0
+    deadman_held: bool = False
+    """The operator holds the deadman: the remote holds the robot on a keepalive without it."""
+    operator_fault: bool = False
+    """The operator side has a fault: the remote stops the robot."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_uint(self.based_on_seq, 32, "based_on_seq")
+
+    def _encode_body(self) -> bytes:
+        flags = (_KEEPALIVE_DEADMAN if self.deadman_held else 0) | (
+            _KEEPALIVE_FAULT if self.operator_fault else 0
+        )
+        return _KEEPALIVE.pack(self.based_on_seq, flags)
+
+    @classmethod
+    def _decode_body(cls, seq: int, send_time_us: int, body: memoryview) -> PoseKeepalive:
+        based_on, flags = _KEEPALIVE.unpack(body)
+        _check_reserved(flags, _KEEPALIVE_DEADMAN | _KEEPALIVE_FAULT, "PoseKeepalive")
+        return cls(
+            seq=seq,
+            send_time_us=send_time_us,
+            based_on_seq=based_on,
+            deadman_held=bool(flags & _KEEPALIVE_DEADMAN),
+            operator_fault=bool(flags & _KEEPALIVE_FAULT),
+        )
+
+
+POSE_KEEPALIVE_BYTES = HEADER_BYTES + _KEEPALIVE.size
+"""18: sealed, 31 B on the wire where a full pose is 46."""
 
 _ROBOT = struct.Struct("<6f6fB3fBIIH")
 _ROBOT_BITS = ("in_contact", "watchdog_holding", "fault", "safety_limited")
@@ -717,12 +771,30 @@ class SafetyLimits(_Message):
         )
 
 
-Message = PoseFrame | RobotState | ObjectUpdate | PointCloudChunk | VideoChunk | Heartbeat | SafetyLimits
+Message = (
+    PoseFrame
+    | RobotState
+    | ObjectUpdate
+    | PointCloudChunk
+    | VideoChunk
+    | Heartbeat
+    | SafetyLimits
+    | PoseKeepalive
+)
 """Any message `decode` may return."""
 
 _BY_TYPE: dict[int, type[_Message]] = {
     cls.TYPE: cls
-    for cls in (PoseFrame, RobotState, ObjectUpdate, PointCloudChunk, VideoChunk, Heartbeat, SafetyLimits)
+    for cls in (
+        PoseFrame,
+        RobotState,
+        ObjectUpdate,
+        PointCloudChunk,
+        VideoChunk,
+        Heartbeat,
+        SafetyLimits,
+        PoseKeepalive,
+    )
 }
 # Fixed-size bodies must match exactly; the two chunk kinds have a fixed part and a bounded tail.
 _BODY_BYTES: dict[int, tuple[int, int]] = {
@@ -732,6 +804,7 @@ _BODY_BYTES: dict[int, tuple[int, int]] = {
     MessageType.POINT_CLOUD_CHUNK: (_CLOUD.size, _CLOUD.size + 6 * MAX_POINTS_PER_CHUNK),
     MessageType.VIDEO_CHUNK: (_VIDEO.size, _VIDEO.size + MAX_VIDEO_CHUNK_BYTES),
     MessageType.HEARTBEAT: (_HEARTBEAT.size, _HEARTBEAT.size),
+    MessageType.POSE_KEEPALIVE: (_KEEPALIVE.size, _KEEPALIVE.size),
     MessageType.SAFETY_LIMITS: (
         _LIMITS.size,
         _LIMITS.size + MAX_KEEP_OUT_BOXES * _BOX.size + MAX_FENCE_PLANES * _PLANE.size,

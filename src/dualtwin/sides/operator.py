@@ -52,6 +52,7 @@ from dualtwin.link.messages import (
     Heartbeat,
     PointCloudChunk,
     PoseFrame,
+    PoseKeepalive,
     RobotState,
     Role,
     SafetyLimits,
@@ -151,7 +152,8 @@ class OperatorStats:
     # The send-on-delta stream: pose periods in which no frame went (a fixed-rate stream sends one in each),
     # and why the frames that went were sent (a first frame, a fault or a fixed-rate frame is none of these).
     pose_frames_suppressed: int = 0
-    pose_keepalives: int = 0
+    pose_keepalives: int = 0  # keepalives due, in either form
+    pose_keepalive_messages: int = 0  # of them, sent as the small PoseKeepalive (not in pose_frames_sent)
     pose_sends_position: int = 0  # DT1 off the remote's prediction
     pose_sends_axis: int = 0  # the pen axis turned
     pose_sends_discrete: int = 0  # gripper, clutch, deadman or scaling preset changed
@@ -221,6 +223,10 @@ class OperatorSide:
         self._pose_every = round(config.loop_rate_hz / config.pose_rate_hz)
         self._preset = _PRESET_INDEX.get(config.scaling, 3) if isinstance(config.scaling, str) else 3
         self._seq = 0
+        self._full_seq = 0  # the last full PoseFrame's seq: the keepalives name it
+        # A robot state said the remote follows that frame: until then a keepalive goes as a full frame, so
+        # a lost full frame is corrected one keepalive later, as when every keepalive was one.
+        self._full_acknowledged = False
         self._pose_stream = PoseStream(config.pose_stream, min_interval_s=1.0 / config.pose_rate_hz)
         self._sent_in_period = False  # a frame went in this pose period (the suppressed count)
         self.deadman = config.deadman.open()
@@ -249,6 +255,7 @@ class OperatorSide:
         self._tip_ring = np.zeros((_TIP_RING_TICKS, 3))  # DT1's rest tip per tick, for the drift monitor
         self._seq_tick = np.full(_SEQ_RING, -1, dtype=np.int64)
         self._seq_of = np.full(_SEQ_RING, -1, dtype=np.int64)
+        self._seq_base = np.full(_SEQ_RING, -1, dtype=np.int64)  # the full frame each seq is based on
         self._lag_ticks = round(config.drift_lag_s * config.loop_rate_hz)
         self._drift_alerting = False
         self._held_seen_tick = -1  # the last tick a robot state said the robot was held
@@ -408,6 +415,11 @@ class OperatorSide:
             return
         if reason is SendReason.KEEPALIVE:
             stats.pose_keepalives += 1
+            if self._full_acknowledged and self._pose_stream.keepalive_small(now_s):
+                self._send_keepalive()
+                self._pose_stream.sent_keepalive(now_s)
+                self._sent_in_period = True
+                return
         elif reason is SendReason.POSITION:
             stats.pose_sends_position += 1
         elif reason is SendReason.AXIS:
@@ -418,15 +430,42 @@ class OperatorSide:
         self._pose_stream.sent(now_s, frame.send_time_us, frame.position_m, axis, discrete)
         self._sent_in_period = True
 
-    def _send_pose(
-        self, gripper: int, clutch: bool, fault: bool = False, position_m: np.ndarray | None = None
-    ) -> PoseFrame:
+    def _note_seq(self, full: bool) -> int:
+        """Take the next seq of the pose stream (full frames and keepalives share it), noting its tick for
+        the drift monitor (the remote names a keepalive's seq when it follows that keepalive's frame) and
+        the full frame it is based on (itself, for a full one)."""
         seq = self._seq
         slot = seq % _SEQ_RING
         self._seq_tick[slot] = self.stats.ticks
         self._seq_of[slot] = seq
+        self._seq = (seq + 1) & 0xFFFF_FFFF
+        if full:
+            self._full_seq = seq
+            self._full_acknowledged = False
+        self._seq_base[slot] = self._full_seq
+        return seq
+
+    def _send_keepalive(self) -> None:
+        """Send the small keepalive: DT1 is on the last full frame's prediction, nothing else changed."""
+        keepalive = PoseKeepalive(
+            seq=self._note_seq(full=False),
+            send_time_us=now_us(self.clock),
+            based_on_seq=self._full_seq,
+            deadman_held=self._deadman_held,
+        )
+        data = encode(keepalive)
+        self.transport.send(data)
+        stats = self.stats
+        stats.pose_keepalive_messages += 1
+        stats.datagrams_sent += 1
+        stats.bytes_sent += len(data)
+
+    def _send_pose(
+        self, gripper: int, clutch: bool, fault: bool = False, position_m: np.ndarray | None = None
+    ) -> PoseFrame:
+        seq = self._note_seq(full=True)
         frame = PoseFrame(
-            seq=self._seq,
+            seq=seq,
             send_time_us=now_us(self.clock),
             position_m=tuple(self.rmp.tip_position() if position_m is None else position_m),
             orientation=tuple(self.twin.tool_tip_pose().quaternion),
@@ -438,7 +477,6 @@ class OperatorSide:
         )
         data = encode(frame)
         self.transport.send(data)
-        self._seq = (self._seq + 1) & 0xFFFF_FFFF
         self.stats.pose_frames_sent += 1
         self.stats.datagrams_sent += 1
         self.stats.bytes_sent += len(data)
@@ -567,7 +605,17 @@ class OperatorSide:
         # pressed pen gives millimetres that no joint shows).
         dt1_tip = self.twin.tool_tip_rest_position(out=self._dt1_rest_tip_m)
         stats.drift_mm = float(np.linalg.norm(dt1_tip - self.robot_tip_m) * 1000)
+        self._note_acknowledged(state)
         self._monitor_drift(state)
+
+    def _note_acknowledged(self, state: RobotState) -> None:
+        """The remote follows the last full frame's prediction when its applied seq is that frame or a
+        keepalive based on it (it names a keepalive's seq only then): keepalives may go small from now."""
+        if state.watchdog_holding:
+            return
+        slot = state.applied_pose_seq % _SEQ_RING
+        if self._seq_of[slot] == state.applied_pose_seq and self._seq_base[slot] == self._full_seq:
+            self._full_acknowledged = True
 
     def _remote_silent(self) -> bool:
         """Whether no robot state came for LINK_SILENT_S (the remote is gone, or restarting)."""

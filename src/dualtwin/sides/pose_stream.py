@@ -9,8 +9,12 @@ by more than the axis threshold, when a discrete field (gripper, clutch, deadman
 changed, or when the keepalive interval passed, so the remote's watchdog always has a fresh pose. Nothing
 is sent faster than the pose rate (its highest rate).
 
-A frame lost on the way leaves the remote predicting from an older frame than the operator believes; the
-next frame (at the latest one keepalive later) puts both back on the same prediction.
+A keepalive that is due goes as the small PoseKeepalive (link/messages.py: "DT1 is where the prediction
+from frame N says", no position) while the last full frame is younger than full_refresh_s, else as a full
+frame. A full frame lost on the way leaves the remote predicting from an older frame than the operator
+believes (the keepalives still keep its watchdog alive, and name the frame they are based on, so the remote
+counts the mismatch); the next full frame, at the latest full_refresh_s after the lost one, puts both back
+on the same prediction.
 """
 
 from __future__ import annotations
@@ -126,6 +130,11 @@ class PoseStreamConfig:
     # leaves the stream at about 21 frames/s, which with 46 B sealed frames and the clock heartbeats keeps
     # the uplink under 1,100 B/s.
     keepalive_s: float = 0.048
+    # A due keepalive goes as the small PoseKeepalive (31 B sealed, against 46) only while the last full
+    # frame is younger than this; else as a full frame. That bounds how long a lost full frame leaves the
+    # remote on another prediction than the operator's: 96 ms (every other keepalive full while DT1 rests)
+    # is what a lost frame cost when every keepalive was a full frame.
+    full_refresh_s: float = 0.096
 
     def __post_init__(self) -> None:
         if not 1e-6 <= self.position_threshold_m <= 0.01:
@@ -138,6 +147,11 @@ class PoseStreamConfig:
             raise ConfigError(
                 f"keepalive_s must be in [0.001, {PREDICTION_HORIZON_S:g}] s (the prediction's horizon, "
                 f"within the remote's watchdog), got {self.keepalive_s}"
+            )
+        if not self.keepalive_s <= self.full_refresh_s <= 1.0:
+            raise ConfigError(
+                f"full_refresh_s must be in [keepalive_s ({self.keepalive_s:g}), 1] s (at keepalive_s every "
+                f"keepalive is a full frame), got {self.full_refresh_s}"
             )
 
 
@@ -153,7 +167,8 @@ class SendReason(enum.IntEnum):
 
 
 class PoseStream:
-    """The operator side's send decision: `decide` each loop tick, `sent` after each frame it sends.
+    """The operator side's send decision: `decide` each loop tick; on KEEPALIVE `keepalive_small` says
+    which form; `sent` after each full frame it sends, `sent_keepalive` after each small keepalive.
 
     `min_interval_s` is the pose rate's period: nothing goes out faster. Times are the side's clock (s);
     send times are the frames' `send_time_us`, from which the velocity is estimated as the remote does.
@@ -163,7 +178,8 @@ class PoseStream:
         self.config = config
         self._min_interval_s = min_interval_s
         self._cos_axis = math.cos(math.radians(config.axis_threshold_deg))
-        self._sent_s: float | None = None
+        self._sent_s: float | None = None  # the last send, full frame or keepalive
+        self._full_s = 0.0  # the last full frame's: the prediction runs from it
         self._history = FrameHistory()
         self._position = np.zeros(3)
         self._velocity = np.zeros(3)
@@ -186,7 +202,9 @@ class PoseStream:
             return SendReason.NONE
         if discrete != self._discrete:
             return SendReason.DISCRETE
-        predicted = predict_position(self._position, self._velocity, elapsed_s, out=self._predicted)
+        # The remote predicts from the last full frame, keepalives or not.
+        full_elapsed_s = now_s - self._full_s
+        predicted = predict_position(self._position, self._velocity, full_elapsed_s, out=self._predicted)
         d = position_m - predicted
         if d @ d > self.config.position_threshold_m**2:
             return SendReason.POSITION
@@ -196,11 +214,21 @@ class PoseStream:
             return SendReason.KEEPALIVE
         return SendReason.NONE
 
+    def keepalive_small(self, now_s: float) -> bool:
+        """Whether a keepalive due now may go as the small PoseKeepalive: the last full frame is younger
+        than full_refresh_s (a full frame lost before it is corrected by then)."""
+        return self._sent_s is not None and now_s - self._full_s < self.config.full_refresh_s - 1e-6
+
+    def sent_keepalive(self, now_s: float) -> None:
+        """Take the small keepalive just sent: the interval restarts, the prediction goes on as it was."""
+        self._sent_s = now_s
+
     def sent(self, now_s: float, send_us: int, position_m, axis: np.ndarray, discrete: int) -> None:
-        """Take the frame just sent (its position as on the wire): the prediction starts from it."""
+        """Take the full frame just sent (its position as on the wire): the prediction starts from it."""
         self._history.velocity(position_m, send_us, out=self._velocity)  # zero for a first frame
         self._history.push(position_m, send_us)
         self._sent_s = now_s
+        self._full_s = now_s
         self._position[:] = position_m
         self._axis[:] = axis
         self._discrete = discrete

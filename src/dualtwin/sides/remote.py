@@ -62,6 +62,7 @@ from dualtwin.link.messages import (
     Heartbeat,
     HoldReason,
     PoseFrame,
+    PoseKeepalive,
     RobotState,
     Role,
     SafetyLimits,
@@ -163,6 +164,11 @@ class RemoteStats:
     missed_ticks: int = 0
     pose_frames_received: int = 0
     pose_frames_applied: int = 0
+    # The small keepalives (link/messages.py PoseKeepalive): taken in; based on the frame the prediction runs
+    # from (the robot follows it: applied_pose_seq names them); based on another (a full frame was lost).
+    pose_keepalives_received: int = 0
+    pose_keepalives_applied: int = 0
+    pose_keepalives_unmatched: int = 0
     dropped_duplicate_or_old: int = 0
     dropped_stale: int = 0
     rejected_far_after_hold: int = 0
@@ -222,6 +228,8 @@ class RemoteSide:
         self._state_every = round(config.servo_rate_hz / config.state_rate_hz)
         self._seq_out = 0
         self._last_pose: PoseFrame | None = None
+        self._last_stream_seq: int | None = None  # the newest pose or keepalive taken: older ones are dropped
+        self._anchor_seq = 0  # the applied full frame the prediction runs from
         self._last_valid_rx_s: float | None = None  # the clock's time of the last applied pose
         self._target_velocity = np.zeros(3)
         # The last applied frame, which the target's prediction starts from, and the correction fading out.
@@ -453,6 +461,8 @@ class RemoteSide:
                 continue
             if isinstance(message, PoseFrame):
                 self._take_pose(message, now_s)
+            elif isinstance(message, PoseKeepalive):
+                self._take_keepalive(message, now_s)
             elif isinstance(message, Heartbeat):
                 self._take_heartbeat(message)
 
@@ -460,22 +470,10 @@ class RemoteSide:
         stats = self.stats
         stats.pose_frames_received += 1
         last = self._last_pose
-        if last is not None and not seq_is_newer(frame.seq, last.seq):
-            stats.dropped_duplicate_or_old += 1
+        if not self._take_stream_header(frame, now_s):
             return
-        if not self._fresh(frame):
-            return
-        if frame.operator_fault:
-            self.fault("the operator side reported a fault")
-            return
-        # The link is alive (the watchdog counts it) whatever the frame asks for.
-        self._last_valid_rx_s = now_s
         self._last_pose = frame
         if not frame.deadman_held:
-            if not stats.holding:
-                logger.warning("deadman released: the robot is held")
-            if self._hold_reason is not HoldReason.PERCEPTION:
-                self._set_hold(HoldReason.DEADMAN)
             return
         position = np.array(frame.position_m)
         axis = quat_z_axis(np.array(frame.orientation))
@@ -526,10 +524,49 @@ class RemoteSide:
         self._predicting = True
         if not self._aim_target(now_s, "the filter refused a pose"):
             return
-        self._applied_seq = frame.seq
+        self._applied_seq = self._anchor_seq = frame.seq
         self.last_pose_applied_at_s = now_s
         self._pose_rx_s = self.clock.now()
         stats.pose_frames_applied += 1
+
+    def _take_stream_header(self, message: PoseFrame | PoseKeepalive, now_s: float) -> bool:
+        """What a pose and a keepalive share: drop one not newer in the stream or not fresh, stop on an
+        operator fault, count it for the watchdog, hold on a released deadman; False: nothing more to do
+        (dropped, faulted), or for a released deadman the caller returns after keeping the frame."""
+        last = self._last_stream_seq
+        if last is not None and not seq_is_newer(message.seq, last):
+            self.stats.dropped_duplicate_or_old += 1
+            return False
+        if not self._fresh(message):
+            return False
+        if message.operator_fault:
+            self.fault("the operator side reported a fault")
+            return False
+        # The link is alive (the watchdog counts it) whatever the message asks for.
+        self._last_valid_rx_s = now_s
+        self._last_stream_seq = message.seq
+        if not message.deadman_held:
+            if not self.stats.holding:
+                logger.warning("deadman released: the robot is held")
+            if self._hold_reason is not HoldReason.PERCEPTION:
+                self._set_hold(HoldReason.DEADMAN)
+        return True
+
+    def _take_keepalive(self, keepalive: PoseKeepalive, now_s: float) -> None:
+        """A keepalive (link/messages.py): liveness and the deadman and fault bits, never a target nor a
+        resume. One based on the frame the prediction runs from names its seq as the applied one (the
+        robot follows the very prediction the operator's DT1 is on); one based on another frame (a full
+        frame was lost) is counted, and the prediction goes on from the last applied frame until the
+        operator's next full frame, at most full_refresh_s later."""
+        stats = self.stats
+        stats.pose_keepalives_received += 1
+        if not self._take_stream_header(keepalive, now_s) or not keepalive.deadman_held or stats.holding:
+            return
+        if self._predicting and keepalive.based_on_seq == self._anchor_seq:
+            self._applied_seq = keepalive.seq
+            stats.pose_keepalives_applied += 1
+        else:
+            stats.pose_keepalives_unmatched += 1
 
     def _lateness_s(self, frame: PoseFrame, now_s: float) -> float:
         """How much later than the quickest recent frame this one came (s, at most MAX_LATENESS_S).
@@ -589,7 +626,7 @@ class RemoteSide:
         if self._predicting and now_s != self._aimed_s:
             self._aim_target(now_s, "the filter refused the predicted target")
 
-    def _fresh(self, frame: PoseFrame) -> bool:
+    def _fresh(self, frame: PoseFrame | PoseKeepalive) -> bool:
         """Whether a pose is fresh by its send time on this clock (the operator's offset estimated); the
         drops are counted."""
         estimator = self.heartbeats.estimator
