@@ -82,6 +82,13 @@ class Tally:
 
 
 def pose_plaintext(seq: int) -> bytes:
+    # Every third a keepalive, as in the send-on-delta stream: both kinds are mutated at the remote's socket.
+    if seq % 3 == 2:
+        return encode(
+            messages.PoseKeepalive(
+                seq=seq, send_time_us=1_000_000 + seq, based_on_seq=seq - 1, deadman_held=True
+            )
+        )
     return encode(
         PoseFrame(
             seq=seq, send_time_us=1_000_000 + seq, position_m=(0.3, 0.01 * (seq % 7), 0.2), deadman_held=True
@@ -477,6 +484,7 @@ PLAIN_MESSAGES = (
     messages.ObjectUpdate(
         object_id=1, class_id=2, confidence=0.5, position_m=(0.1, 0.2, 0.3), size_m=(0.01,) * 3
     ),
+    messages.PoseKeepalive(seq=8, send_time_us=124, based_on_seq=7, deadman_held=True),
 )
 
 

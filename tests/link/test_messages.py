@@ -120,6 +120,13 @@ heartbeats = st.builds(
     has_estimate=st.booleans(),
     **headers(),
 )
+keepalives = st.builds(
+    m.PoseKeepalive,
+    based_on_seq=u32,
+    deadman_held=st.booleans(),
+    operator_fault=st.booleans(),
+    **headers(),
+)
 f32_box = st.lists(st.floats(-10, 10, width=32), min_size=6, max_size=6).map(
     lambda v: tuple(x for i in range(3) for x in sorted((v[2 * i], v[2 * i] + 1.0)))
 )
@@ -153,6 +160,7 @@ def one_of_each():
         ch.split_point_cloud(np.random.default_rng(0).uniform(-0.5, 0.5, (400, 3)), cloud_id=9)[0],
         m.VideoChunk(frame_id=1, chunk_index=0, chunk_count=1, codec=m.VideoCodec.JPEG, data=b"\xff" * 100),
         m.Heartbeat(role=m.Role.REMOTE, origin_time_us=1234, receive_time_us=99),
+        m.PoseKeepalive(seq=8, send_time_us=m.now_us(), based_on_seq=7, deadman_held=True),
         m.SafetyLimits(
             fence_box_m=(-0.15, 0.15, -0.11, 0.11, -0.005, 0.15),
             tip_speed_m_s=0.25,
@@ -233,7 +241,7 @@ def test_object_update_round_trips_within_quantisation(msg):
     assert dataclasses.replace(back, orientation=msg.orientation, confidence=msg.confidence) == msg
 
 
-@given(st.one_of(robot_states, point_cloud_chunks(), video_chunks(), heartbeats, safety_limits))
+@given(st.one_of(robot_states, point_cloud_chunks(), video_chunks(), heartbeats, safety_limits, keepalives))
 @settings(suppress_health_check=[HealthCheck.too_slow])
 def test_exact_messages_round_trip_exactly(msg):
     assert m.decode(m.encode(msg)) == msg
@@ -463,6 +471,24 @@ def test_pose_frame_carries_the_deadman_and_the_operator_fault_and_holds_without
     assert len(m.encode(a_pose(deadman_held=True))) == m.POSE_FRAME_BYTES
 
 
+def test_a_pose_keepalive_is_18_bytes_31_sealed_and_carries_its_frame_the_deadman_and_the_fault():
+    keepalive = m.PoseKeepalive(
+        seq=0xFFFF_FFFF, send_time_us=2**63, based_on_seq=0xFFFF_FFFE, deadman_held=True, operator_fault=True
+    )
+    data = m.encode(keepalive)
+    assert len(data) == m.POSE_KEEPALIVE_BYTES == 18 and m.POSE_KEEPALIVE_BYTES + m.LINK_OVERHEAD_BYTES == 31
+    assert data[0] == m.WIRE_VERSION << 4 | 8 and data[13:] == bytes([0xFE, 0xFF, 0xFF, 0xFF, 0x03])
+    assert m.decode(data) == keepalive
+    # Absent flags: the deadman is not held (the robot holds), no fault.
+    assert not m.PoseKeepalive().deadman_held and not m.PoseKeepalive().operator_fault
+    with pytest.raises(LinkError, match="reserved"):
+        m.decode(data[:-1] + bytes([0x04]))  # bits 2-7 are reserved
+    with pytest.raises(LinkError, match="PoseKeepalive body is 6 bytes"):
+        m.decode(data + b"\x00")  # not a pose frame's body, nor anything longer
+    with pytest.raises(ValueError, match="based_on_seq"):
+        m.PoseKeepalive(based_on_seq=-1)
+
+
 def test_robot_state_carries_the_hold_reason_the_applied_pose_and_the_safety_counts():
     state = m.RobotState(
         joint_positions_rad=(0.0,) * 6,
@@ -482,7 +508,7 @@ def test_robot_state_carries_the_hold_reason_the_applied_pose_and_the_safety_cou
 
 
 def test_safety_limits_round_trip_and_refuse_bad_boxes_and_too_many_parts():
-    limits = one_of_each()[-1]
+    limits = one_of_each()[-1]  # the last: the tests below change it
     assert m.decode(m.encode(limits)) == limits
     full = dataclasses.replace(
         limits,

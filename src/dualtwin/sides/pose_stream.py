@@ -10,11 +10,13 @@ changed, or when the keepalive interval passed, so the remote's watchdog always 
 is sent faster than the pose rate (its highest rate).
 
 A keepalive that is due goes as the small PoseKeepalive (link/messages.py: "DT1 is where the prediction
-from frame N says", no position) while the last full frame is younger than full_refresh_s, else as a full
-frame. A full frame lost on the way leaves the remote predicting from an older frame than the operator
-believes (the keepalives still keep its watchdog alive, and name the frame they are based on, so the remote
-counts the mismatch); the next full frame, at the latest full_refresh_s after the lost one, puts both back
-on the same prediction.
+from frame N says", no position) when three things hold, else as a full frame: a robot state said the remote
+follows the last full frame (the operator side checks that: RobotState.applied_pose_seq names that frame or
+a keepalive based on it), the last full frame is younger than full_refresh_s, and DT1 is within
+small_keepalive_error of the threshold from the prediction (`keepalive_small` says the last two). So a full
+frame lost on the way is never acknowledged: the next keepalive goes full, and corrects the remote one
+keepalive later, as when every keepalive was a full frame. Meanwhile the remote predicts from its last
+applied frame; the keepalives, based on another frame, keep its watchdog alive and are counted.
 """
 
 from __future__ import annotations
@@ -131,10 +133,15 @@ class PoseStreamConfig:
     # the uplink under 1,100 B/s.
     keepalive_s: float = 0.048
     # A due keepalive goes as the small PoseKeepalive (31 B sealed, against 46) only while the last full
-    # frame is younger than this; else as a full frame. That bounds how long a lost full frame leaves the
-    # remote on another prediction than the operator's: 96 ms (every other keepalive full while DT1 rests)
-    # is what a lost frame cost when every keepalive was a full frame.
+    # frame is younger than this; else as a full frame. It bounds how long the remote may run another
+    # prediction than the operator's (its velocity from other frames, after a frame was lost) and keeps
+    # the full frames within VELOCITY_GAP_S of each other, so the velocity survives: at 144 ms the lock-step
+    # demo sent more frames (1,066 B/s, tracking 0.235 mm) than at 96 ms (953 B/s, 0.162 mm).
     full_refresh_s: float = 0.096
+    # ...and only while DT1 is within this fraction of position_threshold_m of the prediction: further off,
+    # a fresh full frame re-anchors the prediction before DT1 leaves it (on the lock-step demo 1.0 gave
+    # 24.7 datagrams/s and 1,029 B/s, 0.5 gave 21.7 and 953 B/s at the same tracking; 0.25 as 0.5).
+    small_keepalive_error: float = 0.5
 
     def __post_init__(self) -> None:
         if not 1e-6 <= self.position_threshold_m <= 0.01:
@@ -152,6 +159,11 @@ class PoseStreamConfig:
             raise ConfigError(
                 f"full_refresh_s must be in [keepalive_s ({self.keepalive_s:g}), 1] s (at keepalive_s every "
                 f"keepalive is a full frame), got {self.full_refresh_s}"
+            )
+        if not 0.0 <= self.small_keepalive_error <= 1.0:
+            raise ConfigError(
+                f"small_keepalive_error must be in [0, 1] (of position_threshold_m; 0: a small keepalive "
+                f"only while DT1 is exactly on the prediction), got {self.small_keepalive_error}"
             )
 
 
@@ -186,6 +198,7 @@ class PoseStream:
         self._axis = np.zeros(3)
         self._discrete = -1
         self._predicted = np.zeros(3)
+        self._error_sq = 0.0  # DT1 off the prediction at the last decision (m²)
 
     def reset(self) -> None:
         """Forget what was sent (the stream stopped): the next decision sends at once."""
@@ -206,7 +219,8 @@ class PoseStream:
         full_elapsed_s = now_s - self._full_s
         predicted = predict_position(self._position, self._velocity, full_elapsed_s, out=self._predicted)
         d = position_m - predicted
-        if d @ d > self.config.position_threshold_m**2:
+        self._error_sq = float(d @ d)
+        if self._error_sq > self.config.position_threshold_m**2:
             return SendReason.POSITION
         if float(axis @ self._axis) < self._cos_axis:
             return SendReason.AXIS
@@ -217,7 +231,10 @@ class PoseStream:
     def keepalive_small(self, now_s: float) -> bool:
         """Whether a keepalive due now may go as the small PoseKeepalive: the last full frame is younger
         than full_refresh_s (a full frame lost before it is corrected by then)."""
-        return self._sent_s is not None and now_s - self._full_s < self.config.full_refresh_s - 1e-6
+        if self._sent_s is None or now_s - self._full_s >= self.config.full_refresh_s - 1e-6:
+            return False
+        limit_m = self.config.small_keepalive_error * self.config.position_threshold_m
+        return self._error_sq <= limit_m**2
 
     def sent_keepalive(self, now_s: float) -> None:
         """Take the small keepalive just sent: the interval restarts, the prediction goes on as it was."""
