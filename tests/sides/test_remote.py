@@ -4,7 +4,7 @@ resuming without a jump, the simulated robot's time under missed ticks; all exac
 import numpy as np
 import pytest
 
-from dualtwin.link.messages import HoldReason, PoseFrame, RobotState, decode, encode, now_us
+from dualtwin.link.messages import HoldReason, PoseFrame, PoseKeepalive, RobotState, decode, encode, now_us
 from dualtwin.link.netem import loopback_pair
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import SimulatedClock
@@ -434,3 +434,124 @@ def test_a_servo_tick_takes_in_a_bounded_number_of_datagrams_so_a_flood_cannot_h
     assert side.stats.bad_datagrams == 3 * MAX_DATAGRAMS_PER_TICK and side.stats.pose_frames_received == 0
     side.tick()  # the fourth tick reaches the pose: late, never lost
     assert side.stats.pose_frames_received == 1 and side.stats.pose_frames_applied == 1
+
+
+def keepalive(seq, based_on, clock, sent_us=None, **flags):
+    return encode(
+        PoseKeepalive(
+            seq=seq,
+            send_time_us=now_us(clock) if sent_us is None else sent_us,
+            based_on_seq=based_on,
+            **({"deadman_held": True} | flags),
+        )
+    )
+
+
+def test_keepalives_keep_the_watchdog_quiet_and_the_prediction_going_and_name_their_seq_as_applied(link):
+    side, op = link
+    clock = side.clock
+    loop = DeadlineLoop(500.0, clock)
+    a = home_tip(side)
+    b = a + np.array([50e-6, 0.0, 0.0])  # 50 ms later: 1 mm/s along x
+    sent_a = now_us(clock)
+    op.send(pose(0, a, clock, sent_us=sent_a))
+    side.tick()
+    for _ in range(25):
+        loop.wait()
+        side.tick()
+    op.send(pose(1, b, clock, sent_us=sent_a + 50_000))
+    # 0.3 s of keepalives every 48 ms (24 servo ticks), all based on frame 1: no full frame after it.
+    targets = []
+    seq = 2
+    for k in range(150):
+        loop.wait()
+        if k % 24 == 23:
+            op.send(keepalive(seq, 1, clock))
+            seq += 1
+        side.tick()
+        targets.append(side.rmp._target_pos.copy())
+    s = side.stats
+    assert not s.holding and s.watchdog_holds == 0  # 300 ms of keepalives, no pose: the link is alive
+    assert (s.pose_keepalives_received, s.pose_keepalives_applied, s.pose_keepalives_unmatched) == (6, 6, 0)
+    assert last_state(op).applied_pose_seq == 7  # the newest keepalive: the robot follows its frame's line
+    # The target went along frame 1's velocity for the horizon (100 ms) and then waited: never further.
+    b32, a32 = np.float32(b).astype(float), np.float32(a).astype(float)
+    np.testing.assert_allclose(targets[-1], b32 + (b32 - a32) / 0.05 * 0.1, atol=1e-10)  # float times
+    # Waiting since 100 ms after frame 1 (by 200 ms the correction from frame 0 has faded below 1e-15 m).
+    np.testing.assert_allclose(targets[-1], targets[99], atol=1e-14)
+
+
+def test_a_released_deadman_in_a_keepalive_holds_at_once_and_keepalives_never_resume(link):
+    side, op = link
+    loop = DeadlineLoop(500.0, side.clock)
+    tip = home_tip(side)
+    seq = follow(side, op, loop, 0, 50)  # poses 0..9
+    op.send(keepalive(seq, seq - 1, side.clock, deadman_held=False))
+    seq += 1
+    loop.wait()
+    side.tick()  # the very tick that took the keepalive holds
+    assert side.stats.holding and side.stats.hold_reason == "deadman" and side.stats.deadman_holds == 1
+    target = side.rmp._target_pos.copy()
+    # Held: keepalives with the deadman held again, at the held tip's frame, keep the link alive but never
+    # resume (a full frame near the held tip must) and never move the target.
+    for k in range(200):
+        loop.wait()
+        if k % 24 == 0:
+            op.send(keepalive(seq, 9, side.clock))
+            seq += 1
+        side.tick()
+    assert side.stats.holding and side.stats.hold_reason == "deadman" and side.stats.watchdog_holds == 0
+    np.testing.assert_array_equal(side.rmp._target_pos, target)
+    assert side.stats.pose_keepalives_applied == 0
+    op.send(pose(seq, tip, side.clock))  # a full frame at the held tip resumes
+    loop.wait()
+    side.tick()
+    assert not side.stats.holding
+
+
+def test_a_keepalive_after_a_lost_frame_keeps_the_link_alive_without_naming_its_seq(link):
+    side, op = link
+    loop = DeadlineLoop(500.0, side.clock)
+    seq = follow(side, op, loop, 0, 50)  # poses 0..9 applied
+    # Frame 10 is lost; the keepalives name it: the remote's prediction is frame 9's.
+    for k in range(120):
+        loop.wait()
+        if k % 24 == 0:
+            op.send(keepalive(seq + 1 + k // 24, seq, side.clock))
+        side.tick()
+    s = side.stats
+    assert not s.holding and s.watchdog_holds == 0
+    assert (s.pose_keepalives_applied, s.pose_keepalives_unmatched) == (0, 5)
+    assert last_state(op).applied_pose_seq == 9  # the operator sees frame 10 was not taken: it sends full
+
+
+def test_an_operator_fault_in_a_keepalive_stops_the_robot(link):
+    side, op = link
+    loop = DeadlineLoop(500.0, side.clock)
+    seq = follow(side, op, loop, 0, 20)
+    op.send(keepalive(seq, seq - 1, side.clock, operator_fault=True))
+    side.tick()
+    assert side.faulted and side.stats.fault == "the operator side reported a fault"
+
+
+def test_stale_future_duplicate_and_old_keepalives_are_dropped(link):
+    side, op = link
+    loop = DeadlineLoop(500.0, side.clock)
+    seq = follow(side, op, loop, 0, 50)  # poses 0..9
+    now = now_us(side.clock)
+    op.send(keepalive(seq, 9, side.clock, sent_us=now - 2_000_000))  # sent 2 s ago: stale
+    op.send(keepalive(seq, 9, side.clock, sent_us=now + 2_000_000))  # 2 s in the future
+    op.send(keepalive(5, 4, side.clock, deadman_held=False))  # older than pose 9: never holds
+    op.send(pose(seq, home_tip(side), side.clock))
+    op.send(keepalive(seq, seq - 1, side.clock, deadman_held=False))  # the pose's own seq: a duplicate
+    side.tick()
+    s = side.stats
+    assert s.dropped_stale == 2 and s.dropped_from_future == 1 and s.dropped_duplicate_or_old == 2
+    assert not s.holding and s.pose_keepalives_received == 4 and s.pose_keepalives_applied == 0
+    # A stale keepalive does not keep the link alive: the watchdog holds 102 ms after pose 10.
+    for k in range(60):
+        loop.wait()
+        if k % 10 == 0:
+            op.send(keepalive(seq + 1 + k, seq, side.clock, sent_us=now_us(side.clock) - 2_000_000))
+        side.tick()
+    assert s.holding and s.watchdog_holds == 1
