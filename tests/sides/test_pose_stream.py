@@ -24,9 +24,14 @@ POSE_PERIOD_S = 0.01  # the highest rate, 100 Hz
 DEFAULT = PoseStreamConfig()
 
 
-def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda t: 0):
+SMALL = "small"  # in run's sends: a keepalive that went as the small PoseKeepalive
+
+
+def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda t: 0, small=False):
     """Drive a stream tick by tick at 1 kHz along trajectory(t); return [(tick, reason)] of the sends and
-    the largest distance, over all ticks, between the trajectory and what the remote predicts."""
+    the largest distance, over all ticks, between the trajectory and what the remote predicts. small: the
+    remote acknowledges every full frame at once, so a keepalive goes small when `keepalive_small` says
+    (its reason is SMALL then, and the prediction goes on from the last full frame)."""
     stream = PoseStream(config, min_interval_s=POSE_PERIOD_S)
     sends, worst = [], 0.0
     anchor = None
@@ -34,7 +39,10 @@ def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda 
         t = i * TICK_S
         p = trajectory(t)
         reason = stream.decide(t, p, axis(t), discrete(t))
-        if reason is not SendReason.NONE:
+        if reason is SendReason.KEEPALIVE and small and stream.keepalive_small(t):
+            stream.sent_keepalive(t)
+            sends.append((i, SMALL))
+        elif reason is not SendReason.NONE:
             send_us = round(t * 1e6)
             position = p.astype(np.float32).astype(float)  # as on the wire
             velocity = (
@@ -87,6 +95,71 @@ def test_on_a_circle_the_remote_is_never_off_by_more_than_the_threshold_and_a_ti
     assert max(np.diff([i for i, _ in sends])) <= 48  # never a longer gap than the keepalive
 
 
+def test_a_still_pen_sends_every_other_keepalive_small():
+    sends, worst = run(lambda t: np.array([0.1, 0.0, 0.05]), 1000, small=True)
+    assert [i for i, _ in sends] == list(range(0, 1000, 48))  # the same times as with full keepalives
+    # The first full frame 48 ms ago: small; 96 ms ago (full_refresh_s): full again.
+    assert [r for _, r in sends[:5]] == [
+        SendReason.FIRST,
+        SMALL,
+        SendReason.KEEPALIVE,
+        SMALL,
+        SendReason.KEEPALIVE,
+    ]
+    assert [r for _, r in sends[1::2]] == [SMALL] * 10
+    assert worst < 1e-8
+
+
+def test_on_a_line_the_small_keepalives_leave_the_prediction_on_the_last_full_frame():
+    speed = np.array([0.03, 0.0, 0.0])
+    sends, worst = run(lambda t: np.array([0.1, 0.0, 0.05]) + speed * t, 1000, small=True)
+    assert sends[:5] == [
+        (0, SendReason.FIRST),
+        (10, SendReason.POSITION),
+        (58, SMALL),  # exactly on frame 10's line
+        (106, SendReason.KEEPALIVE),  # frame 10 is 96 ms old
+        (154, SMALL),
+    ]
+    assert len(sends) == 22 and [r for _, r in sends].count(SMALL) == 10
+    assert worst == pytest.approx(0.03 * 0.009, rel=1e-5)  # as with full keepalives
+
+
+def test_on_a_wide_circle_small_keepalives_keep_the_remote_within_the_threshold_for_fewer_bytes():
+    # 50 mm: 48 ms after a frame DT1 is 9 µm off its straight prediction, under half the threshold. (On the
+    # tight 10 mm turn above it is 46 µm off by then: every keepalive goes full to re-anchor the line.)
+    radius, speed = 0.05, 0.02
+    omega = speed / radius
+
+    def circle(t):
+        return np.array([radius * math.cos(omega * t), radius * math.sin(omega * t), 0.05])
+
+    full, _ = run(circle, 5000)
+    sends, worst = run(circle, 5000, small=True)
+    threshold = PoseStreamConfig().position_threshold_m
+    assert worst <= threshold + speed * POSE_PERIOD_S
+    assert max(np.diff([i for i, _ in sends])) <= 48  # the remote's watchdog sees the same stream
+    small = [r for _, r in sends].count(SMALL)
+    assert small > 0
+    # Sealed, 46 B a full frame and 31 B a small keepalive: fewer bytes than every keepalive full.
+    assert (len(sends) - small) * 46 + small * 31 < len(full) * 46
+
+
+def test_a_keepalive_goes_full_while_dt1_is_off_the_prediction_by_more_than_half_the_threshold():
+    stream = PoseStream(DEFAULT, min_interval_s=POSE_PERIOD_S)
+    assert not stream.keepalive_small(0.0)  # nothing sent yet
+    p = np.array([0.1, 0.0, 0.05])
+    stream.sent(0.0, 0, p, DOWN, 0)
+    off = p + [0.6 * DEFAULT.position_threshold_m, 0, 0]
+    assert stream.decide(0.048, off, DOWN, 0) is SendReason.KEEPALIVE and not stream.keepalive_small(0.048)
+    near = p + [0.4 * DEFAULT.position_threshold_m, 0, 0]
+    assert stream.decide(0.048, near, DOWN, 0) is SendReason.KEEPALIVE and stream.keepalive_small(0.048)
+    stream.sent_keepalive(0.048)
+    assert stream.decide(0.095, near, DOWN, 0) is SendReason.NONE  # 47 ms since the small keepalive
+    assert stream.decide(0.096, near, DOWN, 0) is SendReason.KEEPALIVE and not stream.keepalive_small(0.096)
+    stream.reset()
+    assert not stream.keepalive_small(0.2)
+
+
 def test_a_discrete_change_is_sent_at_the_next_pose_period():
     sends, _ = run(lambda t: np.zeros(3), 100, discrete=lambda t: 1 if t >= 0.0305 else 0)
     assert sends[:2] == [(0, SendReason.FIRST), (31, SendReason.DISCRETE)]
@@ -117,7 +190,14 @@ def test_frame_velocity_is_zero_across_a_gap_or_a_glitch_and_the_prediction_stop
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"position_threshold_m": 0.0}, {"axis_threshold_deg": 20.0}, {"keepalive_s": 0.2}, {"keepalive_s": 0.0}],
+    [
+        {"position_threshold_m": 0.0},
+        {"axis_threshold_deg": 20.0},
+        {"keepalive_s": 0.2},
+        {"keepalive_s": 0.0},
+        {"full_refresh_s": 0.04},  # below the keepalive
+        {"small_keepalive_error": 1.5},
+    ],
 )
 def test_config_refuses_thresholds_out_of_range(kwargs):
     with pytest.raises(ConfigError):
