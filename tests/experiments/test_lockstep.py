@@ -10,7 +10,7 @@ import pytest
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.demo import DemoConfig, run_demo
 from dualtwin.experiments.lockstep import run_lockstep
-from dualtwin.link.messages import POSE_FRAME_BYTES
+from dualtwin.link.messages import POSE_FRAME_BYTES, POSE_KEEPALIVE_BYTES
 from dualtwin.perception.live_loop import PerceptionOptions
 from dualtwin.sides.operator import SAMPLE_READ_OFFSET_S, OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
@@ -177,17 +177,26 @@ def test_perception_runs_in_step_at_its_rate_and_its_cloud_reaches_dt1():
 def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
     summary, _ = run_lockstep(DemoConfig(duration_s=DURATION_S))
     assert not summary.fixed_rate
-    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time. The first
-    # frame goes before the secure link's handshake is done (the secure layer drops it), the second
-    # reaches the remote before it has an estimate of the operator's clock: dropped.
-    assert summary.pose_frames_sent == 65 and summary.pose_frames_applied == 63
-    assert summary.pose_keepalives == 61 and summary.pose_frames_suppressed == 234
-    # Sealed (46 B a frame) with two 45 B clock heartbeats a second: within the 1,100 B/s of issue 10.
-    assert summary.pose_frames_per_s * 46 + 2 * 45 <= 1100
-    # The wire: the sealed poses, the heartbeats (5 Hz in the first second) and the handshake's Init and
-    # Confirm, each with its 28 B of IP and UDP headers.
+    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time, 65 datagrams
+    # of the pose stream as when every keepalive was a full frame. Of the 61 keepalives 29 go as the small
+    # PoseKeepalive: every other one once robot states acknowledge the full frames (the stream's
+    # full_refresh_s), none before the first acknowledgement. The full frames: the first, 3 corrections
+    # and 32 keepalives. The first goes before the secure link's handshake is done (the secure layer drops
+    # it), the second reaches the remote before it has an estimate of the operator's clock: dropped.
+    assert summary.pose_frames_sent == 36 and summary.pose_frames_applied == 34
+    assert summary.pose_keepalives == 61 and summary.pose_keepalive_messages == 29
+    assert summary.pose_sends_position == 3 and summary.pose_frames_suppressed == 234
+    assert summary.pose_keepalives_unmatched == 0  # no frame lost after the start
+    # Sealed (46 B a frame, 31 B a small keepalive) with two 45 B clock heartbeats a second: within the
+    # 1,100 B/s of issue 10, and the uplink as counted (the handshake in it) too.
+    assert summary.pose_frames_per_s * 46 + summary.pose_keepalive_messages_per_s * 31 + 2 * 45 <= 1000
+    assert summary.uplink_bytes_per_s <= 1000
+    # The wire: the sealed poses and keepalives, the heartbeats (5 Hz in the first second) and the
+    # handshake's Init and Confirm, each with its 28 B of IP and UDP headers.
     assert summary.pose_frame_bytes == POSE_FRAME_BYTES + 13
-    poses_per_s = (summary.pose_frame_bytes + 28) * 64 / DURATION_S  # the first went before the session
+    small_bytes = POSE_KEEPALIVE_BYTES + 13
+    # The first full frame went before the session.
+    poses_per_s = ((summary.pose_frame_bytes + 28) * 35 + (small_bytes + 28) * 29) / DURATION_S
     assert 0 < summary.uplink_wire_bytes_per_s - poses_per_s < 300
     assert summary.tracking_rms_mm < 0.2 and summary.max_tip_step_mm < 0.1
     assert summary.safety_interventions == 0 and summary.watchdog_holds == 0

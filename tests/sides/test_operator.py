@@ -303,3 +303,49 @@ def test_a_restarted_remote_whose_states_count_from_0_again_is_heard_after_a_sil
     clock.advance(0.5)  # the old remote fell silent; a new one starts its count again
     side._take_robot_state(robot_state_at(joints, 0, seq=0, watchdog_holding=True))
     assert side.robot_state.seq == 0 and side.stats.remote_holding
+
+
+def test_a_keepalive_goes_small_only_once_a_robot_state_acknowledged_the_last_full_frame():
+    from dualtwin.link.messages import PoseFrame, PoseKeepalive, decode
+    from dualtwin.runtime.clock import SimulatedClock
+
+    operator_end, remote_end = loopback_pair()
+    with HapticChannel.create() as channel:
+        channel.write_state(HapticState(np.zeros(3), LEVEL, 0, 0.0))
+        clock = SimulatedClock(5.0)
+        side = OperatorSide(OperatorConfig(), operator_end, channel, clock=clock)
+        side.calibrate()
+        joints = side.twin.joint_positions()
+
+        def run(ticks):
+            out = []
+            for _ in range(ticks):
+                clock.advance(0.001)
+                channel.write_state(HapticState(np.zeros(3), LEVEL, 0, clock.now()))
+                side.tick()
+                while (data := remote_end.recv(0.0)) is not None:
+                    out.append(decode(data))
+            return [m for m in out if isinstance(m, PoseFrame | PoseKeepalive)]
+
+        # No robot state yet: every keepalive a full frame (a lost frame is corrected one keepalive later).
+        sent = run(200)
+        assert sent and all(isinstance(m, PoseFrame) for m in sent)
+        # A state naming an older frame acknowledges nothing.
+        side._take_robot_state(robot_state_at(joints, sent[-1].seq - 1, seq=1))
+        (full,) = run(48)
+        assert isinstance(full, PoseFrame)  # the next keepalive is full too
+        # The remote follows it: the next keepalive goes small, based on it, in the same seq sequence.
+        side._take_robot_state(robot_state_at(joints, full.seq, seq=2))
+        (small,) = run(48)
+        assert isinstance(small, PoseKeepalive) and small.based_on_seq == full.seq == small.seq - 1
+        assert small.deadman_held and not small.operator_fault
+        # A state naming the keepalive acknowledges the same frame; 96 ms after it a full frame refreshes.
+        side._take_robot_state(robot_state_at(joints, small.seq, seq=3))
+        (refresh,) = run(48)
+        assert isinstance(refresh, PoseFrame) and refresh.seq == small.seq + 1
+        # ...not yet acknowledged: full again; a holding robot's state acknowledges nothing.
+        side._take_robot_state(robot_state_at(joints, refresh.seq, seq=4, watchdog_holding=True))
+        (again,) = run(48)
+        assert isinstance(again, PoseFrame)
+        assert side.stats.pose_keepalive_messages == 1 and side.stats.pose_frames_sent == len(sent) + 3
+        side.close()
