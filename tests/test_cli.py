@@ -423,7 +423,10 @@ def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_c
     heartbeats_per_s = fixed["uplink_bytes_per_s"] - 100 * frame
     assert 0 < heartbeats_per_s < 200
     assert fixed["uplink_wire_bytes_per_s"] > fixed["uplink_bytes_per_s"] + 100 * 28
-    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 65 and delta["pose_keepalives"] == 61
+    # On change: 65 datagrams of the pose stream, 29 of them small keepalives (why those counts:
+    # tests/experiments/test_lockstep.py).
+    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 36 and delta["pose_keepalives"] == 61
+    assert delta["pose_keepalive_messages"] == 29
 
 
 def test_operator_and_remote_refuse_to_start_without_a_key_or_insecure_and_say_how():
@@ -478,7 +481,9 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     op = json.loads((tmp_path / "operator.json").read_text())
     rem = json.loads(remote_json.read_text())
     assert op["link_security"]["handshakes_completed"] >= 1 and op["stats"]["robot_states_received"] > 50
-    assert rem["stats"]["pose_frames_applied"] > 40  # the send-on-delta stream: some 20 a second, 3 s
+    # The send-on-delta stream: some 20 datagrams a second, 3 s, about half of them small keepalives.
+    stream_taken = rem["stats"]["pose_frames_applied"] + rem["stats"]["pose_keepalives_applied"]
+    assert stream_taken > 40 and rem["stats"]["pose_frames_applied"] > 20
     assert rem["link_security"]["handshakes_refused"] >= 1  # the stranger's Inits
     # Every datagram the operator's socket sent was sealed, or a handshake's (a 45 B Init, a 13 B Confirm
     # per session), and none of the sealed ones (poses, heartbeats) was over 46 B.
