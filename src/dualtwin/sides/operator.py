@@ -3,8 +3,9 @@
 Each tick: read the newest stylus sample from shared memory, map it (home, clutch, scaling) to a tool
 target, run RMPflow and DT1's physics one step, write DT1's pen-tip force back for the device loop; send
 DT1's commanded tool pose as a PoseFrame when the send-on-delta stream says so (sides/pose_stream.py: DT1
-off the remote's prediction, a discrete field changed, or the keepalive is due; at most pose_rate_hz), or
-with fixed_rate every 1/pose_rate_hz; take in the RobotState that came back and keep the measured robot's
+off the remote's prediction, a discrete field changed, or the keepalive is due; at most pose_rate_hz; a due
+keepalive goes as the small PoseKeepalive once a robot state acknowledged the last full frame), or with
+fixed_rate every 1/pose_rate_hz; take in the RobotState that came back and keep the measured robot's
 tool pose beside DT1's (the drift an operator should see). Loop 1 never waits on the network.
 
 Re-engaging after a hold: when the remote reports that its watchdog holds the robot (the link was cut),

@@ -2,8 +2,10 @@
 
 Each servo tick: take every datagram that arrived; keep a PoseFrame only if it is newer than the last
 one applied (duplicates and out-of-order frames are dropped) and not older than max_pose_age_ms (stale);
-RMPflow (on DT2's model) turns the newest pose into joint targets streamed to the RobotDriver; DT2
-mirrors the measured robot; every 1/state_rate_hz a RobotState goes back. Between frames the target is
+a PoseKeepalive (same sequence, same freshness) feeds the watchdog and carries the deadman and fault bits,
+never a target nor a resume (`_take_keepalive`); RMPflow (on DT2's model) turns the newest pose into joint
+targets streamed to the RobotDriver; DT2 mirrors the measured robot; every 1/state_rate_hz a RobotState
+goes back. Between frames the target is
 predicted (sides/pose_stream.py): the last applied pose carried along the velocity of the recent frames,
 which is what the operator side's send-on-delta stream expects the remote to do, timed from the frame's
 send time (a constant delay behind the operator's clock, whatever the jitter); a new frame's prediction
