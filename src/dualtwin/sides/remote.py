@@ -533,8 +533,8 @@ class RemoteSide:
 
     def _take_stream_header(self, message: PoseFrame | PoseKeepalive, now_s: float) -> bool:
         """What a pose and a keepalive share: drop one not newer in the stream or not fresh, stop on an
-        operator fault, count it for the watchdog, hold on a released deadman; False: nothing more to do
-        (dropped, faulted), or for a released deadman the caller returns after keeping the frame."""
+        operator fault, feed the watchdog, hold at once on a released deadman. False: dropped or faulted,
+        nothing more to do; True: taken (with the deadman released the robot is held already)."""
         last = self._last_stream_seq
         if last is not None and not seq_is_newer(message.seq, last):
             self.stats.dropped_duplicate_or_old += 1
