@@ -9,8 +9,14 @@ by more than the axis threshold, when a discrete field (gripper, clutch, deadman
 changed, or when the keepalive interval passed, so the remote's watchdog always has a fresh pose. Nothing
 is sent faster than the pose rate (its highest rate).
 
-A frame lost on the way leaves the remote predicting from an older frame than the operator believes; the
-next frame (at the latest one keepalive later) puts both back on the same prediction.
+A keepalive that is due goes as the small PoseKeepalive (link/messages.py: "DT1 is where the prediction
+from frame N says", no position) when three things hold, else as a full frame: a robot state said the remote
+follows the last full frame (the operator side checks that: RobotState.applied_pose_seq names that frame or
+a keepalive based on it), the last full frame is younger than full_refresh_s, and DT1 is within
+small_keepalive_error of the threshold from the prediction (`keepalive_small` says the last two). So a full
+frame lost on the way is never acknowledged: the next keepalive goes full, and corrects the remote one
+keepalive later, as when every keepalive was a full frame. Meanwhile the remote predicts from its last
+applied frame; the keepalives, based on another frame, keep its watchdog alive and are counted.
 """
 
 from __future__ import annotations
@@ -126,6 +132,16 @@ class PoseStreamConfig:
     # leaves the stream at about 21 frames/s, which with 46 B sealed frames and the clock heartbeats keeps
     # the uplink under 1,100 B/s.
     keepalive_s: float = 0.048
+    # A due keepalive goes as the small PoseKeepalive (31 B sealed, against 46) only while the last full
+    # frame is younger than this; else as a full frame. It bounds how long the remote may run another
+    # prediction than the operator's (its velocity from other frames, after a frame was lost) and keeps
+    # the full frames within VELOCITY_GAP_S of each other, so the velocity survives: at 144 ms the lock-step
+    # demo sent more frames (1,066 B/s, tracking 0.235 mm) than at 96 ms (953 B/s, 0.162 mm).
+    full_refresh_s: float = 0.096
+    # ...and only while DT1 is within this fraction of position_threshold_m of the prediction: further off,
+    # a fresh full frame re-anchors the prediction before DT1 leaves it (on the lock-step demo 1.0 gave
+    # 24.7 datagrams/s and 1,029 B/s, 0.5 gave 21.7 and 953 B/s at the same tracking; 0.25 as 0.5).
+    small_keepalive_error: float = 0.5
 
     def __post_init__(self) -> None:
         if not 1e-6 <= self.position_threshold_m <= 0.01:
@@ -138,6 +154,16 @@ class PoseStreamConfig:
             raise ConfigError(
                 f"keepalive_s must be in [0.001, {PREDICTION_HORIZON_S:g}] s (the prediction's horizon, "
                 f"within the remote's watchdog), got {self.keepalive_s}"
+            )
+        if not self.keepalive_s <= self.full_refresh_s <= 1.0:
+            raise ConfigError(
+                f"full_refresh_s must be in [keepalive_s ({self.keepalive_s:g}), 1] s (at keepalive_s every "
+                f"keepalive is a full frame), got {self.full_refresh_s}"
+            )
+        if not 0.0 <= self.small_keepalive_error <= 1.0:
+            raise ConfigError(
+                f"small_keepalive_error must be in [0, 1] (of position_threshold_m; 0: a small keepalive "
+                f"only while DT1 is exactly on the prediction), got {self.small_keepalive_error}"
             )
 
 
@@ -153,7 +179,8 @@ class SendReason(enum.IntEnum):
 
 
 class PoseStream:
-    """The operator side's send decision: `decide` each loop tick, `sent` after each frame it sends.
+    """The operator side's send decision: `decide` each loop tick; on KEEPALIVE `keepalive_small` says
+    which form; `sent` after each full frame it sends, `sent_keepalive` after each small keepalive.
 
     `min_interval_s` is the pose rate's period: nothing goes out faster. Times are the side's clock (s);
     send times are the frames' `send_time_us`, from which the velocity is estimated as the remote does.
@@ -163,13 +190,15 @@ class PoseStream:
         self.config = config
         self._min_interval_s = min_interval_s
         self._cos_axis = math.cos(math.radians(config.axis_threshold_deg))
-        self._sent_s: float | None = None
+        self._sent_s: float | None = None  # the last send, full frame or keepalive
+        self._full_s = 0.0  # the last full frame's: the prediction runs from it
         self._history = FrameHistory()
         self._position = np.zeros(3)
         self._velocity = np.zeros(3)
         self._axis = np.zeros(3)
         self._discrete = -1
         self._predicted = np.zeros(3)
+        self._error_sq = 0.0  # DT1 off the prediction at the last decision (m²)
 
     def reset(self) -> None:
         """Forget what was sent (the stream stopped): the next decision sends at once."""
@@ -186,9 +215,12 @@ class PoseStream:
             return SendReason.NONE
         if discrete != self._discrete:
             return SendReason.DISCRETE
-        predicted = predict_position(self._position, self._velocity, elapsed_s, out=self._predicted)
+        # The remote predicts from the last full frame, keepalives or not.
+        full_elapsed_s = now_s - self._full_s
+        predicted = predict_position(self._position, self._velocity, full_elapsed_s, out=self._predicted)
         d = position_m - predicted
-        if d @ d > self.config.position_threshold_m**2:
+        self._error_sq = float(d @ d)
+        if self._error_sq > self.config.position_threshold_m**2:
             return SendReason.POSITION
         if float(axis @ self._axis) < self._cos_axis:
             return SendReason.AXIS
@@ -196,11 +228,24 @@ class PoseStream:
             return SendReason.KEEPALIVE
         return SendReason.NONE
 
+    def keepalive_small(self, now_s: float) -> bool:
+        """Whether a keepalive due now may go as the small PoseKeepalive: the last full frame is younger
+        than full_refresh_s (a full frame lost before it is corrected by then)."""
+        if self._sent_s is None or now_s - self._full_s >= self.config.full_refresh_s - 1e-6:
+            return False
+        limit_m = self.config.small_keepalive_error * self.config.position_threshold_m
+        return self._error_sq <= limit_m**2
+
+    def sent_keepalive(self, now_s: float) -> None:
+        """Take the small keepalive just sent: the interval restarts, the prediction goes on as it was."""
+        self._sent_s = now_s
+
     def sent(self, now_s: float, send_us: int, position_m, axis: np.ndarray, discrete: int) -> None:
-        """Take the frame just sent (its position as on the wire): the prediction starts from it."""
+        """Take the full frame just sent (its position as on the wire): the prediction starts from it."""
         self._history.velocity(position_m, send_us, out=self._velocity)  # zero for a first frame
         self._history.push(position_m, send_us)
         self._sent_s = now_s
+        self._full_s = now_s
         self._position[:] = position_m
         self._axis[:] = axis
         self._discrete = discrete
