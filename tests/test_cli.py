@@ -361,8 +361,9 @@ def test_ctrl_c_stops_the_demo_early_and_it_still_prints_and_writes_its_summary(
     assert demo.returncode == 0, output
     assert "stopped early" in output and "Summary" in output
     summary = json.loads(out.read_text())
-    # The send-on-delta stream: a keepalive every 48 ms at least, some 40 frames in 2 s.
-    assert 2.0 < summary["duration_s"] < 30.0 and summary["pose_frames_applied"] > 40
+    # The send-on-delta stream: a full frame at least every 96 ms (the small keepalives between them are
+    # not pose frames), so more than 15 in the 2 s the operator ran.
+    assert 2.0 < summary["duration_s"] < 30.0 and summary["pose_frames_applied"] > 15
 
 
 def test_the_deadman_flag_is_explained_and_bad_forms_are_refused_naming_the_valid_ones():
