@@ -35,6 +35,8 @@ bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/pinning.py
 	$(BIN)/python benchmarks/lockstep.py
 	$(BIN)/python benchmarks/faults.py
+	$(BIN)/python benchmarks/link_latency.py
+	$(BIN)/python benchmarks/link_flood.py --secure --duration 20 --spoof-share 0.5 --baseline
 	$(BIN)/python benchmarks/readme_figures.py
 
 snapshot: $(BIN)/dualtwin
