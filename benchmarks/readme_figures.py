@@ -150,7 +150,7 @@ FIGURES: tuple[tuple[str, str, str, str, str, str | None], ...] = (
     (
         "loops",
         "rtt_1ms.uplink_bytes_per_s",
-        "uplink, sealed, send-on-delta stream (goal ≤ 1,100; the paper's 2.2 KB/s)",
+        "uplink, sealed, send-on-delta stream, 10 s runs (goal ≤ 1,100; the paper: 2.2 KB/s)",
         "B/s",
         "{:.0f}",
         "rtt_1ms.pose_frames_per_s",
