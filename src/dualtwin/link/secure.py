@@ -88,9 +88,12 @@ class SecureConfig:
     """After a rekey, the previous session's keys still open datagrams (those in flight) this long."""
     pending_timeout_s: float = 5.0
     """The responder forgets a session that no datagram confirmed within this long."""
-    handshake_after_silence_s: float | None = 1.0
+    handshake_after_silence_s: float | None = 0.3
     """The initiator starts a new handshake when nothing authenticated arrived for this long (the
-    responder restarted and lost the session); None: never."""
+    responder restarted and lost the session); None: never. The remote sends its state at 100 Hz
+    whether or not it holds the robot, so 0.3 s of silence (the operator side's own LINK_SILENT_S)
+    means a cut link or a remote gone; an Init lost in a cut costs nothing, and the old session carries
+    on until a new one is confirmed. At 1 s a restarted remote resumed 660 ms after it started."""
     handshakes_per_s: float = 20.0
     """The responder's token bucket for Inits, all sources together (rate and burst)."""
     handshakes_per_source_per_s: float = 4.0
