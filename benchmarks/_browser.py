@@ -1,0 +1,231 @@
+"""Headless Chromium for the console: the launch, the page's frame rate, the camera it renders with.
+
+Shared by benchmarks/console_fps.py, benchmarks/console_screenshot.py and tests/console/. It drives
+Debian's /usr/bin/chromium through Playwright's `executable_path` (never `playwright install`), with
+software WebGL (SwiftShader), at the fixed 1280×800 viewport the tests and the README screenshot use.
+
+viser renders on demand (react-three-fiber `frameloop="demand"`): the page draws a frame only when the
+scene or the camera changes, so counting requestAnimationFrame callbacks alone would measure the
+browser's refresh, not the console. An init script wraps the WebGL context's draw calls, and the page
+counts the animation frames in which WebGL drew: that is the console's frame rate.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+
+CHROMIUM = Path(os.environ.get("DUALTWIN_CHROMIUM", "/usr/bin/chromium"))
+VIEWPORT = {"width": 1280, "height": 800}
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    # Software WebGL: the tests and the frame-rate goal are for a machine with no GPU.
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+)
+
+# Runs before the page's own scripts: counts WebGL draw calls per animation frame.
+DRAW_COUNTER_JS = """
+(() => {
+  const state = { draws: 0, drawnFrames: 0, frames: 0, counting: false };
+  window.__dualtwinFrames = state;
+  const wrap = (proto) => {
+    if (!proto) return;
+    for (const name of ["drawArrays", "drawElements", "drawArraysInstanced", "drawElementsInstanced",
+                        "drawRangeElements"]) {
+      const original = proto[name];
+      if (typeof original !== "function") continue;
+      proto[name] = function (...args) { state.draws += 1; return original.apply(this, args); };
+    }
+  };
+  wrap(window.WebGLRenderingContext && WebGLRenderingContext.prototype);
+  wrap(window.WebGL2RenderingContext && WebGL2RenderingContext.prototype);
+  let drawsAtLastFrame = 0;
+  const tick = () => {
+    if (state.counting) {
+      state.frames += 1;
+      if (state.draws !== drawsAtLastFrame) state.drawnFrames += 1;
+    }
+    drawsAtLastFrame = state.draws;
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+})();
+"""
+
+MEASURE_JS = """
+async (seconds) => {
+  const s = window.__dualtwinFrames;
+  s.frames = 0; s.drawnFrames = 0;
+  const draws0 = s.draws;
+  s.counting = true;
+  const t0 = performance.now();
+  await new Promise((resolve) => setTimeout(resolve, seconds * 1000));
+  s.counting = false;
+  const elapsed = (performance.now() - t0) / 1000;
+  return { seconds: elapsed, frames: s.frames, drawnFrames: s.drawnFrames, draws: s.draws - draws0 };
+}
+"""
+
+
+def chromium_missing() -> str | None:
+    """Return why the browser tests cannot run here (no Chromium, no Playwright), or None if they can."""
+    if not CHROMIUM.exists():
+        return f"{CHROMIUM} not found: install Debian's chromium (apt-get install chromium; .ci/run does)"
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright is not installed: pip install -e '.[dev]'"
+    return None
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameRate:
+    """A page's frame counts over a measured time: animation frames, and those in which WebGL drew."""
+
+    seconds: float
+    animation_frames: int
+    drawn_frames: int
+    draw_calls: int
+
+    @property
+    def animation_fps(self) -> float:
+        """requestAnimationFrame callbacks per second (the browser's refresh, drawn or not)."""
+        return self.animation_frames / self.seconds
+
+    @property
+    def rendered_fps(self) -> float:
+        """Frames per second in which WebGL drew: the console's frame rate."""
+        return self.drawn_frames / self.seconds
+
+    def to_json(self) -> dict:
+        """Return the counts and rates as JSON-ready values."""
+        return {
+            "seconds": round(self.seconds, 3),
+            "animation_frames": self.animation_frames,
+            "drawn_frames": self.drawn_frames,
+            "draw_calls": self.draw_calls,
+            "animation_fps": round(self.animation_fps, 1),
+            "rendered_fps": round(self.rendered_fps, 1),
+        }
+
+
+def measure_frame_rate(page, seconds: float) -> FrameRate:
+    """Count the page's animation frames and WebGL-drawn frames for `seconds` (the page must have the
+    draw counter: open it in a context from `chromium_context`)."""
+    counts = page.evaluate(MEASURE_JS, seconds)
+    return FrameRate(
+        seconds=counts["seconds"],
+        animation_frames=counts["frames"],
+        drawn_frames=counts["drawnFrames"],
+        draw_calls=counts["draws"],
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class PageCamera:
+    """The camera a viser page renders with, as the page reports it to the server (ViewerCameraMessage).
+
+    `wxyz` and `position` are the camera's pose in the world, OpenCV convention (x right, y down, z
+    forward); `fov_rad` is the vertical field of view; the image is `width_px` × `height_px`.
+    """
+
+    wxyz: tuple[float, float, float, float]
+    position: tuple[float, float, float]
+    fov_rad: float
+    width_px: int
+    height_px: int
+
+    def project(self, points_world):
+        """Return the pixel coordinates (N, 2) of world points and whether each lies in front (N,)."""
+        import numpy as np
+
+        from _console_listener import quaternion_matrix
+
+        rotation = quaternion_matrix(self.wxyz)
+        camera = (np.asarray(points_world, dtype=np.float64) - np.asarray(self.position)) @ rotation
+        in_front = camera[:, 2] > 1e-6
+        focal = (self.height_px / 2) / math.tan(self.fov_rad / 2)
+        depth = np.where(in_front, camera[:, 2], 1.0)
+        pixels = np.stack(
+            [
+                focal * camera[:, 0] / depth + self.width_px / 2,
+                focal * camera[:, 1] / depth + self.height_px / 2,
+            ],
+            axis=1,
+        )
+        return pixels, in_front
+
+
+class CameraWatch:
+    """Keeps the newest camera that a page's viser client sent its server (attach before `goto`)."""
+
+    def __init__(self, page) -> None:
+        self.camera: PageCamera | None = None
+        page.on("websocket", lambda socket: socket.on("framesent", self._sent))
+
+    def _sent(self, payload) -> None:
+        if not isinstance(payload, bytes | bytearray):
+            return
+        try:
+            message = msgspec.msgpack.decode(payload)
+        except msgspec.DecodeError:
+            return
+        if isinstance(message, dict) and message.get("type") == "ViewerCameraMessage":
+            self.camera = PageCamera(
+                wxyz=tuple(message["wxyz"]),
+                position=tuple(message["position"]),
+                fov_rad=float(message["fov"]),
+                width_px=int(message["image_width"]),
+                height_px=int(message["image_height"]),
+            )
+
+
+@contextmanager
+def chromium_context(user_data_dir: str | os.PathLike | None = None):
+    """Yield a Playwright browser context of headless Chromium with a fresh profile (removed after)."""
+    from playwright.sync_api import sync_playwright
+
+    why = chromium_missing()
+    if why is not None:
+        raise RuntimeError(why)
+    own_dir = user_data_dir is None
+    profile = tempfile.mkdtemp(prefix="dualtwin-chromium-") if own_dir else str(user_data_dir)
+    try:
+        with sync_playwright() as playwright:
+            context = playwright.chromium.launch_persistent_context(
+                profile,
+                executable_path=str(CHROMIUM),
+                args=list(CHROMIUM_FLAGS),
+                headless=True,
+                viewport=VIEWPORT,
+            )
+            context.add_init_script(DRAW_COUNTER_JS)
+            try:
+                yield context
+            finally:
+                context.close()
+    finally:
+        if own_dir:
+            shutil.rmtree(profile, ignore_errors=True)
+
+
+def wait_for_scene(page, timeout_s: float = 60.0) -> None:
+    """Wait until the page's viser client is connected and WebGL has drawn at least once."""
+    page.wait_for_function(
+        "() => window.__dualtwinFrames && window.__dualtwinFrames.draws > 0", timeout=timeout_s * 1000
+    )
