@@ -235,3 +235,10 @@ def test_the_true_tip_shows_a_base_offset_that_the_measured_joints_do_not():
     assert summary.tracking_measured_rms_mm < 0.01  # DT2's kinematics on the measured joints agree
     assert "tracking_measured_rms_mm" in [key for key, _, _ in SUMMARY_LABELS]
     assert "measured joints vs DT1 after the lag" in format_summary(summary)
+
+
+def test_the_summary_reports_loop_1s_missed_ticks():
+    op, rem = _reports(6.0)
+    op.stats.missed_ticks = 7
+    assert summarise(DemoConfig(), op, rem).loop1_missed_ticks == 7
+    assert summarise(DemoConfig(), op, rem).to_json()["loop1_missed_ticks"] == 7

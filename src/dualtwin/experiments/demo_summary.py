@@ -107,6 +107,7 @@ class DemoSummary:
     pose_sends_discrete: int = 0
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
+    loop1_missed_ticks: int = 0  # loop 1 ticks that missed their deadline (its DeadlineLoop.missed)
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -250,6 +251,7 @@ def summarise(
         uplink_wire_bytes_per_s=round(
             (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
         ),
+        loop1_missed_ticks=stats.missed_ticks,
         not_computed=not_computed,
     )
 
