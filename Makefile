@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench snapshot doctor clean
+.PHONY: demo test lint bench snapshot screenshot doctor clean
 
 $(BIN)/dualtwin: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,10 +37,15 @@ bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/faults.py
 	$(BIN)/python benchmarks/link_latency.py
 	$(BIN)/python benchmarks/link_flood.py --secure --duration 20 --spoof-share 0.5 --baseline
+	$(BIN)/python benchmarks/console_fps.py
 	$(BIN)/python benchmarks/readme_figures.py
 
 snapshot: $(BIN)/dualtwin
 	$(BIN)/dualtwin snapshot --out snapshot.png
+
+# The README's console screenshot (docs/console.png): the demo drawing, seen in headless Chromium.
+screenshot: $(BIN)/dualtwin
+	$(BIN)/python benchmarks/console_screenshot.py --out docs/console.png
 
 doctor: $(BIN)/dualtwin
 	$(BIN)/dualtwin doctor

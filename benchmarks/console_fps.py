@@ -1,0 +1,113 @@
+"""Console frame rate: the browser console in headless Chromium (software WebGL) while the demo runs.
+
+The full scene: DT1 (UR3, gripper, pen), the ghost of the measured robot, the table, the printed spiral,
+the green target, the foreign point cloud (the foreign-objects scene, perception on) and the fence. The
+page is Debian's Chromium at 1280×800 with SwiftShader (no GPU). viser renders on demand, so the rate
+that counts is the frames in which WebGL drew (`rendered_fps`, goal ≥ 20), beside the browser's own
+animation frames and the scene updates the server sent (≤ 30 a second: the page cannot draw more
+changes than it is sent). A second window orbits the camera with the mouse, so every animation frame
+has to draw: what the page can render at most.
+Run: .venv/bin/python benchmarks/console_fps.py   →   benchmarks/results/console_fps.json (about 90 s)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from _browser import VIEWPORT, FrameRate, chromium_context, measure_frame_rate, wait_for_scene  # noqa: E402
+from _common import print_table, write_results  # noqa: E402
+from _console_demo import console_demo  # noqa: E402
+from _console_listener import ConsoleListener  # noqa: E402
+
+GOAL_FPS = 20.0
+START_TIMEOUT_S = 180.0  # the worlds, the RMPflow kernel (compiled on a first run), perception's start
+
+
+def orbit_frame_rate(page, seconds: float) -> FrameRate:
+    """Drag the camera round in small steps for `seconds` while counting frames (every frame must draw).
+
+    Playwright's sync API is single-threaded, so short counting windows alternate with mouse steps.
+    """
+    centre_x, centre_y = VIEWPORT["width"] * 0.4, VIEWPORT["height"] * 0.5
+    page.mouse.move(centre_x, centre_y)
+    page.mouse.down()
+    windows = []
+    for step in range(max(int(seconds / 0.25), 1)):
+        page.mouse.move(centre_x + 60 * ((step % 8) - 4), centre_y + 10 * ((step % 4) - 2), steps=4)
+        windows.append(measure_frame_rate(page, 0.25))
+    page.mouse.up()
+    return FrameRate(
+        seconds=sum(w.seconds for w in windows),
+        animation_frames=sum(w.animation_frames for w in windows),
+        drawn_frames=sum(w.drawn_frames for w in windows),
+        draw_calls=sum(w.draw_calls for w in windows),
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of each measured window")
+    parser.add_argument("--no-cloud", action="store_true", help="default scene, perception off (no cloud)")
+    args = parser.parse_args()
+    load_before = os.getloadavg()[0]
+    run_s = START_TIMEOUT_S / 3 + 3 * args.seconds
+    with (
+        console_demo(device="spiral", duration_s=run_s, foreign_objects=not args.no_cloud) as demo,
+        ConsoleListener(demo.url, keep_scene=True) as listener,
+        chromium_context() as context,
+    ):
+        page = context.new_page()
+        page.goto(demo.url)
+        wait_for_scene(page)
+        demo.wait_for(lambda s: s.robot_tip_m[2] < 0.003, START_TIMEOUT_S, "the pen on the paper")
+        if not args.no_cloud:
+            try:
+                demo.wait_for(lambda s: demo.feed.read_cloud() is not None, 60.0, "a foreign cloud")
+            except TimeoutError as exc:
+                print(f"measuring without a cloud: {exc}")
+        page.wait_for_timeout(1000)  # the cloud's and the nodes' fade-in
+        listener.reset_counts()
+        live = measure_frame_rate(page, args.seconds)
+        updates = listener.stats()
+        orbit = orbit_frame_rate(page, args.seconds / 2)
+        kinds: dict[str, int] = {}
+        for node in listener.scene.nodes.values():
+            kinds[node.kind] = kinds.get(node.kind, 0) + 1
+        cloud = demo.feed.read_cloud()
+        summary = demo.finish()
+    results = {
+        "rendered_fps": round(live.rendered_fps, 1),
+        "goal_fps": GOAL_FPS,
+        "goal_met": live.rendered_fps >= GOAL_FPS,
+        "live": live.to_json(),
+        "orbiting": orbit.to_json(),
+        "scene_updates": updates.to_json(),
+        "scene_nodes": dict(sorted(kinds.items())),
+        "cloud_points": 0 if cloud is None else len(cloud[1]),
+        "viewport": f"{VIEWPORT['width']}x{VIEWPORT['height']}",
+        "webgl": "SwiftShader (software)",
+        "loop1_p99_ms": summary.loop1_p99_ms,
+        "servo_missed_ratio": summary.servo_missed_ratio,
+        "load_average_1min": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
+    }
+    print_table(
+        f"Console in headless Chromium, {args.seconds:g} s windows, full scene",
+        [
+            ("rendered frames/s (demo running)", f"{live.rendered_fps:.1f}", f">= {GOAL_FPS:g}"),
+            ("animation frames/s", f"{live.animation_fps:.1f}", ""),
+            ("scene updates/s sent", f"{updates.frames_per_s:.1f}", "<= 30"),
+            ("rendered frames/s (orbiting)", f"{orbit.rendered_fps:.1f}", ""),
+            ("cloud points", f"{results['cloud_points']}", ""),
+            ("load average (1 min) before/after", f"{load_before:.2f} / {os.getloadavg()[0]:.2f}", ""),
+        ],
+    )
+    print(f"wrote {write_results('console_fps', results)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""The README's screenshot of the console: the demo with its console, once the pen is drawing on the paper.
+
+It runs the demo on the foreign-objects scene (so the perceived point cloud shows), opens the console in
+headless Chromium at 1280×800, waits until the robot's pen is on the paper and has drawn for a while,
+and writes docs/console.png. `make screenshot` runs it.
+Run: .venv/bin/python benchmarks/console_screenshot.py [--out docs/console.png]   (about a minute)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(__file__))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from _browser import chromium_context, wait_for_scene  # noqa: E402
+from _console_demo import REPO, console_demo  # noqa: E402
+
+START_TIMEOUT_S = 180.0
+DRAWING_S = 12.0  # after the pen reaches the paper: enough spiral inked to see the robot at work
+
+
+def dismiss_notifications(page) -> None:
+    """Close viser's notifications (the software-WebGL notice): the README shows the console, not them."""
+    for button in page.locator(".mantine-Notification-closeButton").all():
+        try:
+            button.click(timeout=1000)
+        except Exception:  # a notification that closed itself meanwhile
+            pass
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "console.png")
+    parser.add_argument("--no-cloud", action="store_true", help="default scene, perception off")
+    args = parser.parse_args()
+    with (
+        console_demo(device="spiral", duration_s=120.0, foreign_objects=not args.no_cloud) as demo,
+        chromium_context() as context,
+    ):
+        page = context.new_page()
+        page.goto(demo.url)
+        wait_for_scene(page)
+        demo.wait_for(lambda s: s.robot_tip_m[2] < 0.003, START_TIMEOUT_S, "the pen on the paper")
+        page.wait_for_timeout(DRAWING_S * 1000)
+        dismiss_notifications(page)
+        page.wait_for_timeout(500)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(args.out))
+        demo.finish()
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
