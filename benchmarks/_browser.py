@@ -171,12 +171,31 @@ class PageCamera:
         return pixels, in_front
 
 
-class CameraWatch:
-    """Keeps the newest camera that a page's viser client sent its server (attach before `goto`)."""
+class PageWatch:
+    """What a page's viser client says and hears on its websocket (attach before `goto`).
+
+    `camera`: the newest camera the page reported to its server. `scene`: the scene graph as this page
+    holds it, its own per-page nodes (the gizmo) included, rebuilt from the frames it received.
+    """
 
     def __init__(self, page) -> None:
+        from _console_listener import WireScene
+
         self.camera: PageCamera | None = None
-        page.on("websocket", lambda socket: socket.on("framesent", self._sent))
+        self.scene = WireScene(broadcast_only=False)
+        self.sent: list[str] = []  # the kinds of message the page sent, in order
+        page.on("websocket", self._opened)
+
+    def _opened(self, socket) -> None:
+        socket.on("framesent", self._sent)
+        socket.on("framereceived", self._received)
+
+    def _received(self, payload) -> None:
+        from _console_listener import decode_frame
+
+        if isinstance(payload, bytes | bytearray):
+            for message in decode_frame(bytes(payload)):
+                self.scene.apply(message)
 
     def _sent(self, payload) -> None:
         if not isinstance(payload, bytes | bytearray):
@@ -185,7 +204,10 @@ class CameraWatch:
             message = msgspec.msgpack.decode(payload)
         except msgspec.DecodeError:
             return
-        if isinstance(message, dict) and message.get("type") == "ViewerCameraMessage":
+        if not isinstance(message, dict):
+            return
+        self.sent.append(str(message.get("type")))
+        if message.get("type") == "ViewerCameraMessage":
             self.camera = PageCamera(
                 wxyz=tuple(message["wxyz"]),
                 position=tuple(message["position"]),

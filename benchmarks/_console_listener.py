@@ -100,14 +100,18 @@ class WireNode:
 
 @dataclass
 class WireScene:
-    """The broadcast scene graph a client holds, rebuilt from the messages (names are paths)."""
+    """The scene graph a client holds, rebuilt from the messages (names are paths).
 
+    broadcast_only: keep the scene every client shares, not the nodes a server made for one client.
+    """
+
+    broadcast_only: bool = True
     nodes: dict[str, WireNode] = field(default_factory=dict)
 
     def apply(self, message: dict) -> None:
         """Apply one server message to the scene (messages of other kinds are ignored)."""
         kind, name = message.get("type", ""), message.get("name")
-        if name is None or message.get("owner", ""):  # a per-client variant: not the broadcast scene
+        if name is None or (self.broadcast_only and message.get("owner", "")):
             return
         if kind == "RemoveSceneNodeMessage":
             self.nodes.pop(name, None)

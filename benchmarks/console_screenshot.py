@@ -9,6 +9,7 @@ Run: .venv/bin/python benchmarks/console_screenshot.py [--out docs/console.png] 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -26,10 +27,8 @@ DRAWING_S = 12.0  # after the pen reaches the paper: enough spiral inked to see 
 def dismiss_notifications(page) -> None:
     """Close viser's notifications (the software-WebGL notice): the README shows the console, not them."""
     for button in page.locator(".mantine-Notification-closeButton").all():
-        try:
+        with contextlib.suppress(Exception):  # a notification that closed itself meanwhile
             button.click(timeout=1000)
-        except Exception:  # a notification that closed itself meanwhile
-            pass
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from console_pixels import (
     projected_box,
 )
 
-from _browser import CameraWatch, measure_frame_rate, wait_for_scene
+from _browser import PageWatch, measure_frame_rate, wait_for_scene
 from _console_listener import ConsoleListener, moved_nodes
 
 viser = pytest.importorskip("viser")
@@ -67,7 +67,7 @@ def test_about_blank_is_blank_and_a_scene_is_not(page, box_scene):
 def test_changed_pixels_lie_where_the_moved_node_projects(page, box_scene):
     server, frame = box_scene
     with ConsoleListener(_url(server), keep_scene=True) as listener:
-        camera = CameraWatch(page)
+        camera = PageWatch(page)
         page.goto(_url(server))
         wait_for_scene(page)
         page.wait_for_timeout(1500)
