@@ -14,6 +14,7 @@ from console_pixels import (
     overlay_mask,
     projected_box,
 )
+from console_ui import drag_gizmo
 
 from _browser import PageWatch, measure_frame_rate, wait_for_scene
 from _console_listener import ConsoleListener, moved_nodes
@@ -87,3 +88,20 @@ def test_changed_pixels_lie_where_the_moved_node_projects(page, box_scene):
     assert where.inside > 500  # the box left one place and appeared at another: hundreds of pixels
     assert where.inside_share > 0.95
     assert counts.drawn_frames <= counts.animation_frames
+
+
+def test_dragging_a_gizmo_arm_moves_it_along_that_axis(page):
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        gizmo = server.scene.add_transform_controls("/gizmo", scale=0.3, disable_rotations=True)
+        watch = PageWatch(page)
+        page.goto(_url(server))
+        wait_for_scene(page)
+        page.wait_for_timeout(1500)
+        drag_gizmo(page, watch, "/gizmo", axis=0, pixels=80)
+        page.wait_for_timeout(500)
+        moved = np.asarray(gizmo.position)
+    finally:
+        server.stop()
+    assert "TransformControlsUpdateMessage" in watch.sent
+    assert moved[0] > 0.05 and abs(moved[1]) < 0.01 and abs(moved[2]) < 0.01, moved
