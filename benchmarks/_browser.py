@@ -141,7 +141,8 @@ class PageCamera:
     """The camera a viser page renders with, as the page reports it to the server (ViewerCameraMessage).
 
     `wxyz` and `position` are the camera's pose in the world, OpenCV convention (x right, y down, z
-    forward); `fov_rad` is the vertical field of view; the image is `width_px` × `height_px`.
+    forward); `fov_rad` is the vertical field of view; the image is `width_px` × `height_px`; `look_at`
+    the point the camera orbits.
     """
 
     wxyz: tuple[float, float, float, float]
@@ -149,6 +150,12 @@ class PageCamera:
     fov_rad: float
     width_px: int
     height_px: int
+    look_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def distance_m(self) -> float:
+        """How far the camera is from the point it orbits (shorter: zoomed in)."""
+        return math.dist(self.position, self.look_at)
 
     def project(self, points_world):
         """Return the pixel coordinates (N, 2) of world points and whether each lies in front (N,)."""
@@ -214,6 +221,7 @@ class PageWatch:
                 fov_rad=float(message["fov"]),
                 width_px=int(message["image_width"]),
                 height_px=int(message["image_height"]),
+                look_at=tuple(message["look_at"]),
             )
 
 
