@@ -193,6 +193,17 @@ class PageWatch:
         self.sent: list[str] = []  # the kinds of message the page sent, in order
         page.on("websocket", self._opened)
 
+    def wait_for_camera(self, page, timeout_s: float = 10.0) -> PageCamera:
+        """Return the page's camera, letting Playwright deliver the page's frames until one has come.
+
+        (Playwright's sync API hands events over only inside its own calls, never during a Python sleep.)
+        """
+        for _ in range(int(timeout_s / 0.05)):
+            if self.camera is not None:
+                return self.camera
+            page.wait_for_timeout(50)
+        raise TimeoutError(f"the page reported no camera in {timeout_s:g} s")
+
     def _opened(self, socket) -> None:
         socket.on("framesent", self._sent)
         socket.on("framereceived", self._received)

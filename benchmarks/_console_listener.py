@@ -45,9 +45,8 @@ def _with_arrays(value, frame: bytes, offsets: list[tuple[int, int]]):
     if isinstance(value, dict):
         if "__binary_index" in value and "dtype" in value:
             start, length = offsets[value["__binary_index"]]
-            return np.frombuffer(frame, dtype=np.dtype(value["dtype"]), count=-1, offset=start)[
-                : length // np.dtype(value["dtype"]).itemsize
-            ]
+            dtype = np.dtype(value["dtype"])
+            return np.frombuffer(frame, dtype=dtype, count=length // dtype.itemsize, offset=start)
         return {key: _with_arrays(item, frame, offsets) for key, item in value.items()}
     if isinstance(value, list):
         return [_with_arrays(item, frame, offsets) for item in value]
@@ -236,6 +235,7 @@ class ConsoleListener:
         self._by_type: Counter[str] = Counter()
         self._started_s = 0.0
         self._connected = threading.Event()
+        self._replayed = threading.Event()  # the server's backlog (the scene so far) has all arrived
         self._error: BaseException | None = None
         self._socket = None
         self._thread: threading.Thread | None = None
@@ -284,7 +284,10 @@ class ConsoleListener:
                     self._bytes += len(frame)
                     self._messages += len(messages)
                     for message in messages:
-                        self._by_type[message.get("type", "?")] += 1
+                        kind = message.get("type", "?")
+                        self._by_type[kind] += 1
+                        if kind == "ReplayDoneMessage":
+                            self._replayed.set()
                         if self.scene is not None:
                             self.scene.apply(message)
         except ConnectionClosed as exc:
@@ -292,6 +295,11 @@ class ConsoleListener:
                 self._error = exc  # the server refused our version
         except Exception as exc:  # a frame we could not decode: the stats say so through `error`
             self._error = exc
+
+    def wait_for_scene(self, timeout_s: float = 30.0) -> None:
+        """Wait until the scene the server held when we connected has all arrived (its replay's end)."""
+        if not self._replayed.wait(timeout_s):
+            raise TimeoutError(f"{self.url} did not send its scene in {timeout_s:g} s")
 
     @property
     def error(self) -> BaseException | None:

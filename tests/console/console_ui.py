@@ -30,6 +30,7 @@ def gizmo_arm_on_screen(watch, name: str, axis: int) -> tuple[np.ndarray, np.nda
 
 def drag_gizmo(page, watch, name: str, axis: int, pixels: float, steps: int = 12) -> None:
     """Drag a gizmo's `axis` arm by `pixels` along the arm's direction on the screen (negative: back)."""
+    page.wait_for_timeout(100)  # the page's newest frames (the gizmo's pose, the camera) handed over
     centre, grab = gizmo_arm_on_screen(watch, name, axis)
     direction = (grab - centre) / max(np.linalg.norm(grab - centre), 1e-9)
     page.mouse.move(*grab)
@@ -39,6 +40,17 @@ def drag_gizmo(page, watch, name: str, axis: int, pixels: float, steps: int = 12
         page.mouse.move(*(grab + direction * pixels * step / steps))
         page.wait_for_timeout(30)
     page.mouse.up()
+
+
+def zoom_onto(page, watch, name: str, clicks: int = 6) -> None:
+    """Wheel the camera in towards a node (the gizmo's arms are a few pixels thick from afar)."""
+    rotation, centre = watch.scene.world_transform(name)
+    pixels, _ = watch.wait_for_camera(page).project(centre[None, :])
+    page.mouse.move(*pixels[0])
+    for _ in range(clicks):
+        page.mouse.wheel(0, -250)
+        page.wait_for_timeout(150)
+    page.wait_for_timeout(1500)  # the camera's damped move, and the page's report of where it ended
 
 
 def select(page, label: str, option: str) -> None:

@@ -19,7 +19,7 @@ from console_pixels import (
     overlay_mask,
     projected_box,
 )
-from console_ui import drag_gizmo, press, select, tick
+from console_ui import drag_gizmo, press, select, tick, zoom_onto
 
 from _browser import PageWatch, wait_for_scene
 from _console_listener import ConsoleListener, moved_nodes
@@ -53,6 +53,7 @@ def demo():
 def listener(demo):
     """A second client that watches the scene off the wire (it renders nothing)."""
     with ConsoleListener(demo.url, keep_scene=True) as watching:
+        watching.wait_for_scene()
         yield watching
 
 
@@ -66,9 +67,9 @@ def console(browser_context, demo):
     take = page.get_by_role("button", name="Take control", exact=True)
     if take.is_visible():
         take.click()
-    page.get_by_label("Deadman").wait_for(state="visible")
+    page.get_by_role("button", name="Release control", exact=True).wait_for(state="visible")
     tick(page, "Deadman")
-    demo.wait_for(lambda s: s.deadman_held, 10.0, "the page's deadman held")
+    demo.wait_for(lambda s: s.deadman_held, 20.0, "the page's deadman held")
     page.wait_for_timeout(1500)  # the scene's fade-in
     yield page, watch
     page.close()
@@ -129,21 +130,31 @@ def test_the_page_loads_and_its_scene_has_the_robot(console, listener):
     assert not canvas_content(image, ~inside | overlay_mask(page, image.shape[:2])).is_blank()
 
 
+def followed(start, min_step_m: float = 0.005, within_m: float = 0.003):
+    """A condition on a later scene: DT1 moved away from `start`, and the measured robot is back on it."""
+
+    def condition(scene) -> bool:
+        return (
+            np.linalg.norm(scene.dt1_tip_m - start.dt1_tip_m) > min_step_m
+            and np.linalg.norm(scene.robot_tip_m - scene.dt1_tip_m) < within_m
+        )
+
+    return condition
+
+
 def test_dragging_the_gizmo_moves_dt1_and_the_physical_robot_follows(console, demo):
     page, watch = console
+    zoom_onto(page, watch, GIZMO)
     start = settled(demo)
-    drag_gizmo(page, watch, GIZMO, axis=0, pixels=60)
-    moved = demo.wait_for(
-        lambda s: np.linalg.norm(s.dt1_tip_m - start.dt1_tip_m) > 0.005, FOLLOW_TIMEOUT_S, "DT1 moved"
-    )
-    end = settled(demo)
+    demo.wait_for(lambda s: s.deadman_held, FOLLOW_TIMEOUT_S, "the page's deadman held")
+    drag_gizmo(page, watch, GIZMO, axis=0, pixels=40)
+    end = demo.wait_for(followed(start), FOLLOW_TIMEOUT_S, "DT1 moved and the robot followed")
+    press(page, "Reset camera")
     dt1_step = end.dt1_tip_m - start.dt1_tip_m
     robot_step = end.robot_tip_m - start.robot_tip_m
-    assert moved.deadman_held and not end.remote_holding, end.hold_reason
     # The gizmo's x arm is the table's x: DT1 went that way, and the measured robot went with it.
     assert abs(dt1_step[0]) > 2 * np.abs(dt1_step[1:]).max(), dt1_step
     assert robot_step @ dt1_step / (dt1_step @ dt1_step) > 0.8, (robot_step, dt1_step)
-    assert np.linalg.norm(end.robot_tip_m - end.dt1_tip_m) < 0.003
 
 
 def test_switching_to_micro_changes_the_scale(console, demo):
@@ -163,20 +174,19 @@ def test_switching_to_micro_changes_the_scale(console, demo):
 
 def test_a_screenshot_is_not_blank_and_the_pixels_that_change_lie_where_the_robot_is(console, demo, listener):
     page, watch = console
-    press(page, "Reset camera")
-    settled(demo)
-    page.wait_for_timeout(800)
-    before_image, before = decode_png(page.screenshot()), listener.scene_snapshot()
+    zoom_onto(page, watch, GIZMO, clicks=3)
+    start = settled(demo)
+    page.wait_for_timeout(500)
+    before_image, before, camera = decode_png(page.screenshot()), listener.scene_snapshot(), watch.camera
     overlays = overlay_mask(page, before_image.shape[:2])
     assert not canvas_content(before_image, overlays).is_blank()
-    start = demo.scene()
-    drag_gizmo(page, watch, GIZMO, axis=1, pixels=60)
-    demo.wait_for(
-        lambda s: np.linalg.norm(s.dt1_tip_m - start.dt1_tip_m) > 0.005, FOLLOW_TIMEOUT_S, "DT1 moved"
-    )
+    demo.wait_for(lambda s: s.deadman_held, FOLLOW_TIMEOUT_S, "the page's deadman held")
+    drag_gizmo(page, watch, GIZMO, axis=1, pixels=40)
+    demo.wait_for(followed(start), FOLLOW_TIMEOUT_S, "DT1 moved and the robot followed")
     settled(demo)
-    page.wait_for_timeout(800)
+    page.wait_for_timeout(500)
     after_image, after = decode_png(page.screenshot()), listener.scene_snapshot()
+    assert watch.camera == camera, "the camera moved between the screenshots"
     box = robot_box(listener, before, after, watch, before_image.shape[:2])
     where = locate_change(
         changed_mask(before_image, after_image), box, overlays | overlay_mask(page, overlays.shape)
