@@ -177,15 +177,16 @@ def test_perception_runs_in_step_at_its_rate_and_its_cloud_reaches_dt1():
 def test_the_send_on_delta_stream_keeps_to_the_budget_and_the_tracking():
     summary, _ = run_lockstep(DemoConfig(duration_s=DURATION_S))
     assert not summary.fixed_rate
-    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time, 65 datagrams
-    # of the pose stream as when every keepalive was a full frame. Of the 61 keepalives 29 go as the small
+    # A keepalive every 48 ms and the corrections DT1's start needs: exact on simulated time, 65 datagrams of
+    # the pose stream as when every keepalive was a full frame. Of the 60 keepalives 29 go as the small
     # PoseKeepalive: every other one once robot states acknowledge the full frames (the stream's
-    # full_refresh_s), none before the first acknowledgement. The full frames: the first, 3 corrections
-    # and 32 keepalives. The first goes before the secure link's handshake is done (the secure layer drops
-    # it), the second reaches the remote before it has an estimate of the operator's clock: dropped.
+    # full_refresh_s), none before the first acknowledgement. The full frames: the first, 4 corrections and 31
+    # keepalives (DT1's start from rest is where the parabola's acceleration first comes in). The first goes
+    # before the secure link's handshake is done (the secure layer drops it), the second reaches the remote
+    # before it has an estimate of the operator's clock: dropped.
     assert summary.pose_frames_sent == 36 and summary.pose_frames_applied == 34
-    assert summary.pose_keepalives == 61 and summary.pose_keepalive_messages == 29
-    assert summary.pose_sends_position == 3 and summary.pose_frames_suppressed == 234
+    assert summary.pose_keepalives == 60 and summary.pose_keepalive_messages == 29
+    assert summary.pose_sends_position == 4 and summary.pose_frames_suppressed == 234
     assert summary.pose_keepalives_unmatched == 0  # no frame lost after the start
     # Sealed (46 B a frame, 31 B a small keepalive) with two 45 B clock heartbeats a second: within the
     # 1,100 B/s of issue 10, and the uplink as counted (the handshake in it) too.

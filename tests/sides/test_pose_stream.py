@@ -7,6 +7,7 @@ import pytest
 
 from dualtwin.errors import ConfigError
 from dualtwin.sides.pose_stream import (
+    MAX_TARGET_ACCEL_M_S2,
     PREDICTION_HORIZON_S,
     FrameHistory,
     PoseStream,
@@ -35,6 +36,7 @@ def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda 
     stream = PoseStream(config, min_interval_s=POSE_PERIOD_S)
     sends, worst = [], 0.0
     anchor = None
+    history = FrameHistory()  # the remote's, over the frames it applied
     for i in range(ticks):
         t = i * TICK_S
         p = trajectory(t)
@@ -45,13 +47,13 @@ def run(trajectory, ticks, config=DEFAULT, axis=lambda t: DOWN, discrete=lambda 
         elif reason is not SendReason.NONE:
             send_us = round(t * 1e6)
             position = p.astype(np.float32).astype(float)  # as on the wire
-            velocity = (
-                np.zeros(3) if anchor is None else frame_velocity(anchor[0], anchor[1], position, send_us)
-            )
-            anchor = (position, send_us, velocity, t)
+            accel = np.zeros(3)
+            velocity = history.velocity(position, send_us, accel_out=accel)
+            history.push(position, send_us)
+            anchor = (position, send_us, velocity, t, accel)
             stream.sent(t, send_us, position, axis(t), discrete(t))
             sends.append((i, reason))
-        predicted = predict_position(anchor[0], anchor[2], t - anchor[3])
+        predicted = predict_position(anchor[0], anchor[2], t - anchor[3], accel_m_s2=anchor[4])
         worst = max(worst, float(np.linalg.norm(p - predicted)))
     return sends, worst
 
@@ -216,3 +218,56 @@ def test_the_velocity_is_taken_over_20_ms_at_least_so_a_frame_10_ms_after_the_la
     np.testing.assert_allclose(history.velocity(np.array([0.0015, 0.0, 0.0]), 68_000), [0.025, 0, 0])
     history.clear()
     assert not history.velocity(np.ones(3), 100_000).any()
+
+
+def test_a_parabola_through_three_frames_predicts_a_constant_acceleration_exactly():
+    # x(t) = 0.02 t + ½ 0.1 t² (an accelerating hand), frames 48 ms apart, as keepalives go.
+    def x(t):
+        return np.array([0.02 * t + 0.05 * t * t, 0.0, 0.05])
+
+    history = FrameHistory()
+    for send_us in (0, 48_000):
+        history.push(x(send_us / 1e6), send_us)
+    accel = np.zeros(3)
+    velocity = history.velocity(x(0.096), 96_000, accel_out=accel)
+    np.testing.assert_allclose(accel, [0.1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(velocity, [0.02 + 0.1 * 0.096, 0, 0], atol=1e-12)
+    for tau in (0.01, 0.05, PREDICTION_HORIZON_S):
+        predicted = predict_position(x(0.096), velocity, tau, accel_m_s2=accel)
+        np.testing.assert_allclose(predicted, x(0.096 + tau), atol=1e-12)
+
+
+def test_a_slowing_target_is_predicted_to_stop_never_to_come_back():
+    v, a = np.array([0.01, 0.0, 0.0]), np.array([-0.2, 0.0, 0.0])  # stops after 50 ms, 0.25 mm on
+    stop = predict_position(np.zeros(3), v, 0.05, accel_m_s2=a)
+    np.testing.assert_allclose(stop, [0.00025, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(predict_position(np.zeros(3), v, 0.09, accel_m_s2=a), stop, atol=1e-15)
+
+
+def test_a_jolt_or_too_few_frames_leave_the_prediction_on_the_chord():
+    history = FrameHistory()
+    history.push(np.zeros(3), 0)
+    accel = np.ones(3)
+    # Two frames: no parabola, the chord's velocity and no acceleration.
+    velocity = history.velocity(np.array([0.001, 0, 0]), 50_000, accel_out=accel)
+    np.testing.assert_allclose(velocity, [0.02, 0, 0])
+    assert not accel.any()
+    history.push(np.array([0.001, 0, 0]), 50_000)
+    # 20 mm/s, then 40 mm/s: 0.4 m/s² over the midpoints' 50 ms, above MAX_TARGET_ACCEL_M_S2 (a jolt).
+    velocity = history.velocity(np.array([0.003, 0, 0]), 100_000, accel_out=accel)
+    assert MAX_TARGET_ACCEL_M_S2 < 0.4
+    np.testing.assert_allclose(velocity, [0.04, 0, 0])
+    assert not accel.any()
+
+
+def test_on_a_tight_circle_the_parabola_leaves_only_keepalives():
+    radius, speed = 0.01, 0.02  # the demo spiral's pace on a 10 mm turn: 0.04 m/s² towards its centre
+    omega = speed / radius
+
+    def circle(t):
+        return np.array([radius * math.cos(omega * t), radius * math.sin(omega * t), 0.05])
+
+    sends, worst = run(circle, 5000)
+    after_start = [reason for i, reason in sends if i > 200]
+    assert set(after_start) == {SendReason.KEEPALIVE}  # the curvature is predicted: no correction needed
+    assert worst <= PoseStreamConfig().position_threshold_m + speed * POSE_PERIOD_S

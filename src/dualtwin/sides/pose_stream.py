@@ -1,13 +1,15 @@
 """The send-on-delta pose stream: when the operator side sends a pose, and the predictor both sides share.
 
 Both sides extrapolate the target the same way between frames (`predict_position`): from the last frame's
-position along the velocity since a recent frame at least VELOCITY_BASELINE_S older (`FrameHistory`,
-`frame_velocity`, from their send times), for at most PREDICTION_HORIZON_S. The remote aims RMPflow at
-that prediction every servo tick; the operator side runs the same prediction on the frames it sent and
-sends a new pose only when DT1 is off it by more than the position threshold, when the pen axis turned
-by more than the axis threshold, when a discrete field (gripper, clutch, deadman, scaling preset)
-changed, or when the keepalive interval passed, so the remote's watchdog always has a fresh pose. Nothing
-is sent faster than the pose rate (its highest rate).
+position along a parabola through it, a recent frame at least VELOCITY_BASELINE_S older and one as much older
+again (`FrameHistory.velocity`: velocity and acceleration, from their send times; the chord's velocity alone
+when there are two frames, across a gap, or for a jolt), for at most PREDICTION_HORIZON_S. A hand on a curve
+(the spiral) is then followed without a correction each time the straight line leaves it. The remote aims
+RMPflow at that prediction every servo tick; the operator side runs the same prediction on the frames it sent
+and sends a new pose only when DT1 is off it by more than the position threshold, when the pen axis turned by
+more than the axis threshold, when a discrete field (gripper, clutch, deadman, scaling preset) changed, or
+when the keepalive interval passed, so the remote's watchdog always has a fresh pose. Nothing is sent faster
+than the pose rate (its highest rate).
 
 A keepalive that is due goes as the small PoseKeepalive (link/messages.py: "DT1 is where the prediction
 from frame N says", no position) when three things hold, else as a full frame: a robot state said the remote
@@ -39,6 +41,10 @@ VELOCITY_GAP_S = 0.1
 # before, so that a frame sent one pose period (10 ms) after the last does not give a velocity that a
 # millisecond of the loops' timing (in the send times) throws off by a tenth.
 VELOCITY_BASELINE_S = 0.02
+# A faster change of velocity between frames is no steady motion of a hand's (the pen's touch-down, a
+# glitch): the prediction keeps to the chord's velocity then. The spiral's tightest turn at 20 mm/s needs
+# 0.04 m/s²; at 1 m/s² the lock-step demo's touch-down made 2 safety interventions, at 0.2 none.
+MAX_TARGET_ACCEL_M_S2 = 0.2
 HISTORY_FRAMES = 8  # the recent frames kept for that (the oldest serves when none is old enough)
 # The prediction goes on this long after a frame at most, then the target waits: the watchdog's default, by
 # which time a frame must have come.
@@ -81,22 +87,63 @@ class FrameHistory:
         """Forget every frame (a new start: the next frame predicts no motion)."""
         self._count = 0
 
-    def velocity(self, position_m, send_us: int, out: np.ndarray | None = None) -> np.ndarray:
+    def velocity(
+        self, position_m, send_us: int, out: np.ndarray | None = None, accel_out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Return the velocity from the newest kept frame sent VELOCITY_BASELINE_S or more before send_us
-        (or the oldest kept) to this one, as `frame_velocity` gives it; zero with none kept."""
+        (or the oldest kept) to this one, as `frame_velocity` gives it; zero with none kept.
+
+        With accel_out, the motion is fitted with a parabola through three frames (this one, that one, and
+        the newest kept frame VELOCITY_BASELINE_S or more before that): accel_out gets its acceleration,
+        and the velocity returned is the parabola's at this frame, not the chord's. A spiral's curvature
+        is then predicted, not left for the position threshold to catch. Without a third frame, across a
+        gap, or above MAX_TARGET_ACCEL_M_S2, the acceleration is zero and the velocity the chord's."""
         velocity = np.zeros(3) if out is None else out
+        if accel_out is not None:
+            accel_out[:] = 0.0
         kept = min(self._count, HISTORY_FRAMES)
         if kept == 0:
             velocity[:] = 0.0
             return velocity
-        baseline_us = round(VELOCITY_BASELINE_S * 1e6)
-        for back in range(1, kept + 1):
-            slot = (self._count - back) % HISTORY_FRAMES
-            if send_us - int(self._send_us[slot]) >= baseline_us or back == kept:
-                break
-        return frame_velocity(
-            self._positions[slot], int(self._send_us[slot]), position_m, send_us, out=velocity
+        back = self._back_before(send_us, 1, kept)
+        slot = (self._count - back) % HISTORY_FRAMES
+        frame_velocity(self._positions[slot], int(self._send_us[slot]), position_m, send_us, out=velocity)
+        if accel_out is None or back == kept or not velocity.any():
+            return velocity
+        older_back = self._back_before(int(self._send_us[slot]), back + 1, kept)
+        older = (self._count - older_back) % HISTORY_FRAMES
+        if int(self._send_us[slot]) - int(self._send_us[older]) < round(VELOCITY_BASELINE_S * 1e6):
+            return velocity
+        earlier = frame_velocity(
+            self._positions[older], int(self._send_us[older]), self._positions[slot], int(self._send_us[slot])
         )
+        if not earlier.any():
+            return velocity
+        # The chords' velocities belong to their intervals' midpoints: the acceleration is their change
+        # over the time between the midpoints, and the velocity at this frame half an interval on.
+        t0, t1, t2 = (int(self._send_us[older]) / 1e6, int(self._send_us[slot]) / 1e6, send_us / 1e6)
+        span_s = (t2 - t0) / 2
+        for i in range(3):
+            accel_out[i] = (velocity[i] - earlier[i]) / span_s
+        if math.sqrt(accel_out @ accel_out) > MAX_TARGET_ACCEL_M_S2:
+            accel_out[:] = 0.0
+            return velocity
+        half_s = (t2 - t1) / 2
+        for i in range(3):
+            velocity[i] += accel_out[i] * half_s
+        return velocity
+
+    def _back_before(self, send_us: int, first_back: int, kept: int) -> int:
+        """How many frames back (from first_back on) the newest kept frame sent VELOCITY_BASELINE_S or
+        more before send_us lies, or the oldest kept."""
+        baseline_us = round(VELOCITY_BASELINE_S * 1e6)
+        back = first_back
+        while back < kept:
+            slot = (self._count - back) % HISTORY_FRAMES
+            if send_us - int(self._send_us[slot]) >= baseline_us:
+                break
+            back += 1
+        return back
 
     def push(self, position_m, send_us: int) -> None:
         """Keep this frame (the newest)."""
@@ -106,13 +153,27 @@ class FrameHistory:
         self._count += 1
 
 
-def predict_position(position_m, velocity_m_s, elapsed_s: float, out: np.ndarray | None = None) -> np.ndarray:
-    """Return the predicted target elapsed_s after its frame: along the velocity, for PREDICTION_HORIZON_S
-    at most (and never backwards)."""
+def predict_position(
+    position_m,
+    velocity_m_s,
+    elapsed_s: float,
+    out: np.ndarray | None = None,
+    accel_m_s2: np.ndarray | None = None,
+) -> np.ndarray:
+    """Return the predicted target elapsed_s after its frame: along the velocity (and the acceleration,
+    when given), for PREDICTION_HORIZON_S at most, and never backwards: a slowing target stops where its
+    velocity along the frame's would turn, instead of coming back."""
     predicted = np.zeros(3) if out is None else out
     tau = min(max(elapsed_s, 0.0), PREDICTION_HORIZON_S)
+    if accel_m_s2 is None:
+        for i in range(3):
+            predicted[i] = position_m[i] + velocity_m_s[i] * tau
+        return predicted
+    along = float(accel_m_s2 @ velocity_m_s)
+    if along < 0.0:
+        tau = min(tau, -float(velocity_m_s @ velocity_m_s) / along)
     for i in range(3):
-        predicted[i] = position_m[i] + velocity_m_s[i] * tau
+        predicted[i] = position_m[i] + (velocity_m_s[i] + 0.5 * accel_m_s2[i] * tau) * tau
     return predicted
 
 
@@ -195,6 +256,7 @@ class PoseStream:
         self._history = FrameHistory()
         self._position = np.zeros(3)
         self._velocity = np.zeros(3)
+        self._accel = np.zeros(3)
         self._axis = np.zeros(3)
         self._discrete = -1
         self._predicted = np.zeros(3)
@@ -217,7 +279,9 @@ class PoseStream:
             return SendReason.DISCRETE
         # The remote predicts from the last full frame, keepalives or not.
         full_elapsed_s = now_s - self._full_s
-        predicted = predict_position(self._position, self._velocity, full_elapsed_s, out=self._predicted)
+        predicted = predict_position(
+            self._position, self._velocity, full_elapsed_s, out=self._predicted, accel_m_s2=self._accel
+        )
         d = position_m - predicted
         self._error_sq = float(d @ d)
         if self._error_sq > self.config.position_threshold_m**2:
@@ -242,7 +306,8 @@ class PoseStream:
 
     def sent(self, now_s: float, send_us: int, position_m, axis: np.ndarray, discrete: int) -> None:
         """Take the full frame just sent (its position as on the wire): the prediction starts from it."""
-        self._history.velocity(position_m, send_us, out=self._velocity)  # zero for a first frame
+        # zero for a first frame
+        self._history.velocity(position_m, send_us, out=self._velocity, accel_out=self._accel)
         self._history.push(position_m, send_us)
         self._sent_s = now_s
         self._full_s = now_s

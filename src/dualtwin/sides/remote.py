@@ -234,11 +234,13 @@ class RemoteSide:
         self._anchor_seq = 0  # the applied full frame the prediction runs from
         self._last_valid_rx_s: float | None = None  # the clock's time of the last applied pose
         self._target_velocity = np.zeros(3)
+        self._target_accel = np.zeros(3)
         # The last applied frame, which the target's prediction starts from, and the correction fading out.
         self._predicting = False
         self._frames = FrameHistory()  # the applied frames the velocity is taken over
         self._anchor_position = np.zeros(3)
         self._anchor_velocity = np.zeros(3)
+        self._anchor_accel = np.zeros(3)
         self._anchor_axis = np.array([0.0, 0.0, -1.0])
         self._anchor_gripper = 0
         self._anchor_s = 0.0  # when the frame would have come with the least transit seen (module doc)
@@ -507,7 +509,9 @@ class RemoteSide:
         if last is None:  # a (re)start: nothing to extrapolate from
             self._frames.clear()
         # A gap or a glitch gives no velocity either (pose_stream.frame_velocity).
-        self._target_velocity = self._frames.velocity(position, frame.send_time_us)
+        self._target_velocity = self._frames.velocity(
+            position, frame.send_time_us, accel_out=self._target_accel
+        )
         self._frames.push(position, frame.send_time_us)
         # The new frame's prediction starts where the last one's has got to (no step): the gap between them,
         # the correction, fades out over CORRECTION_FADE_S from now.
@@ -516,6 +520,7 @@ class RemoteSide:
             self._aim_at(now_s, out=self._aim_before)
         self._anchor_position[:] = position
         self._anchor_velocity[:] = self._target_velocity
+        self._anchor_accel[:] = self._target_accel
         self._anchor_axis[:] = axis
         self._anchor_gripper = frame.gripper
         self._anchor_s = now_s - self._lateness_s(frame, now_s)
@@ -590,7 +595,13 @@ class RemoteSide:
     def _aim_at(self, now_s: float, out: np.ndarray) -> np.ndarray:
         """The target by now: the last frame's prediction (sides/pose_stream.py) plus what is left of the
         correction from the frame before."""
-        predict_position(self._anchor_position, self._anchor_velocity, now_s - self._anchor_s, out=out)
+        predict_position(
+            self._anchor_position,
+            self._anchor_velocity,
+            now_s - self._anchor_s,
+            out=out,
+            accel_m_s2=self._anchor_accel,
+        )
         out += self._correction * math.exp(-(now_s - self._correction_s) / CORRECTION_FADE_S)
         return out
 
