@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -91,6 +92,9 @@ SAMPLE_READ_OFFSET_S = 0.2e-3
 SAMPLE_WAIT_S = 0.5e-3
 SAMPLE_POLL_S = 50e-6
 _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, normal 1, macro 2; 3 custom
+
+if TYPE_CHECKING:
+    from dualtwin.sides.console_link import ConsoleLink
 
 logger = logging.getLogger(__name__)
 
@@ -262,6 +266,10 @@ class OperatorSide:
         self._held_seen_tick = -1  # the last tick a robot state said the robot was held
         self._last_new_sample_s: float | None = None
         self._stream_stopped = False
+        self._tool_home: Pose | None = None  # DT1's tool pose the stylus was anchored to (calibrate)
+        self._deadline_loop: DeadlineLoop | None = None  # run()'s, for its live missed-tick count
+        # The browser console's end in loop 1 (sides/console_link.py), or None: then none of it runs.
+        self.console: ConsoleLink | None = None
 
     def calibrate(self, timeout_s: float = 10.0) -> HapticState:
         """Wait for the first stylus sample and anchor it to DT1's tool home (the paper's pose correction)."""
@@ -274,7 +282,8 @@ class OperatorSide:
                     "is the device loop running?"
                 )
             clock.sleep(0.001)
-        self.mapper.calibrate(state.pose, self.twin.tool_tip_pose())
+        self._tool_home = self.twin.tool_tip_pose()
+        self.mapper.calibrate(state.pose, self._tool_home)
         logger.info(
             "calibrated: stylus at %s m anchored to DT1's tool home, scaling %s",
             np.round(state.pose.position, 4).tolist(),
@@ -313,8 +322,11 @@ class OperatorSide:
                 self._pose_stream.reset()
                 logger.warning("stylus samples again: the pose stream goes on")
         self._last_stylus_seen = state.timestamp_s
+        console = self.console
+        if console is not None:  # the page's commands; its buttons join the stylus's
+            state = console.take_commands(self, state)
         self._last_stylus = state
-        held = self.deadman.held(state, now_s)
+        held = self.deadman.held(state, now_s) and not (console is not None and console.stopped)
         if held != self._deadman_held:
             self._deadman_held = held
             logger.info("deadman %s", "held: the robot may follow" if held else "released: the robot holds")
@@ -381,11 +393,35 @@ class OperatorSide:
             self.log_dt1_rest_tip_m[i] = rest_tip
             self.log_latency_s[i] = latency_s
             self.log_count += 1
+        if console is not None:
+            console.after_tick(self)  # the scene at ≤ 30 Hz
         stats.ticks += 1
 
     def close(self) -> None:
         """Release what the side opened (the deadman's input device); safe to call twice."""
         self.deadman.close()
+
+    def set_scaling(self, scaling: str | float) -> None:
+        """Switch the motion scaling while running: the map (re-anchored, no jump), the force renderer's
+        ratio and the PoseFrame's preset (a preset name, or a ratio: "custom")."""
+        preset = _PRESET_INDEX.get(scaling, 3) if isinstance(scaling, str) else 3
+        if preset != 3 and preset == self._preset:
+            return
+        self.mapper.set_scaling(scaling)
+        self.force.set_ratio(self.mapper.ratio)
+        self._preset = preset
+        logger.info("motion scaling %s (ratio %g)", scaling, self.mapper.ratio)
+
+    def home(self) -> None:
+        """Re-anchor the stylus where it is now onto DT1's tool home: DT1 goes home (at the remote's tip
+        speed once its limits came). Nothing while the remote holds: DT1 waits on the robot then."""
+        if self._tool_home is None or self._last_stylus is None:
+            return
+        if self._reengage_tool is not None:
+            logger.warning("home ignored: the remote holds the robot, DT1 waits on it")
+            return
+        self.mapper.calibrate(self._last_stylus.pose, self._tool_home)
+        logger.info("home: the stylus is re-anchored onto DT1's tool home")
 
     def report_fault(self, reason: str) -> None:
         """Tell the remote that this side failed (it stops the robot); the pose stream ends here."""
@@ -657,7 +693,7 @@ class OperatorSide:
     ) -> OperatorStats:
         """Run loop 1 on the side's clock for duration_s (or until stop.is_set()); report progress lines."""
         clock = self.clock
-        loop = DeadlineLoop(self.config.loop_rate_hz, clock)
+        loop = self._deadline_loop = DeadlineLoop(self.config.loop_rate_hz, clock)
         device = self.channel.read_loop_stats()
         wait_for_sample_s = 0.0  # off the device's grid (another rate): take the newest sample as it is
         if (
