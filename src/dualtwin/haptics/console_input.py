@@ -76,10 +76,9 @@ def _count(name: str, value: object) -> int:
 def _page_buttons(owner: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value & ~PAGE_BUTTONS:
         raise ConfigError(
-            f"{owner}.buttons must be BUTTON_GRIPPER | BUTTON_CLUTCH bits ({PAGE_BUTTONS} at most), got {value!r}"
+            f"{owner}.buttons must be a bitmask of BUTTON_GRIPPER | BUTTON_CLUTCH ({PAGE_BUTTONS} at most), "
+            f"got {value!r}"
         )
-    if value < 0:
-        raise ConfigError(f"{owner}.buttons must be a bitmask ≥ 0, got {value!r}")
     return int(value)
 
 

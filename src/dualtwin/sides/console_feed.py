@@ -198,7 +198,9 @@ class SceneSnapshot:
         for name in ("hold_reason", "scaling_preset"):
             text = getattr(self, name)
             if not (isinstance(text, str) and text.isascii() and len(text) <= 16):
-                raise ConfigError(f"SceneSnapshot.{name} must be ASCII of 16 characters at most, got {text!r}")
+                raise ConfigError(
+                    f"SceneSnapshot.{name} must be ASCII of 16 characters at most, got {text!r}"
+                )
 
     def event_names(self) -> list[str]:
         """Return the names of the events set in `events`, lowest bit first."""
@@ -240,6 +242,11 @@ class ConsoleFeed(SharedSegment):
         self._limits = SeqlockRecord(buffer, OFFSETS["limits"], _LIMITS_DTYPE, max_retries)
         self._video = SeqlockRecord(buffer, OFFSETS["video"], _VIDEO_DTYPE, max_retries)
         self._qpos_view = self._scene.fields["dt1_qpos"][:nq]  # the writer's slice, made once
+        scene_fields = self._scene.fields
+        self._scene_values = [
+            (n, scene_fields[n]) for n in _SCENE_FIELDS if n != "dt1_qpos" and n not in _SCENE_TEXT
+        ]
+        self._scene_texts = [(n, scene_fields[n]) for n in sorted(_SCENE_TEXT)]
         self._last: dict[str, tuple[int, object]] = {}
 
     @classmethod
@@ -299,14 +306,12 @@ class ConsoleFeed(SharedSegment):
         if scene.dt1_qpos.shape != (self.nq,):
             raise ConfigError(f"SceneSnapshot.dt1_qpos has {scene.dt1_qpos.size} entries, the feed {self.nq}")
         record = self._scene
-        fields_ = record.fields
         record.begin_write()
         self._qpos_view[...] = scene.dt1_qpos
-        for name in _SCENE_FIELDS:
-            if name == "dt1_qpos":
-                continue
-            value = getattr(scene, name)
-            fields_[name][...] = value.encode("ascii") if name in _SCENE_TEXT else value
+        for name, view in self._scene_values:
+            view[...] = getattr(scene, name)
+        for name, view in self._scene_texts:
+            view[...] = getattr(scene, name).encode("ascii")
         record.end_write()
 
     def scene_seq(self) -> int:
@@ -326,7 +331,7 @@ class ConsoleFeed(SharedSegment):
             if name == "dt1_qpos":
                 values[name] = np.array(raw[: self.nq])
             elif name in _SCENE_TEXT:
-                values[name] = bytes(raw).decode("ascii", errors="replace")
+                values[name] = raw.item().decode("ascii", errors="replace")
             elif name in _SCENE_ARRAYS:
                 values[name] = np.array(raw)
             elif raw.dtype == np.uint8:
@@ -453,3 +458,4 @@ class ConsoleFeed(SharedSegment):
         for record in (self._scene, self._cloud, self._limits, self._video):
             record.release()
         self._qpos_view = None
+        self._scene_values = self._scene_texts = []

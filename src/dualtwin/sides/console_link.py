@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+
 import numpy as np
 
 from dualtwin.errors import ConfigError
@@ -42,7 +43,6 @@ from dualtwin.sides.console_feed import (
     SceneSnapshot,
 )
 from dualtwin.sides.operator import LINK_SILENT_S, OperatorSide
-
 
 MAX_UPDATE_RATE_HZ = 30.0
 READOUT_WINDOW_S = 1.0  # the rates and the loss are over this much of the past
@@ -102,6 +102,7 @@ class ConsoleLink:
         self._side: OperatorSide | None = None
         self._every = 1
         self._ring = np.zeros((1, 6))
+        self._row = np.zeros(6)  # a snapshot's counters that are not recorded
         self._clouds_seen = 0
         self._limits_seen: object = None
         self._clamped_seen = 0
@@ -159,7 +160,11 @@ class ConsoleLink:
         buttons = self.page_buttons & ~side._deadman_button
         if buttons and (state.buttons | buttons) != state.buttons:
             state = HapticState.trusted(
-                state.position_m, state.orientation, state.buttons | buttons, state.timestamp_s, state.deadman_held
+                state.position_m,
+                state.orientation,
+                state.buttons | buttons,
+                state.timestamp_s,
+                state.deadman_held,
             )
         return state
 
@@ -201,18 +206,16 @@ class ConsoleLink:
         if limits is not None and limits is not self._limits_seen:
             self._limits_seen = limits
             b = limits.fence_box_m
-            feed.write_limits(
-                b[0::2], b[1::2], [(box[0::2], box[1::2]) for box in limits.keep_out_boxes_m]
-            )
-        feed.write_scene(self.snapshot(side))
+            feed.write_limits(b[0::2], b[1::2], [(box[0::2], box[1::2]) for box in limits.keep_out_boxes_m])
+        feed.write_scene(self.snapshot(side, _record=True))
         self.scenes_written += 1
 
-    def snapshot(self, side: OperatorSide) -> SceneSnapshot:
-        """Return the scene and readouts of the side as it is now (and note its counters for the rates)."""
+    def snapshot(self, side: OperatorSide, _record: bool = False) -> SceneSnapshot:
+        """Return the scene and readouts of the side as it is now (the rates against the scenes written)."""
         stats, clock = side.stats, side.clock
         now_s = clock.now()
         state = side.robot_state
-        uplink, downlink, video, loss = self._readouts(side, now_s)
+        uplink, downlink, video, loss = self._readouts(side, now_s, _record)
         last_rx = side._last_state_rx_s
         target = side._last_target
         stylus = side._last_stylus
@@ -247,15 +250,16 @@ class ConsoleLink:
             ticks=stats.ticks,
         )
 
-    def _readouts(self, side: OperatorSide, now_s: float) -> tuple[float, float, float, float]:
-        """Uplink, downlink and video bytes per second, and the downlink's loss, over the last second."""
+    def _readouts(self, side: OperatorSide, now_s: float, record: bool) -> tuple[float, float, float, float]:
+        """Uplink, downlink and video bytes per second, and the downlink's loss, over the last second
+        (since the oldest scene in the ring); with record, this scene's counters replace that one's."""
         stats = side.stats
         ring = self._ring
         slot = self.scenes_written % len(ring)
         oldest = ring[slot].copy()  # the row written len(ring) scenes ago (NaN until the ring is full)
         if math.isnan(oldest[_T]):
-            oldest = ring[0]  # not full yet: since the first write
-        row = ring[slot]
+            oldest = ring[0].copy()  # not full yet: since the first write
+        row = ring[slot] if record else self._row
         row[_T] = now_s
         row[_SENT] = stats.bytes_sent
         row[_RECEIVED] = stats.bytes_received
@@ -280,7 +284,7 @@ class ConsoleLink:
         """The EVENT_* bits that hold now (the clamp and wall counters: since the last scene)."""
         stats = side.stats
         events = 0
-        force = side.force.stats()
+        force = side.force.stats
         if force.wall_ticks != self._wall_seen or _wall_pressed(side):
             events |= EVENT_FENCE_REACHED
         if force.clamped_ticks != self._clamped_seen:
