@@ -29,7 +29,8 @@ def test_a_side_that_fails_names_its_exception_and_the_parents_log_holds_its_tra
         error = child_failed(failure)
     assert isinstance(error, DualTwinError)
     assert (
-        str(error) == "operator side: ConfigError: --device must be spiral, touch or replay:FILE, got 'mouse'"
+        str(error)
+        == "operator side: ConfigError: --device must be spiral, touch, replay:FILE or console, got 'mouse'"
     )
     (record,) = caplog.records
     assert record.name == "dualtwin.experiments.demo" and record.levelno == logging.ERROR

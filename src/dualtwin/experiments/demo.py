@@ -22,12 +22,14 @@ from dualtwin.robot.simulated import SimulatedUR3Config
 from dualtwin.runtime.affinity import pin_process, plan_side_cores, usable_cores
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK, OffsetClock
+from dualtwin.sides.console_feed import ConsoleChannels
 from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.runner import LinkOptions, LinkSecurity, run_operator, run_remote
 from dualtwin.sim.variant import PhysicalVariant
 
 START_TIMEOUT_S = 120.0  # building the worlds and loading the RMPflow kernel; the first run compiles it
+CONSOLE_DURATION_S = 3600.0  # --device console without --duration: until Ctrl-C, an hour at most
 STOP_POLL_S = 0.1  # how often the parent looks at its stop flag while it waits for the sides
 
 logger = logging.getLogger(__name__)
@@ -53,7 +55,7 @@ class DemoConfig:
     security: LinkSecurity = field(default_factory=ephemeral_security)
     speed_m_s: float = 0.02
     duration_s: float | None = None  # None: the whole scripted spiral (or recording)
-    device: str = "spiral"  # spiral, touch or replay:FILE
+    device: str = "spiral"  # spiral, touch, replay:FILE or console (the browser console's gizmo)
     record_stylus: str | None = None  # write the stylus stream loop 1 used here
     perception: PerceptionOptions | None = None  # foreign-object perception beside the servo loop; None: off
     # Each side on a core of its own where the machine has two or more, as two machines would run them;
@@ -62,6 +64,9 @@ class DemoConfig:
     # The operator host's wall clock this far off the remote's (s), as on two hosts without PTP: the
     # heartbeats' offset estimate must make up for it (a test of freshness without synchronised clocks).
     operator_clock_offset_s: float = 0.0
+    # The browser console's segments (console/session.py made them): the operator process feeds it and
+    # takes its commands; None: no console.
+    console: ConsoleChannels | None = None
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:
@@ -113,7 +118,9 @@ def _operator_process(
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this through `stop`
     try:
         _pin("operator", cores, out)  # before the device loop starts, so that it shares this core
-        factory, _ = stylus_device(config.device, config.operator, config.speed_m_s)
+        factory, _ = stylus_device(
+            config.device, config.operator, config.speed_m_s, console_input_name=_console_input(config)
+        )
         udp = UdpConfig(remote_host=address[0], remote_port=address[1])
         report = run_operator(
             config.operator,
@@ -129,10 +136,15 @@ def _operator_process(
             # left running on a silent link would hold the robot on its watchdog at every demo's end.
             loop_done=stop_remote.set,
             clock=OffsetClock(REAL_CLOCK, config.operator_clock_offset_s),
+            console=config.console,
         )
         out.put(("operator", report))
     except BaseException as exc:
         out.put(("error", ChildFailure.capture("operator side", exc)))
+
+
+def _console_input(config: DemoConfig) -> str | None:
+    return None if config.console is None else config.console.input_name
 
 
 def child_failed(failure: ChildFailure) -> DualTwinError:
@@ -142,13 +154,18 @@ def child_failed(failure: ChildFailure) -> DualTwinError:
 
 
 def natural_duration_s(config: DemoConfig) -> float:
-    """Return how long the device's script or recording lasts (plus a second); a Touch needs --duration.
+    """Return how long the device's script or recording lasts (plus a second); a Touch needs --duration;
+    the console's gizmo, driven by a person at the page, runs until Ctrl-C (CONSOLE_DURATION_S at most).
 
     It also checks the device can be had (SDK present, recording readable) before any process starts.
     """
-    _, duration = stylus_device(config.device, config.operator, config.speed_m_s)
+    _, duration = stylus_device(
+        config.device, config.operator, config.speed_m_s, console_input_name=_console_input(config)
+    )
     if config.duration_s is not None:
         return config.duration_s
+    if config.device == "console":
+        return CONSOLE_DURATION_S
     if duration is None:
         raise DualTwinError(f"--device {config.device} has no end of its own: give --duration SECONDS")
     return duration

@@ -1,4 +1,5 @@
-"""The stylus a run uses, chosen by name (`--device`): the scripted spiral operator, a Touch, a replay."""
+"""The stylus a run uses, chosen by name (`--device`): the scripted spiral operator, a Touch, a replay, or
+the browser console's gizmo."""
 
 from __future__ import annotations
 
@@ -42,14 +43,18 @@ def spiral_stylus_config(
     )
 
 
-DEVICE_CHOICES = "spiral, touch or replay:FILE"
+DEVICE_CHOICES = "spiral, touch, replay:FILE or console"
 
 
-def stylus_device(spec: str, operator: OperatorConfig, speed_m_s: float) -> tuple[Callable, float | None]:
+def stylus_device(
+    spec: str, operator: OperatorConfig, speed_m_s: float, console_input_name: str | None = None
+) -> tuple[Callable, float | None]:
     """Return (a picklable device factory, its natural duration in s or None) for --device SPEC.
 
     `spiral`: the scripted operator tracing the sheet's spiral; `touch`: a Geomagic Touch (extra `touch`
-    and the OpenHaptics SDK); `replay:FILE`: a recorded stylus stream (`--record-stylus` writes one).
+    and the OpenHaptics SDK); `replay:FILE`: a recorded stylus stream (`--record-stylus` writes one);
+    `console`: the browser console's draggable gizmo, read from its input channel `console_input_name`
+    (the console session's), with no end of its own.
     """
     if spec == "spiral":
         config = spiral_stylus_config(operator, speed_m_s)
@@ -62,4 +67,12 @@ def stylus_device(spec: str, operator: OperatorConfig, speed_m_s: float) -> tupl
     if spec.startswith("replay:") and len(spec) > len("replay:"):
         path = spec[len("replay:") :]
         return functools.partial(make_replay_stylus, path), ReplayStylus(path).duration_s + 1.0
+    if spec == "console":
+        if console_input_name is None:
+            raise ConfigError("--device console needs the console: drop --no-console")
+        from dualtwin.haptics.console_stylus import ConsoleStylusConfig, make_console_stylus
+
+        return functools.partial(
+            make_console_stylus, ConsoleStylusConfig(channel_name=console_input_name)
+        ), None
     raise ConfigError(f"--device must be {DEVICE_CHOICES}, got {spec!r}")

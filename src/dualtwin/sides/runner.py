@@ -29,6 +29,8 @@ from dualtwin.robot.sim_process import PhysicalTruth
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
 from dualtwin.robot.state_record import RobotStateRecord
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
+from dualtwin.sides.console_feed import ConsoleChannels
+from dualtwin.sides.console_link import ConsoleLink
 from dualtwin.sides.operator import OperatorConfig, OperatorSide
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sides.reports import OperatorReport, RemoteReport, operator_report, remote_report
@@ -165,10 +167,13 @@ def run_operator(
     stop=None,
     loop_done: Callable[[], None] | None = None,
     clock: Clock = REAL_CLOCK,
+    console: ConsoleChannels | None = None,
 ) -> OperatorReport:
     """Run the operator side for duration_s: device loop process, loop 1, the link; return its report.
 
     `clock` is the side's (the real one; an OffsetClock of it plays a host whose wall clock is off).
+    With `console` (the browser console session's segments, which it created), loop 1 feeds the console
+    and takes its commands (sides/console_link.py).
 
     With record_stylus, the stylus stream that loop 1 used is written there (haptics/replay.py's format).
     A set `stop` event ends the run early, with the report of what ran. `loop_done` is called as soon as
@@ -183,10 +188,14 @@ def run_operator(
         if record_stylus is not None:
             side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 2)
         try:
+            if console is not None:
+                side.console = ConsoleLink.attach(console)
             with DeviceProcess(device_factory, channel.name):
                 return _run_operator_side(side, transport, duration_s, progress, stop, loop_done)
         finally:
             side.close()
+            if side.console is not None:
+                side.console.close()
 
 
 def _run_operator_side(
