@@ -10,7 +10,10 @@ SRC = Path(__file__).parents[2] / "src"
 
 
 def test_the_device_loop_and_its_styluses_import_no_numba():
-    modules = "dualtwin.haptics.device_loop, dualtwin.haptics.virtual, dualtwin.haptics.replay"
+    modules = (
+        "dualtwin.haptics.device_loop, dualtwin.haptics.virtual, dualtwin.haptics.replay, "
+        "dualtwin.haptics.console_stylus"
+    )
     code = f"import sys; import {modules}; print('numba' in sys.modules)"
     result = subprocess.run(
         [sys.executable, "-c", code],
