@@ -202,6 +202,18 @@ class SceneSnapshot:
                     f"SceneSnapshot.{name} must be ASCII of 16 characters at most, got {text!r}"
                 )
 
+    @classmethod
+    def trusted(cls, **values) -> SceneSnapshot:
+        """Return a snapshot of values as they are, unchecked and uncopied (arrays may be live views).
+
+        For loop 1's write, which `ConsoleFeed.write_scene` copies into the record at once: checking and
+        copying cost tens of µs there. Anything that keeps a snapshot uses the constructor.
+        """
+        scene = object.__new__(cls)
+        for name, value in values.items():
+            object.__setattr__(scene, name, value)
+        return scene
+
     def event_names(self) -> list[str]:
         """Return the names of the events set in `events`, lowest bit first."""
         return [name for bit, name in EVENT_NAMES.items() if self.events & bit]
@@ -303,8 +315,10 @@ class ConsoleFeed(SharedSegment):
 
     def write_scene(self, scene: SceneSnapshot) -> None:
         """Publish a scene (operator side); ConfigError if its dt1_qpos is not this feed's nq long."""
-        if scene.dt1_qpos.shape != (self.nq,):
-            raise ConfigError(f"SceneSnapshot.dt1_qpos has {scene.dt1_qpos.size} entries, the feed {self.nq}")
+        if np.shape(scene.dt1_qpos) != (self.nq,):
+            raise ConfigError(
+                f"SceneSnapshot.dt1_qpos has {np.size(scene.dt1_qpos)} entries, the feed {self.nq}"
+            )
         record = self._scene
         record.begin_write()
         self._qpos_view[...] = scene.dt1_qpos

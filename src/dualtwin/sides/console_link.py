@@ -207,19 +207,24 @@ class ConsoleLink:
             self._limits_seen = limits
             b = limits.fence_box_m
             feed.write_limits(b[0::2], b[1::2], [(box[0::2], box[1::2]) for box in limits.keep_out_boxes_m])
-        feed.write_scene(self.snapshot(side, _record=True))
+        # Unchecked, on live arrays: write_scene copies them at once, and nothing keeps the snapshot.
+        feed.write_scene(self._snapshot(side, True, SceneSnapshot.trusted))
         self.scenes_written += 1
 
-    def snapshot(self, side: OperatorSide, _record: bool = False) -> SceneSnapshot:
-        """Return the scene and readouts of the side as it is now (the rates against the scenes written)."""
+    def snapshot(self, side: OperatorSide) -> SceneSnapshot:
+        """Return the scene and readouts of the side as they are now (the rates and the clamp and wall
+        events against the scenes written); it changes nothing of what the next scene reports."""
+        return self._snapshot(side, False, SceneSnapshot)
+
+    def _snapshot(self, side: OperatorSide, record: bool, make) -> SceneSnapshot:
         stats, clock = side.stats, side.clock
         now_s = clock.now()
         state = side.robot_state
-        uplink, downlink, video, loss = self._readouts(side, now_s, _record)
+        uplink, downlink, video, loss = self._readouts(side, now_s, record)
         last_rx = side._last_state_rx_s
         target = side._last_target
         stylus = side._last_stylus
-        return SceneSnapshot(
+        return make(
             wall_time_s=clock.wall_time(),
             dt1_qpos=side.twin.data.qpos,
             target_m=_NO_POINT if target is None else target,
@@ -240,7 +245,7 @@ class ConsoleLink:
             safety_interventions=stats.safety_interventions,
             drift_mm=stats.drift_compensated_mm,
             drift_alerting=side._drift_alerting,
-            events=self._events(side),
+            events=self._events(side, record),
             scaling_preset=_PRESET_NAMES[side._preset],
             ratio=side.mapper.ratio,
             clutch=stylus is not None and bool(stylus.buttons & BUTTON_CLUTCH),
@@ -280,8 +285,9 @@ class ConsoleLink:
                 loss = min(1.0, max(0.0, 1.0 - got / sent))
         return float(uplink), float(downlink), float(video), loss
 
-    def _events(self, side: OperatorSide) -> int:
-        """The EVENT_* bits that hold now (the clamp and wall counters: since the last scene)."""
+    def _events(self, side: OperatorSide, record: bool) -> int:
+        """The EVENT_* bits that hold now (the clamp and wall counters: since the last scene written;
+        with record, this scene's counters are the next one's reference)."""
         stats = side.stats
         events = 0
         force = side.force.stats
@@ -289,7 +295,8 @@ class ConsoleLink:
             events |= EVENT_FENCE_REACHED
         if force.clamped_ticks != self._clamped_seen:
             events |= EVENT_FORCE_LIMIT
-        self._wall_seen, self._clamped_seen = force.wall_ticks, force.clamped_ticks
+        if record:
+            self._wall_seen, self._clamped_seen = force.wall_ticks, force.clamped_ticks
         state = side.robot_state
         if state is not None:
             if state.safety_rules & (Rule.FENCE | Rule.KEEP_OUT):
