@@ -251,3 +251,44 @@ def test_a_feed_for_another_model_is_refused_saying_how_to_make_it(rig):
         rig.side.console = ConsoleLink(small, inputs)
         with pytest.raises(ConfigError, match="model.nq"):
             rig.run(1)
+
+
+def test_the_sides_own_fence_is_drawn_and_pressing_it_is_an_event():
+    from dualtwin.haptics.force import ForceRendererConfig, GeofenceBox
+    from dualtwin.sides.console_feed import EVENT_FENCE_REACHED
+
+    with HapticChannel.create() as channel:
+        probe = OperatorSide(OperatorConfig(), loopback_pair()[0], channel)
+        home_x = float(probe.twin.tool_tip_pose().position[0])
+        probe.close()
+        fence = GeofenceBox.threshold("x", home_x + 0.005)
+        rig = Rig(channel, OperatorConfig(force=ForceRendererConfig(geofence=fence)))
+        reader = ConsoleFeed.attach(rig.feed.name)
+        try:
+            rig.run(1)
+            limits = reader.read_limits()  # the side's own fence, until the remote sends its limits
+            assert limits.fence_upper_m[0] == home_x + 0.005 and np.isinf(limits.fence_lower_m).all()
+            rig.run(300)
+            assert not reader.read_scene().events & EVENT_FENCE_REACHED
+            rig.run(1000, position=(0.02, 0.0, 0.0))  # the hand asks 15 mm beyond the fence
+            assert reader.read_scene().events & EVENT_FENCE_REACHED
+            assert rig.side.twin.tool_tip_pose().position[0] < home_x + 0.006  # DT1 stopped at it
+        finally:
+            reader.close()
+            rig.close()
+
+
+def test_the_remotes_force_rule_acting_is_a_force_limit_event(rig):
+    from dualtwin.motion.safety import Rule
+    from dualtwin.sides.console_feed import EVENT_FORCE_LIMIT
+
+    rig.run(10)
+    assert not rig.side.console.snapshot(rig.side).events & EVENT_FORCE_LIMIT
+    joints = tuple(float(q) for q in rig.side.twin.joint_positions())
+    state = RobotState(seq=1, send_time_us=0, joint_positions_rad=joints, safety_rules=int(Rule.FORCE))
+    rig.remote_end.send(encode(state))
+    rig.run(1)
+    scene = rig.side.console.snapshot(rig.side)
+    assert scene.events & EVENT_FORCE_LIMIT
+    np.testing.assert_allclose(scene.robot_joints_rad, joints, atol=1e-6)  # float32 on the wire
+    assert scene.robot_state_age_s == 0.0 and np.isfinite(scene.robot_tip_m).all()
