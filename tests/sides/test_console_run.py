@@ -11,9 +11,10 @@ import socket
 import threading
 
 import numpy as np
+import pytest
 
 from dualtwin.experiments.stylus_choice import stylus_device
-from dualtwin.haptics.console_input import ConsoleInputChannel
+from dualtwin.haptics.console_input import ConsoleCommands, ConsoleInputChannel
 from dualtwin.haptics.console_stylus import CONSOLE_STYLUS_HOME_M
 from dualtwin.link.udp import UdpConfig
 from dualtwin.runtime.clock import REAL_CLOCK
@@ -26,17 +27,33 @@ LEVEL = (1.0, 0.0, 0.0, 0.0)
 MOVE_M = np.array([0.02, 0.0, 0.0])
 
 
-def _page(inputs: ConsoleInputChannel, feed: ConsoleFeed, done: threading.Event, failures: list) -> None:
-    """The page: once loop 1 runs (scenes appear), drag the gizmo 20 mm along x in 1 s, then hold it."""
+def _page(
+    inputs: ConsoleInputChannel,
+    feed: ConsoleFeed,
+    done: threading.Event,
+    failures: list,
+    stop_after_s: float | None = None,
+    seen: dict | None = None,
+) -> None:
+    """The page: once loop 1 runs (scenes appear), drag the gizmo 20 mm along x in 1 s, then hold it;
+    with stop_after_s, press STOP that long after the drag began (the scenes then and before go in seen)."""
     try:
         home = np.array(CONSOLE_STYLUS_HOME_M)
         while feed.scene_seq() < 4 and not done.is_set():  # two scenes: loop 1 is calibrated and running
             done.wait(0.01)
         start = REAL_CLOCK.now()
+        stopped = False
         while not done.is_set():
-            u = min(1.0, (REAL_CLOCK.now() - start) / 1.0)
+            elapsed_s = REAL_CLOCK.now() - start
+            u = min(1.0, elapsed_s / 1.0)
             now = REAL_CLOCK.wall_time()
             inputs.write_stylus(home + u * MOVE_M, LEVEL, 0, True, now, REAL_CLOCK.now())
+            if seen is not None and "start" not in seen:
+                seen["start"] = feed.read_scene()
+            if stop_after_s is not None and elapsed_s >= stop_after_s and not stopped:
+                seen["before_stop"] = feed.read_scene()
+                inputs.write_commands(ConsoleCommands(stop_count=1, heartbeat_wall_s=now))
+                stopped = True
             done.wait(0.02)  # a page's ~50 Hz
     except BaseException as exc:  # to the test, which fails with it
         failures.append(exc)
@@ -75,3 +92,34 @@ def test_the_pages_gizmo_moves_dt1_through_the_device_loop_and_the_feed_shows_it
     assert scene.deadman_held and not scene.stopped
     np.testing.assert_allclose(scene.dt1_tip_m - tips[0], MOVE_M, atol=1e-3)
     assert scene.ticks > 1000
+
+
+@pytest.mark.slow
+def test_in_the_demo_the_pages_drag_moves_the_robot_and_its_stop_holds_it():
+    from dualtwin.experiments.demo import DemoConfig, run_demo
+
+    config = OperatorConfig()
+    with DigitalTwin(config.scene) as twin:
+        nq = twin.model.nq
+    done, failures, seen = threading.Event(), [], {}
+
+    with ConsoleFeed.create(nq) as feed, ConsoleInputChannel.create() as inputs:
+        thread = threading.Thread(target=_page, args=(inputs, feed, done, failures, 2.5, seen), daemon=True)
+        thread.start()
+        try:
+            summary, _ = run_demo(
+                DemoConfig(device="console", console=ConsoleChannels(feed.name, inputs.name), duration_s=5.0)
+            )
+        finally:
+            done.set()
+            thread.join(timeout=5)
+        assert not failures, failures
+        final = feed.read_scene()
+    moved = seen["before_stop"]
+    # The robot followed the page's 20 mm drag from DT1's home (its tip from the measured joints, as the
+    # ghost shows it).
+    np.testing.assert_allclose(moved.robot_tip_m - seen["start"].dt1_tip_m, MOVE_M, atol=2e-3)
+    assert summary.pose_frames_applied > 0 and summary.device == "console"
+    # After the page's stop the remote holds the robot, for the deadman the latch released.
+    assert summary.deadman_holds >= 1, summary
+    assert final.stopped and final.remote_holding and final.hold_reason == "deadman"
