@@ -144,6 +144,7 @@ def test_stop_holds_the_robot_through_the_deadman_until_resume(rig):
     assert rig.frames and not any(f.deadman_held for f in rig.frames)  # the remote holds the robot
     scene = rig.side.console.snapshot(rig.side)
     assert scene.stopped and scene.events & EVENT_STOPPED and scene.events & EVENT_DEADMAN_RELEASED
+    assert "STOPPED from the console" in rig.side.progress_line(0.25)
     rig.command(stop_count=1, heartbeat_wall_s=5.0)  # another record, no new stop: still stopped
     rig.run(50)
     assert rig.side.console.stopped

@@ -30,6 +30,10 @@ estimate of the remote's clock offset and the RTT (`stats.remote_clock_offset_ms
 Nothing here compares the remote's timestamps with this clock (the drift monitor goes by pose seq); the
 report carries the offset where it is measurably non-zero, so the two sides' logs can be put on one time
 axis (experiments/demo_summary.py).
+
+Console: with `console` set (a ConsoleLink, sides/console_link.py), each tick takes the browser console's
+commands (scaling preset, home, stop/resume, the page's buttons) before the sample is used, and every
+~33 ms writes the scene for it; with None, none of it runs.
 """
 
 from __future__ import annotations
@@ -741,6 +745,8 @@ class OperatorSide:
             holding = "  NO STYLUS: pose stream stopped"
         if not self._deadman_held and not s.remote_fault:
             holding = "  DEADMAN RELEASED: the robot holds"
+            if self.console is not None and self.console.stopped:
+                holding = "  STOPPED from the console: the robot holds until resume"
         if self._drift_alerting:
             holding += f"  ROBOT OFF DT1 by {s.drift_compensated_mm:.1f} mm"
         if s.safety_interventions:
