@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.haptics.console_input import ConsoleCommands, ConsoleInputChannel
@@ -104,3 +106,19 @@ def test_attaching_a_missing_or_foreign_segment_says_what_to_do():
     finally:
         other.close()
         other.unlink()
+
+
+@given(
+    preset=st.sampled_from([None, "micro", "normal", "macro"]),
+    counts=st.tuples(*[st.integers(0, 2**63 - 1)] * 3),
+    buttons=st.integers(0, 3),
+    heartbeat=st.floats(0.0, 4e9),
+)
+def test_any_valid_commands_round_trip_exactly(preset, counts, buttons, heartbeat):
+    sent = ConsoleCommands(
+        scaling_preset=preset, home_count=counts[0], stop_count=counts[1], resume_count=counts[2],
+        buttons=buttons, heartbeat_wall_s=heartbeat,
+    )  # fmt: skip
+    with ConsoleInputChannel.create() as channel:
+        channel.write_commands(sent)
+        assert channel.read_commands() == sent
