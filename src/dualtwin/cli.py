@@ -442,6 +442,23 @@ PerceptionRate = Annotated[
     ),
 ]
 CAMERA_CHOICES = ("auto", "sim", "none", "realsense")
+VideoFeedback = Annotated[
+    bool,
+    typer.Option(
+        "--video-feedback",
+        help="Also send the remote camera's colour image as the video baseline would: 640×480 JPEG "
+        "(quality 80) at 15 fps, over the same secure link, delayed and impaired by it; its bytes are "
+        "counted apart (video_bytes_per_s). The camera renders in the perception process, beside the "
+        "servo loop.",
+    ),
+]
+
+
+def _video_config(enabled: bool):
+    """Return the video feedback's config (camera/video_feedback.py defaults), or None when off."""
+    from dualtwin.camera.video_feedback import VideoFeedbackConfig
+
+    return VideoFeedbackConfig() if enabled else None
 
 
 def _has_foreign_objects(scene_config) -> bool:
@@ -528,6 +545,7 @@ def demo(
         ),
     ] = None,
     perception_rate_hz: PerceptionRate = 15.0,
+    video_feedback: VideoFeedback = False,
     pin: Annotated[
         bool,
         typer.Option(
@@ -572,7 +590,9 @@ def demo(
             fixed_rate=fixed_rate,
             deadman=_deadman(deadman, device, lockstep),
         ),
-        remote=RemoteConfig(scene=scene_config, safety=_safety(scene, geofence)),
+        remote=RemoteConfig(
+            scene=scene_config, safety=_safety(scene, geofence), video=_video_config(video_feedback)
+        ),
         robot=SimulatedUR3Config(),
         physical=_load_physical(scene, seed),
         link=_link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed),
@@ -745,6 +765,7 @@ def remote(
         ),
     ] = "auto",
     perception_rate_hz: PerceptionRate = 15.0,
+    video_feedback: VideoFeedback = False,
     geofence: GeofenceOption = None,
     key: KeyOption = None,
     insecure: Insecure = False,
@@ -769,7 +790,9 @@ def remote(
     physical = _load_physical(scene)
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     perception = _camera_perception(camera, scene_config, perception_rate_hz)
-    remote_config = RemoteConfig(scene=scene_config, safety=_safety(scene, geofence))
+    remote_config = RemoteConfig(
+        scene=scene_config, safety=_safety(scene, geofence), video=_video_config(video_feedback)
+    )
     _print_safety(remote_config.safety)
     security = _link_security("remote side", key, insecure)
     if not security.authenticated and not host.startswith("127.") and host != "localhost":
@@ -804,6 +827,11 @@ def remote(
         f"done: {stats.pose_frames_applied} poses applied of {stats.pose_frames_received} received, "
         f"servo at {report.servo_rate_hz:.0f} Hz, {stats.watchdog_holds} watchdog holds; "
         + _perception_line(report.perception)
+        + (
+            f"; video: {stats.video_frames_sent} frames, {stats.video_bytes_sent} B sent"
+            if remote_config.video is not None
+            else ""
+        )
     )
     if stats.fault:
         typer.secho(f"fault: {stats.fault}; the robot was stopped", fg=typer.colors.RED, err=True)

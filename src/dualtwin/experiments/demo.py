@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dualtwin.camera.video_feedback import VideoFeedbackConfig
 from dualtwin.errors import ConfigError, DualTwinError
 from dualtwin.experiments.demo_summary import DemoSummary, summarise
 from dualtwin.experiments.stylus_choice import stylus_device
@@ -62,6 +63,11 @@ class DemoConfig:
     # The operator host's wall clock this far off the remote's (s), as on two hosts without PTP: the
     # heartbeats' offset estimate must make up for it (a test of freshness without synchronised clocks).
     operator_clock_offset_s: float = 0.0
+
+    @property
+    def video(self) -> VideoFeedbackConfig | None:
+        """The video-feedback baseline's config (the remote's, `remote.video`); None: off."""
+        return self.remote.video
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:

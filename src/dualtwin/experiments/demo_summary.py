@@ -44,7 +44,7 @@ class DemoSummary:
     pose_frames_sent: int
     pose_frames_applied: int
     uplink_bytes_per_s: float  # UDP payload (sealed, tags and handshakes included, where the link counts it)
-    downlink_bytes_per_s: float
+    downlink_bytes_per_s: float  # the messages the operator took in (opened), the video's excluded
     tracking_rms_mm: float | None  # the robot's true pen tip against DT1's, after the best lag
     tracking_max_mm: float | None
     # The tip of the measured joints (the twins' kinematics) against DT1's tip with its pen at rest: what a
@@ -107,6 +107,13 @@ class DemoSummary:
     pose_sends_discrete: int = 0
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
+    # The video-feedback baseline (0 when off), apart from the twin's downlink: the bytes of the video
+    # datagrams the operator took in (as downlink_bytes_per_s counts its own), the frames it rebuilt per
+    # second, and the frames lost on the way (a chunk or the whole frame lost).
+    video: bool = False
+    video_bytes_per_s: float = 0.0
+    video_frames_per_s: float = 0.0
+    video_frames_dropped: int = 0
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -250,6 +257,10 @@ def summarise(
         uplink_wire_bytes_per_s=round(
             (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
         ),
+        video=config.remote.video is not None,
+        video_bytes_per_s=round(stats.video_bytes_received / op.duration_s, 1),
+        video_frames_per_s=round(stats.video_frames_received / op.duration_s, 2),
+        video_frames_dropped=stats.video_frames_dropped,
         not_computed=not_computed,
     )
 
@@ -267,6 +278,9 @@ SUMMARY_LABELS = [
     ("pose_keepalives", "pose keepalives (send-on-delta)", ""),
     ("pose_keepalive_messages_per_s", "small keepalives per second", "/s"),
     ("downlink_bytes_per_s", "downlink (remote → operator)", "B/s"),
+    ("video_bytes_per_s", "video feedback (remote → operator, apart)", "B/s"),
+    ("video_frames_per_s", "video frames rebuilt per second", "/s"),
+    ("video_frames_dropped", "video frames lost on the way", ""),
     ("lag_ms", "robot behind DT1 (best-aligned lag)", "ms"),
     ("tracking_rms_mm", "robot vs DT1 after the lag, RMS", "mm"),
     ("tracking_max_mm", "robot vs DT1 after the lag, max", "mm"),
@@ -292,6 +306,7 @@ SUMMARY_LABELS = [
     ("clouds_received", "foreign-object clouds received (operator)", ""),
 ]
 _PERCEPTION_KEYS = {"perception_fps", "perception_frame_ms_median", "foreign_objects_seen"}
+_VIDEO_KEYS = {"video_bytes_per_s", "video_frames_per_s", "video_frames_dropped"}  # shown when video is on
 
 
 def format_summary(summary: DemoSummary) -> str:
@@ -299,6 +314,8 @@ def format_summary(summary: DemoSummary) -> str:
     width = max(len(label) for _, label, _ in SUMMARY_LABELS)
     lines = ["Summary"]
     for key, label, unit in SUMMARY_LABELS:
+        if key in _VIDEO_KEYS and not summary.video:
+            continue
         value = getattr(summary, key)
         if value is None:
             # A part that did not run (perception off, no pinning), or a figure this run could not give.

@@ -10,7 +10,9 @@ system runs them within each millisecond:
 - the servo loop at its rate, half a servo period after loop 1's ticks: a pose then waits for the servo
   tick the mean time it waits at a random phase between two real processes;
 - perception (when it is on) at its rate, synchronously on the robot's world: a frame costs no
-  simulated time, and its clouds are applied after the next servo tick, as `PerceptionProcess.poll` is.
+  simulated time, and its clouds are applied after the next servo tick, as `PerceptionProcess.poll` is;
+- the video feedback's camera (when `remote.video` is on) at its fps, likewise: each JPEG frame is handed
+  to the remote side at once, which sends its chunks from its next servo tick on.
 
 With a key (`config.security`, the default: an ephemeral one) each side's end is a `SecureTransport` on
 the simulated clock, the operator's the initiator (over the emulator), the remote's the responder, as
@@ -41,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dualtwin.camera.video_feedback import VideoFeedbackConfig, encode_jpeg
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.demo import DemoConfig
 from dualtwin.experiments.demo_summary import DemoSummary, summarise
@@ -67,7 +70,7 @@ PROGRESS_EVERY_S = 1.0  # simulated seconds between progress lines
 
 # Event kinds in their order within one instant (a tie): the device writes before loop 1 reads, the
 # servo tick applies what loop 1 sent, perception sees the world after the servo tick moved it.
-_DEVICE, _OPERATOR, _REMOTE, _PERCEPTION = range(4)
+_DEVICE, _OPERATOR, _REMOTE, _PERCEPTION, _VIDEO = range(5)
 
 
 @dataclass(frozen=True)
@@ -146,6 +149,27 @@ class _LockstepPerception:
         """Release the camera and the DT2 copy."""
         self.camera.close()
         self.pipeline.close()
+
+
+class _LockstepVideo:
+    """The video feedback's camera on the robot's own world, a frame at a time, JPEG to the remote side."""
+
+    def __init__(self, config: VideoFeedbackConfig, world: PhysicalWorld, clock: SimulatedClock):
+        from dualtwin.camera.simulated import SimulatedD415
+
+        self.config = config
+        self.clock = clock
+        self.camera = SimulatedD415(world)  # SIMULATION ONLY: renders the physical world
+        self.camera.connect()
+
+    def frame(self, side: RemoteSide) -> None:
+        """Capture, encode and queue one frame of the world as the last servo tick left it."""
+        if side.last_joints is not None:
+            side.send_video_frame(encode_jpeg(self.camera.read().rgb, self.config), self.clock.wall_time())
+
+    def close(self) -> None:
+        """Release the camera."""
+        self.camera.close()
 
 
 @dataclass(eq=False)
@@ -298,6 +322,10 @@ def run_lockstep(
             perception = _LockstepPerception(config.perception, config.remote.scene, world)
             resources.callback(perception.close)
             remote.watch_perception()
+        video = None
+        if config.remote.video is not None:
+            video = _LockstepVideo(config.remote.video, world, clock)
+            resources.callback(video.close)
         run = LockstepRun(
             clock=clock,
             world=world,
@@ -329,6 +357,8 @@ def run_lockstep(
         ]
         if perception is not None and config.perception is not None:
             streams.append(_Stream(_PERCEPTION, 1.0 / config.perception.rate_hz, 0.0))
+        if video is not None:
+            streams.append(_Stream(_VIDEO, 1.0 / video.config.fps, 0.0))
         end_s = duration_s
         counts = [0] * len(streams)
         # The next event of each stream, (due, kind, stream): the heap's smallest is the earliest, a tie
@@ -393,8 +423,10 @@ def run_lockstep(
                         perception.apply(remote)
                 last_servo_s = t
                 hooks.after_servo_tick(run)
-            elif perception is not None and run.remote is not None:
+            elif kind == _PERCEPTION and perception is not None and run.remote is not None:
                 perception.frame(run.remote, t, last_servo_s)
+            elif kind == _VIDEO and video is not None and run.remote is not None:
+                video.frame(run.remote)
             if pump is not None:
                 pump()
             counts[i] += 1

@@ -69,24 +69,36 @@ def split_point_cloud(
     return chunks
 
 
+def video_chunk_count(frame_bytes: int) -> int:
+    """Return how many VideoChunks carry a frame of frame_bytes (at least one); ConfigError past 65535."""
+    count = max(1, -(-frame_bytes // MAX_VIDEO_CHUNK_BYTES))
+    if count > 0xFFFF:
+        raise ConfigError(f"a frame of {frame_bytes} bytes needs {count} chunks, more than 65535")
+    return count
+
+
+def video_chunk(
+    data: bytes, index: int, *, frame_id: int, codec: VideoCodec, seq: int = 0, send_time_us: int = 0
+) -> VideoChunk:
+    """Return chunk `index` of an encoded video frame (one at a time, for a sender that paces them)."""
+    return VideoChunk(
+        seq=seq & U32_MASK,
+        send_time_us=send_time_us,
+        frame_id=frame_id,
+        chunk_index=index,
+        chunk_count=video_chunk_count(len(data)),
+        codec=codec,
+        data=data[index * MAX_VIDEO_CHUNK_BYTES : (index + 1) * MAX_VIDEO_CHUNK_BYTES],
+    )
+
+
 def split_video_frame(
     data: bytes, *, frame_id: int, codec: VideoCodec, first_seq: int = 0, send_time_us: int = 0
 ) -> list[VideoChunk]:
     """Return the chunks that carry one encoded video frame."""
-    count = max(1, -(-len(data) // MAX_VIDEO_CHUNK_BYTES))
-    if count > 0xFFFF:
-        raise ConfigError(f"a frame of {len(data)} bytes needs {count} chunks, more than 65535")
     return [
-        VideoChunk(
-            seq=(first_seq + i) & U32_MASK,
-            send_time_us=send_time_us,
-            frame_id=frame_id,
-            chunk_index=i,
-            chunk_count=count,
-            codec=codec,
-            data=data[i * MAX_VIDEO_CHUNK_BYTES : (i + 1) * MAX_VIDEO_CHUNK_BYTES],
-        )
-        for i in range(count)
+        video_chunk(data, i, frame_id=frame_id, codec=codec, seq=first_seq + i, send_time_us=send_time_us)
+        for i in range(video_chunk_count(len(data)))
     ]
 
 

@@ -4,9 +4,12 @@ The loop (in a spawned process, see perception/live_process.py for the remote si
 process): each frame, at most `rate_hz`, pose the mirror of the physical world from the published robot
 state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera,
 sync the perception's copy of DT2 to the measured joints, render it, run the `DiscrepancyDetector`, and
-put one message on the bounded result queue. Known objects (`known = true`) are placed in that DT2 copy
-as the known-object detector would report them (that detector is not live yet), so they are masked like
-the robot; foreign ones are what is left.
+put one message on the bounded result queue. With `video` (the video-feedback baseline), frames are
+JPEG-encoded too, at the video's fps, and their bytes travel in the same messages; with
+`detect_foreign=False` the process only feeds the video (no DT2 copy, no detector): the camera's
+rendering then still never runs in the servo loop's process. Known objects (`known = true`) are placed
+in that DT2 copy as the known-object detector would report them (that detector is not live yet), so
+they are masked like the robot; foreign ones are what is left.
 
 The queue holds at most `QUEUE_FRAMES` messages, with a shared count of the messages put in it (the
 remote side's poll each tick is then one memory read, and touches the queue, a lock and a syscall of
@@ -29,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from dualtwin.camera.simulated import SimulatedD415, SimulatedD415Config
+from dualtwin.camera.video_feedback import VideoFeedbackConfig, encode_jpeg
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.perception.cloud_updates import CloudUpdateConfig, CloudUpdates
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
@@ -60,14 +64,24 @@ class PerceptionOptions:
     detector: DiscrepancyConfig = field(default_factory=DiscrepancyConfig)
     updates: CloudUpdateConfig = field(default_factory=CloudUpdateConfig)
     start_timeout_s: float = 120.0  # spawning, building the worlds and the GL contexts
+    detect_foreign: bool = True  # False: the camera only feeds the video (video-only mode)
+    video: VideoFeedbackConfig | None = None  # JPEG frames for the video-feedback baseline; None: none
 
     def __post_init__(self) -> None:
+        if not self.detect_foreign and self.video is None:
+            raise ConfigError("perception with detect_foreign=False and no video has nothing to do")
         if not (np.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 60.0):
             raise ConfigError(f"perception rate_hz must be in [0.1, 60] Hz, got {self.rate_hz!r}")
         if not (isinstance(self.niceness, int) and 0 <= self.niceness <= 19):
             raise ConfigError(f"perception niceness must be an integer in [0, 19], got {self.niceness!r}")
         if not (np.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
             raise ConfigError(f"perception start_timeout_s must be positive, got {self.start_timeout_s!r}")
+
+    @property
+    def frame_rate_hz(self) -> float:
+        """The camera's frame rate: the faster of detection's and the video's (of those that are on)."""
+        rates = [self.rate_hz] if self.detect_foreign else []
+        return max([*rates, self.video.fps] if self.video is not None else rates)
 
 
 @dataclass(frozen=True)
@@ -82,6 +96,8 @@ class PerceptionFrame:
     camera_s: float  # posing the world mirror and reading the (simulated) camera
     pipeline_s: float  # DT2 sync and render, the detector, the update policy
     joints_age_s: float  # how old the robot state was that posed DT2
+    video_jpeg: bytes | None = None  # the frame for the video feedback; None: none this frame
+    video_captured_wall_s: float = 0.0  # the real clock's wall time of the world state it shows
 
 
 def lower_priority(niceness: int, idle: bool = False, cpu_weight: int | None = DEFAULT_CPU_WEIGHT) -> str:
@@ -205,14 +221,19 @@ def run_perception_loop(
             f"the robot-state record carries {record.sim_world_nq} world qpos entries, the mirror of the "
             f"physical world has {world.model.nq}: both sides must build the same scene and variant"
         )
-    pipeline = FramePipeline(options, scene)
+    pipeline = FramePipeline(options, scene) if options.detect_foreign else None
     camera = SimulatedD415(world, options.camera)
+    video = options.video
+    # Each frame earns each task its rate's share of the frame rate; a task runs when it has earned one.
+    detect_share = options.rate_hz / options.frame_rate_hz if pipeline is not None else 0.0
+    video_share = video.fps / options.frame_rate_hz if video is not None else 0.0
+    detect_credit = video_credit = 1.0
     try:
         camera.connect()
         parent = multiprocessing.parent_process()
         results.put("ready", priority)
-        loop = DeadlineLoop(options.rate_hz, clock)
-        frames, first_s, pending = 0, None, None
+        loop = DeadlineLoop(options.frame_rate_hz, clock)
+        frames, first_s, pending, found = 0, None, None, []
         while not stop.is_set() and (parent is None or parent.is_alive()):
             sample = record.read()
             if sample is None:  # the servo loop has not published yet
@@ -224,8 +245,16 @@ def run_perception_loop(
             world.follow_state(sample.sim_world_qpos, sample.sim_world_time_s)
             frame = camera.read()
             camera_done_s = clock.now()
-            found, due = pipeline.process(frame, sample.joint_position_rad, sample.gripper, start_s)
-            pending = due if due is not None else pending
+            jpeg, captured_wall_s = None, 0.0
+            if video is not None and video_credit >= 1.0 - 1e-9:
+                video_credit -= 1.0
+                jpeg = encode_jpeg(frame.rgb, video)
+                captured_wall_s = clock.wall_time() - (start_s - sample.published_s)
+            if pipeline is not None and detect_credit >= 1.0 - 1e-9:
+                detect_credit -= 1.0
+                found, due = pipeline.process(frame, sample.joint_position_rad, sample.gripper, start_s)
+                pending = due if due is not None else pending
+            detect_credit, video_credit = detect_credit + detect_share, video_credit + video_share
             frames += 1
             end_s = clock.now()
             message = PerceptionFrame(
@@ -237,6 +266,8 @@ def run_perception_loop(
                 camera_s=camera_done_s - start_s,
                 pipeline_s=end_s - camera_done_s,
                 joints_age_s=start_s - sample.published_s,
+                video_jpeg=jpeg,
+                video_captured_wall_s=captured_wall_s,
             )
             if results.offer(message):
                 pending = None  # sent; a dropped message keeps its clouds for the next frame
@@ -244,7 +275,8 @@ def run_perception_loop(
             results.queue.cancel_join_thread()  # nobody will read: do not wait on the queue at exit
     finally:
         camera.close()
-        pipeline.close()
+        if pipeline is not None:
+            pipeline.close()
         record.close()
 
 

@@ -7,8 +7,9 @@ priority (a bounded share below the servo loop, see `lower_priority`), and the t
 - a `RobotStateRecord` (shared memory, seqlock): the servo loop publishes the measured joints and
   gripper every tick (and, SIMULATION ONLY, the physical world's qpos); the perception process reads the
   newest once a frame and never blocks the writer;
-- a bounded result queue: one message per frame (counters, timing, and the clouds when they are to be
-  sent on, see perception/cloud_updates.py); the servo loop polls it without blocking each tick.
+- a bounded result queue: one message per frame (counters, timing, the clouds when they are to be
+  sent on, see perception/cloud_updates.py, and the frame's JPEG bytes when the video feedback is on);
+  the servo loop polls it without blocking each tick.
 
 This module is the remote side's handle (`PerceptionProcess`) and what it reports; the process's own
 loop is perception/live_loop.py.
@@ -118,6 +119,8 @@ class PerceptionProcess:
         self._pipeline_s: list[float] = []
         self._joints_age_s: list[float] = []
         self._polls = 0
+        self._video: tuple[bytes, float] | None = None
+        self.video_frames = 0  # JPEG frames that came (the video feedback)
         self._failure: str | None = None
         self._stopped = False
 
@@ -164,6 +167,12 @@ class PerceptionProcess:
             self.report.last_clouds = clouds
         return clouds
 
+    def take_video(self) -> tuple[bytes, float] | None:
+        """Return the newest JPEG frame that the polls brought since the last call, with the real clock's
+        wall time of what it shows; None if none came (or the video feedback is off)."""
+        video, self._video = self._video, None
+        return video
+
     def _drain(self) -> list[np.ndarray] | None:
         clouds = None
         while self._results.pending():
@@ -190,6 +199,9 @@ class PerceptionProcess:
         self._camera_s.append(frame.camera_s)
         self._pipeline_s.append(frame.pipeline_s)
         self._joints_age_s.append(frame.joints_age_s)
+        if frame.video_jpeg is not None:
+            self._video = (frame.video_jpeg, frame.video_captured_wall_s)
+            self.video_frames += 1
         return frame.clouds
 
     def _fail(self, reason: str, failure: ChildFailure | None = None) -> None:

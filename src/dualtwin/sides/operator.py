@@ -57,6 +57,7 @@ from dualtwin.link.messages import (
     RobotState,
     Role,
     SafetyLimits,
+    VideoChunk,
     decode,
     encode,
     now_us,
@@ -72,6 +73,7 @@ from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
 from dualtwin.sides.pose_stream import PoseStream, PoseStreamConfig, SendReason
+from dualtwin.sides.video_receiver import VideoReceiver
 from dualtwin.spatial import Pose, matrix_to_quat, quat_z_axis
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -183,6 +185,11 @@ class OperatorStats:
     heartbeats_received: int = 0
     remote_clock_offset_ms: float = float("nan")  # the remote's clock minus this side's, as estimated
     clock_rtt_ms: float = float("nan")  # the round trip of that estimate: it is right within ±rtt/2
+    # The video-feedback baseline (sides/video_receiver.py), counted apart from bytes_received (the twin's
+    # own downlink): its chunks' bytes, the frames rebuilt (newest wins), the frames lost on the way.
+    video_bytes_received: int = 0
+    video_frames_received: int = 0
+    video_frames_dropped: int = 0
 
 
 class OperatorSide:
@@ -239,6 +246,7 @@ class OperatorSide:
         self._last_state_rx_s: float | None = None
         self._reengage_tool: Pose | None = None  # while set, DT1's target waits on the held robot
         self._clouds = PointCloudAssembler()
+        self.video = VideoReceiver()  # the remote's video frames, when it sends them (the video baseline)
         self.foreign_cloud_m = np.zeros((0, 3))
         self._last_target: np.ndarray | None = None
         # The measured robot, posed in a scratch copy of DT1's model: its tool tip is the drift reference.
@@ -506,6 +514,23 @@ class OperatorSide:
                     self._take_foreign_cloud(cloud)
             elif isinstance(message, Heartbeat):
                 self._take_heartbeat(message)
+            elif isinstance(message, VideoChunk):
+                self._take_video_chunk(message, len(data))
+
+    def _take_video_chunk(self, chunk: VideoChunk, datagram_bytes: int) -> None:
+        """A chunk of the video baseline: counted apart from the twin's downlink; a frame it completes
+        goes to the console, stamped with its capture time put on this side's clock."""
+        stats, video = self.stats, self.video
+        stats.bytes_received -= datagram_bytes
+        frame = video.take(chunk, datagram_bytes)
+        stats.video_bytes_received = video.bytes_received
+        if frame is None:
+            return
+        stats.video_frames_received = video.frames_received
+        stats.video_frames_dropped = video.frames_dropped
+        console = getattr(self, "console", None)  # the browser console's link, when one is open
+        if console is not None:
+            console.feed.write_video(frame, chunk.send_time_us / 1e6 - self.remote_clock_offset_s())
 
     def _take_heartbeat(self, heartbeat: Heartbeat) -> None:
         self.heartbeats.take(heartbeat, now_us(self.clock))

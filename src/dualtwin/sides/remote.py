@@ -55,8 +55,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dualtwin.camera.video_feedback import VideoFeedbackConfig
 from dualtwin.errors import ConfigError, LinkError
-from dualtwin.link.chunks import split_point_cloud
+from dualtwin.link.chunks import split_point_cloud, video_chunk, video_chunk_count
 from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.messages import (
     MAX_FENCE_PLANES,
@@ -68,6 +69,7 @@ from dualtwin.link.messages import (
     RobotState,
     Role,
     SafetyLimits,
+    VideoCodec,
     decode,
     encode,
     now_us,
@@ -119,6 +121,9 @@ class RemoteConfig:
     # A pose from the future by more than the offset's uncertainty (rtt/2) plus this is stale too: the
     # clocks' drift since the estimate and the two loops' scheduling.
     pose_future_margin_ms: float = 5.0
+    # The video-feedback baseline (camera/video_feedback.py): the camera's JPEG frames go to the operator
+    # too, paced per servo tick (`RemoteSide.send_video_frame`). None: off, nothing of it is sent.
+    video: VideoFeedbackConfig | None = None
 
     def __post_init__(self) -> None:
         if not 50.0 <= self.servo_rate_hz <= 1000.0:
@@ -200,6 +205,12 @@ class RemoteStats:
     heartbeats_received: int = 0
     clock_offset_ms: float = float("nan")  # the operator's clock minus this side's, as estimated
     clock_rtt_ms: float = float("nan")  # the round trip of that estimate: it is right within ±rtt/2
+    # The video feedback, counted apart from bytes_sent (the twin's own downlink): frames whose every
+    # chunk went, frames replaced by a newer one before their first chunk went, and the chunks' bytes.
+    video_frames_sent: int = 0
+    video_frames_skipped: int = 0
+    video_chunks_sent: int = 0
+    video_bytes_sent: int = 0
 
 
 class RemoteSide:
@@ -263,6 +274,15 @@ class RemoteSide:
         self._cloud_id = 0
         self._cloud_queue: list = []
         self._cloud_sent_s: float | None = None
+        # The video frame whose chunks are going out (its bytes, id, capture stamp, next chunk, count),
+        # and the newest frame waiting for it to finish (newest wins: a frame in flight is never cut).
+        self._video_frame = b""
+        self._video_frame_id = 0
+        self._video_stamp_us = 0
+        self._video_next_chunk = 0
+        self._video_chunk_count = 0
+        self._video_waiting: tuple[bytes, int] | None = None
+        self._video_seq = 0
         self._pose_rx_s: float | None = None  # when the pose the next servo command uses was taken in
         # Pose in → servo out, per applied pose (s): from the tick that took the pose to its servo call.
         self.pose_to_servo_s = np.zeros(200_000)
@@ -319,6 +339,51 @@ class RemoteSide:
             self.transport.send(data)
             self.stats.bytes_sent += len(data)
             self.stats.cloud_chunks_sent += 1
+
+    def send_video_frame(self, jpeg: bytes, captured_wall_s: float) -> None:
+        """Queue a JPEG frame of the camera for the operator (the video baseline; `config.video` on).
+
+        captured_wall_s: when it was captured, on this side's clock's wall time; its chunks carry it as
+        their send time, so the operator knows the frame's age. A frame waits until the one in flight has
+        gone whole, and a newer one replaces it meanwhile (`stats.video_frames_skipped`).
+        """
+        if self.config.video is None:
+            raise ConfigError("video feedback is off (RemoteConfig.video is None): no frame can be sent")
+        video_chunk_count(len(jpeg))  # ConfigError now, not in a servo tick, for a frame too large
+        if self._video_waiting is not None:
+            self.stats.video_frames_skipped += 1
+        self._video_waiting = (bytes(jpeg), round(captured_wall_s * 1_000_000))
+
+    def _send_video_chunks(self) -> None:
+        """Send at most `video.max_chunks_per_tick` chunks of the frame in flight, starting the next."""
+        stats = self.stats
+        budget = self.config.video.max_chunks_per_tick  # type: ignore[union-attr]  (video is on)
+        while budget > 0:
+            if self._video_next_chunk >= self._video_chunk_count:
+                if self._video_waiting is None:
+                    return
+                self._video_frame, self._video_stamp_us = self._video_waiting
+                self._video_waiting = None
+                self._video_frame_id = (self._video_frame_id + 1) & 0xFFFF_FFFF
+                self._video_next_chunk = 0
+                self._video_chunk_count = video_chunk_count(len(self._video_frame))
+            chunk = video_chunk(
+                self._video_frame,
+                self._video_next_chunk,
+                frame_id=self._video_frame_id,
+                codec=VideoCodec.JPEG,
+                seq=self._video_seq,
+                send_time_us=self._video_stamp_us,
+            )
+            data = encode(chunk)
+            self.transport.send(data)
+            self._video_seq = (self._video_seq + 1) & 0xFFFF_FFFF
+            self._video_next_chunk += 1
+            stats.video_chunks_sent += 1
+            stats.video_bytes_sent += len(data)
+            if self._video_next_chunk == self._video_chunk_count:
+                stats.video_frames_sent += 1
+            budget -= 1
 
     @property
     def faulted(self) -> bool:
@@ -444,6 +509,8 @@ class RemoteSide:
                 self._send_limits()
         if answering and (self._cloud_queue or self._cloud_sent_s is not None):
             self._send_cloud_chunks()
+        if answering and self.config.video is not None:
+            self._send_video_chunks()
         if stats.bytes_received and self.heartbeats.due(self.clock.now()):
             self._send_heartbeat()
         stats.ticks += 1

@@ -238,6 +238,9 @@ def run_remote(
     robot process's (RobotProcessConfig), so `physical` must be None. The report then has no ground truth
     (the robot process's owner has it: `with_physical_truth`). Perception needs the robot's world in this
     process for now: with robot_process it is a ConfigError.
+
+    With `config.video` (the video-feedback baseline) the camera runs in that same process, in a
+    video-only mode when perception is off, and its JPEG frames go to the servo loop, which sends them.
     """
     if robot_process is not None:
         return _run_remote_on_robot_process(
@@ -250,11 +253,12 @@ def run_remote(
         robot = resources.enter_context(SimulatedUR3(robot_config, world))
         state_record: RobotStateRecord | None = None
         perception_process: PerceptionProcess | None = None
-        if perception is not None:
+        camera_options = _camera_process_options(perception, config)
+        if camera_options is not None:
             # Started first, so that it builds its worlds while DT2 and RMPflow load here.
             state_record = resources.enter_context(RobotStateRecord.create(sim_world_nq=world.model.nq))
             perception_process = resources.enter_context(
-                PerceptionProcess(perception, config.scene, world.variant, state_record.name)
+                PerceptionProcess(camera_options, config.scene, world.variant, state_record.name)
             )
         side = RemoteSide(config, transport, robot)
         side.start()
@@ -265,8 +269,19 @@ def run_remote(
             side, transport, world, duration_s, stop, ready, state_record, perception_process
         )
         if perception_process is not None:
-            report.perception = perception_process.stop()
+            camera_report = perception_process.stop()
+            report.perception = camera_report if perception is not None else None  # video only: none
         return report
+
+
+def _camera_process_options(perception: PerceptionOptions | None, config: RemoteConfig):
+    """The options of the remote's camera process: perception's, with the video feedback when it is on;
+    video-only options when only the video is on; None when neither is."""
+    if config.video is None:
+        return perception
+    if perception is None:
+        return PerceptionOptions(detect_foreign=False, video=config.video)
+    return dataclasses.replace(perception, video=config.video)
 
 
 def _run_remote_on_robot_process(
@@ -282,6 +297,11 @@ def _run_remote_on_robot_process(
     robot_process: str,
 ) -> RemoteReport:
     """run_remote with the robot in its own process (robot/sim_process.py), attached by channel name."""
+    if config.video is not None:
+        raise ConfigError(
+            "video feedback with the robot in its own process (robot_process) is not supported yet: the "
+            "simulated camera needs the robot's world in the remote's process. Run without robot_process"
+        )
     if perception is not None:
         raise ConfigError(
             "perception with the robot in its own process (robot_process) is not supported yet: the "
@@ -347,8 +367,10 @@ def _run_remote_side(
             if clouds is not None:
                 s.perception_frame()
                 s.set_foreign_clouds(clouds)
+            if s.config.video is not None and (video := perception.take_video()) is not None:
+                s.send_video_frame(*video)
 
-    if perception is not None:
+    if perception is not None and perception.options.detect_foreign:
         side.watch_perception()
 
     if ready is not None:
