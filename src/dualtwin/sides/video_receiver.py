@@ -5,8 +5,9 @@ frame never replaces a newer one. A frame that lost a chunk never completes; it 
 as soon as a newer frame is shown (or evicted, bounded, by the reassembly when newer ones pile up). The
 remote numbers its frames 1, 2, 3, … in the order it sends them and never skips an id for a frame it
 started, so the frames dropped are exactly the ids jumped over between two frames shown (and, before the
-first, those from 1 on). A remote that restarts numbers from 1 again: an id far behind the last one shown
-(more than RESTART_GAP_FRAMES) starts the count afresh.
+first, those from 1 on). A remote that restarts numbers from 1 again: a frame whose id is not newer than
+the last one shown but whose capture time (its chunks' send time) is later comes from a new remote, and
+starts the count afresh; a late chunk of a frame already dropped or shown has an earlier capture time.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from dualtwin.errors import LinkError
 from dualtwin.link.chunks import VideoFrameAssembler
 from dualtwin.link.messages import U32_MASK, VideoChunk, seq_is_newer
 
-RESTART_GAP_FRAMES = 64  # an id this far behind the last frame shown comes from a restarted remote
+# A first frame this far on (an id above it) comes from a remote that sent to another operator before:
+# the frames before it are none of this side's losses.
+LATE_JOIN_FRAMES = 64
 MAX_FRAME_BYTES = 512 * 1024  # the largest frame taken (what the console's feed holds)
 
 
@@ -30,6 +33,7 @@ class VideoReceiver:
     def __init__(self) -> None:
         self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_FRAME_BYTES, max_pending_frames=3)
         self._last_shown: int | None = None
+        self._last_stamp_us = 0  # the capture time of the last frame shown (the remote's clock, µs)
         self.bytes_received = 0
         self.frames_received = 0
         self.frames_dropped = 0
@@ -42,9 +46,9 @@ class VideoReceiver:
         last = self._last_shown
         frame_id = chunk.frame_id
         if last is not None and not seq_is_newer(frame_id, last):
-            if (last - frame_id) & U32_MASK <= RESTART_GAP_FRAMES:
+            if chunk.send_time_us <= self._last_stamp_us:
                 return None  # a chunk of a frame dropped or shown already
-            last = None  # a restarted remote: its ids begin again
+            last = self._last_shown = None  # a restarted remote: its ids begin again
             self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_FRAME_BYTES, max_pending_frames=3)
         try:
             frame = self._assembler.add(chunk)
@@ -57,8 +61,9 @@ class VideoReceiver:
         # it is far on: then this side joined a remote that had been sending to another operator.
         if last is not None:
             self.frames_dropped += (frame_id - last - 1) & U32_MASK
-        elif frame_id - 1 <= RESTART_GAP_FRAMES:
+        elif frame_id - 1 <= LATE_JOIN_FRAMES:
             self.frames_dropped += frame_id - 1
         self._last_shown = frame_id
+        self._last_stamp_us = chunk.send_time_us
         self.frames_received += 1
         return frame
