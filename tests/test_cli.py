@@ -127,6 +127,8 @@ def test_demo_runs_both_sides_and_writes_the_summary_json(tmp_path):
     # The default scene has no foreign object: perception is off, and the table says so.
     assert summary["perception"] is False and summary["perception_fps"] is None
     assert "off" in result.stdout
+    # No --video-feedback: no video went, and the table has no video lines.
+    assert summary["video"] is False and summary["video_bytes_per_s"] == 0 and "video" not in result.stdout
 
 
 def test_no_pin_lets_the_demo_sides_share_every_core(monkeypatch):
