@@ -2,6 +2,7 @@
 
 `SimulatedD415` (default) renders the simulated physical world with D415-like noise; `RealSenseD415`
 reads a real D415 or a recording of one through pyrealsense2 (the `realsense` extra, imported lazily).
+`VideoFeedbackConfig` and `encode_jpeg` make the video-feedback baseline's JPEG frames.
 """
 
 from dualtwin.camera.realsense import RealSenseD415, RealSenseD415Config
@@ -16,6 +17,7 @@ from dualtwin.camera.source import (
     optical_pose_from_mujoco_camera,
     project_points,
 )
+from dualtwin.camera.video_feedback import VideoFeedbackConfig, decode_jpeg, encode_jpeg
 
 __all__ = [
     "EndOfStream",
@@ -26,8 +28,11 @@ __all__ = [
     "RgbdSource",
     "SimulatedD415",
     "SimulatedD415Config",
+    "VideoFeedbackConfig",
+    "decode_jpeg",
     "default_d415_pose",
     "deproject_pixels",
+    "encode_jpeg",
     "optical_pose_from_camera_config",
     "optical_pose_from_mujoco_camera",
     "project_points",
