@@ -7,7 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dualtwin.camera.video_feedback import VideoFeedbackConfig, decode_jpeg, encode_jpeg
+from dualtwin.camera.video_feedback import (
+    MAX_VIDEO_FRAME_BYTES,
+    VideoFeedbackConfig,
+    decode_jpeg,
+    encode_jpeg,
+)
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.demo import DemoConfig
 from dualtwin.experiments.demo_summary import format_summary
@@ -148,7 +153,11 @@ def test_the_servo_loop_sends_at_most_its_budget_of_chunks_a_tick_and_never_cuts
     assert len(per_tick) == 13 and per_tick[-1] == []  # then nothing more goes
 
 
-def test_a_remote_without_video_refuses_a_frame():
+def test_a_remote_without_video_refuses_a_frame_and_one_with_it_never_sends_a_frame_too_large(video_link):
+    side, operator_end = video_link
+    side.send_video_frame(b"x" * (MAX_VIDEO_FRAME_BYTES + 1), captured_wall_s=side.clock.wall_time())
+    assert video_chunks_per_tick(side, operator_end, 2) == [[], []]
+    assert side.stats.video_frames_too_large == 1 and side.stats.video_chunks_sent == 0
     operator_end, remote_end = loopback_pair()
     with SimulatedUR3() as robot:
         side = RemoteSide(RemoteConfig(), remote_end, robot, clock=SimulatedClock(10.0))

@@ -18,6 +18,9 @@ import numpy as np
 
 from dualtwin.errors import ConfigError
 
+MAX_VIDEO_FRAME_BYTES = 512 * 1024
+"""The largest JPEG frame that is sent and rebuilt (what the console's feed holds): 25 times the default."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class VideoFeedbackConfig:

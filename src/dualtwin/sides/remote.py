@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dualtwin.camera.video_feedback import VideoFeedbackConfig
+from dualtwin.camera.video_feedback import MAX_VIDEO_FRAME_BYTES, VideoFeedbackConfig
 from dualtwin.errors import ConfigError, LinkError
 from dualtwin.link.chunks import split_point_cloud, video_chunk, video_chunk_count
 from dualtwin.link.heartbeats import HeartbeatExchange
@@ -211,6 +211,7 @@ class RemoteStats:
     video_frames_skipped: int = 0
     video_chunks_sent: int = 0
     video_bytes_sent: int = 0
+    video_frames_too_large: int = 0  # over MAX_VIDEO_FRAME_BYTES: not sent
 
 
 class RemoteSide:
@@ -349,7 +350,16 @@ class RemoteSide:
         """
         if self.config.video is None:
             raise ConfigError("video feedback is off (RemoteConfig.video is None): no frame can be sent")
-        video_chunk_count(len(jpeg))  # ConfigError now, not in a servo tick, for a frame too large
+        if len(jpeg) > MAX_VIDEO_FRAME_BYTES:  # the operator would refuse it: never a fault of the robot's
+            if not self.stats.video_frames_too_large:
+                logger.warning(
+                    "a %d-byte video frame is over %d bytes and is not sent: lower the video's size or "
+                    "JPEG quality; further ones are only counted",
+                    len(jpeg),
+                    MAX_VIDEO_FRAME_BYTES,
+                )
+            self.stats.video_frames_too_large += 1
+            return
         if self._video_waiting is not None:
             self.stats.video_frames_skipped += 1
         self._video_waiting = (bytes(jpeg), round(captured_wall_s * 1_000_000))

@@ -12,6 +12,7 @@ starts the count afresh; a late chunk of a frame already dropped or shown has an
 
 from __future__ import annotations
 
+from dualtwin.camera.video_feedback import MAX_VIDEO_FRAME_BYTES
 from dualtwin.errors import LinkError
 from dualtwin.link.chunks import VideoFrameAssembler
 from dualtwin.link.messages import U32_MASK, VideoChunk, seq_is_newer
@@ -19,7 +20,6 @@ from dualtwin.link.messages import U32_MASK, VideoChunk, seq_is_newer
 # A first frame this far on (an id above it) comes from a remote that sent to another operator before:
 # the frames before it are none of this side's losses.
 LATE_JOIN_FRAMES = 64
-MAX_FRAME_BYTES = 512 * 1024  # the largest frame taken (what the console's feed holds)
 
 
 class VideoReceiver:
@@ -27,11 +27,11 @@ class VideoReceiver:
 
     Counters (cumulative): `bytes_received` (the chunks' datagram bytes), `frames_received` (shown),
     `frames_dropped` (ids jumped over: a chunk lost, or a whole frame), `bad_chunks` (chunks the
-    reassembly refused: a chunk count over MAX_FRAME_BYTES, or one that changed within a frame).
+    reassembly refused: a chunk count over MAX_VIDEO_FRAME_BYTES, or one that changed within a frame).
     """
 
     def __init__(self) -> None:
-        self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_FRAME_BYTES, max_pending_frames=3)
+        self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_VIDEO_FRAME_BYTES, max_pending_frames=3)
         self._last_shown: int | None = None
         self._last_stamp_us = 0  # the capture time of the last frame shown (the remote's clock, µs)
         self.bytes_received = 0
@@ -49,7 +49,7 @@ class VideoReceiver:
             if chunk.send_time_us <= self._last_stamp_us:
                 return None  # a chunk of a frame dropped or shown already
             last = self._last_shown = None  # a restarted remote: its ids begin again
-            self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_FRAME_BYTES, max_pending_frames=3)
+            self._assembler = VideoFrameAssembler(max_frame_bytes=MAX_VIDEO_FRAME_BYTES, max_pending_frames=3)
         try:
             frame = self._assembler.add(chunk)
         except LinkError:
