@@ -90,6 +90,13 @@ class DemoSummary:
     drift_max_mm: float | None = None
     drift_alerts: int = 0
     pose_stream_stops: int = 0  # times the operator's stylus fell silent and its pose stream stopped
+    # The video-feedback baseline (0 when off), apart from the twin's downlink: the bytes of the video
+    # datagrams the operator took in (as downlink_bytes_per_s counts its own), the frames it rebuilt per
+    # second, and the frames lost on the way (a chunk or the whole frame lost).
+    video: bool = False
+    video_bytes_per_s: float = 0.0
+    video_frames_per_s: float = 0.0
+    video_frames_dropped: int = 0
     # The pose stream: fixed-rate or send-on-delta, its frames per second, and the delta stream's counts
     # (pose periods without a frame; why the frames sent went: keepalive, DT1 off the remote's prediction,
     # the pen axis turned, a discrete field changed).
@@ -107,13 +114,6 @@ class DemoSummary:
     pose_sends_discrete: int = 0
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
-    # The video-feedback baseline (0 when off), apart from the twin's downlink: the bytes of the video
-    # datagrams the operator took in (as downlink_bytes_per_s counts its own), the frames it rebuilt per
-    # second, and the frames lost on the way (a chunk or the whole frame lost).
-    video: bool = False
-    video_bytes_per_s: float = 0.0
-    video_frames_per_s: float = 0.0
-    video_frames_dropped: int = 0
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -244,6 +244,10 @@ def summarise(
         drift_max_mm=round(stats.drift_max_mm, 3) if stats.robot_states_received else None,
         drift_alerts=stats.drift_alerts,
         pose_stream_stops=stats.pose_stream_stops,
+        video=config.remote.video is not None,
+        video_bytes_per_s=round(stats.video_bytes_received / op.duration_s, 1),
+        video_frames_per_s=round(stats.video_frames_received / op.duration_s, 2),
+        video_frames_dropped=stats.video_frames_dropped,
         fixed_rate=config.operator.fixed_rate,
         pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
         pose_frames_suppressed=stats.pose_frames_suppressed,
@@ -257,10 +261,6 @@ def summarise(
         uplink_wire_bytes_per_s=round(
             (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
         ),
-        video=config.remote.video is not None,
-        video_bytes_per_s=round(stats.video_bytes_received / op.duration_s, 1),
-        video_frames_per_s=round(stats.video_frames_received / op.duration_s, 2),
-        video_frames_dropped=stats.video_frames_dropped,
         not_computed=not_computed,
     )
 
