@@ -5,9 +5,10 @@ process): each frame, at most `rate_hz`, pose the mirror of the physical world f
 state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera,
 sync the perception's copy of DT2 to the measured joints, render it, run the `DiscrepancyDetector`, and
 put one message on the bounded result queue. With `video` (the video-feedback baseline), frames are
-JPEG-encoded too, at the video's fps, and their bytes travel in the same messages; with
-`detect_foreign=False` the process only feeds the video (no DT2 copy, no detector): the camera's
-rendering then still never runs in the servo loop's process. Known objects (`known = true`) are placed
+JPEG-encoded too, at the video's fps, each put on the queue in a message of its own as soon as it is
+encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
+feeds the video (no DT2 copy, no detector): the camera's rendering then still never runs in the servo
+loop's process. Known objects (`known = true`) are placed
 in that DT2 copy as the known-object detector would report them (that detector is not live yet), so
 they are masked like the robot; foreign ones are what is left.
 
@@ -96,8 +97,6 @@ class PerceptionFrame:
     camera_s: float  # posing the world mirror and reading the (simulated) camera
     pipeline_s: float  # DT2 sync and render, the detector, the update policy
     joints_age_s: float  # how old the robot state was that posed DT2
-    video_jpeg: bytes | None = None  # the frame for the video feedback; None: none this frame
-    video_captured_wall_s: float = 0.0  # the real clock's wall time of the world state it shows
 
 
 def lower_priority(niceness: int, idle: bool = False, cpu_weight: int | None = DEFAULT_CPU_WEIGHT) -> str:
@@ -127,6 +126,7 @@ class ResultChannel:
         self.queue = context.Queue(maxsize=QUEUE_FRAMES)
         self.sent = context.RawValue("Q", 0)  # no lock: one writer, and an aligned u8 is read whole
         self.dropped = 0  # the child's: frames whose message did not fit
+        self.video_dropped = 0  # the child's: video frames whose message did not fit (newer ones follow)
         self.received = 0  # the parent's
 
     # --- the child's end ---
@@ -141,6 +141,17 @@ class ResultChannel:
             self.queue.put_nowait(("frame", frame))
         except queue_module.Full:
             self.dropped += 1
+            return False
+        self.sent.value += 1
+        return True
+
+    def offer_video(self, jpeg: bytes, captured_wall_s: float) -> bool:
+        """Put a video frame's message ("video", (JPEG bytes, wall time of what it shows)) if there is
+        room; return whether it went in (else count it dropped)."""
+        try:
+            self.queue.put_nowait(("video", (jpeg, captured_wall_s)))
+        except queue_module.Full:
+            self.video_dropped += 1
             return False
         self.sent.value += 1
         return True
@@ -245,11 +256,10 @@ def run_perception_loop(
             world.follow_state(sample.sim_world_qpos, sample.sim_world_time_s)
             frame = camera.read()
             camera_done_s = clock.now()
-            jpeg, captured_wall_s = None, 0.0
             if video is not None and video_credit >= 1.0 - 1e-9:
                 video_credit -= 1.0
-                jpeg = encode_jpeg(frame.rgb, video)
                 captured_wall_s = clock.wall_time() - (start_s - sample.published_s)
+                results.offer_video(encode_jpeg(frame.rgb, video), captured_wall_s)
             if pipeline is not None and detect_credit >= 1.0 - 1e-9:
                 detect_credit -= 1.0
                 found, due = pipeline.process(frame, sample.joint_position_rad, sample.gripper, start_s)
@@ -266,8 +276,6 @@ def run_perception_loop(
                 camera_s=camera_done_s - start_s,
                 pipeline_s=end_s - camera_done_s,
                 joints_age_s=start_s - sample.published_s,
-                video_jpeg=jpeg,
-                video_captured_wall_s=captured_wall_s,
             )
             if results.offer(message):
                 pending = None  # sent; a dropped message keeps its clouds for the next frame

@@ -7,9 +7,9 @@ priority (a bounded share below the servo loop, see `lower_priority`), and the t
 - a `RobotStateRecord` (shared memory, seqlock): the servo loop publishes the measured joints and
   gripper every tick (and, SIMULATION ONLY, the physical world's qpos); the perception process reads the
   newest once a frame and never blocks the writer;
-- a bounded result queue: one message per frame (counters, timing, the clouds when they are to be
-  sent on, see perception/cloud_updates.py, and the frame's JPEG bytes when the video feedback is on);
-  the servo loop polls it without blocking each tick.
+- a bounded result queue: one message per frame (counters, timing, and the clouds when they are to be
+  sent on, see perception/cloud_updates.py), and one per video frame when the video feedback is on
+  (its JPEG bytes); the servo loop polls it without blocking each tick.
 
 This module is the remote side's handle (`PerceptionProcess`) and what it reports; the process's own
 loop is perception/live_loop.py.
@@ -187,6 +187,10 @@ class PerceptionProcess:
     def _take(self, kind: str, payload) -> list[np.ndarray] | None:
         if kind == "error":
             self._fail(payload.exception, payload)
+        if kind == "video":
+            self._video = payload
+            self.video_frames += 1
+            return None
         if kind != "frame":
             return None
         frame: PerceptionFrame = payload
@@ -199,9 +203,6 @@ class PerceptionProcess:
         self._camera_s.append(frame.camera_s)
         self._pipeline_s.append(frame.pipeline_s)
         self._joints_age_s.append(frame.joints_age_s)
-        if frame.video_jpeg is not None:
-            self._video = (frame.video_jpeg, frame.video_captured_wall_s)
-            self.video_frames += 1
         return frame.clouds
 
     def _fail(self, reason: str, failure: ChildFailure | None = None) -> None:
