@@ -47,3 +47,31 @@ def test_the_video_only_process_hands_back_jpeg_frames_of_the_cameras_view_and_n
     assert image.shape == (video.height_px, video.width_px, 3)
     # The JPEG of what the camera sees: within JPEG's error of the camera's own frame.
     assert np.abs(image.astype(int) - expected.astype(int)).mean() < 4.0
+
+
+def test_with_perception_on_too_the_process_hands_back_both_the_clouds_and_the_video():
+    from dualtwin.twin.scene_objects import SceneObject
+
+    box = SceneObject(
+        shape="box", size_m=(0.04, 0.04, 0.04), pos_m=(0.09, -0.10, 0.02), rgba=(0.75, 0.2, 0.15, 1)
+    )
+    scene = SceneConfig(objects=(box,))
+    world = PhysicalWorld(scene)
+    options = PerceptionOptions(rate_hz=5.0, video=VideoFeedbackConfig(fps=10.0))
+    with (
+        SimulatedUR3(world=world) as robot,
+        RobotStateRecord.create(world.model.nq) as record,
+        PerceptionProcess(options, scene, world.variant, record.name) as process,
+    ):
+        record.publish(robot.read_joints(), world.data.qpos, world.time_s)
+        process.wait_ready()
+        clouds, frames, deadline = None, 0, time.monotonic() + FRAME_TIMEOUT_S
+        while (clouds is None or frames < 2) and time.monotonic() < deadline:
+            robot.advance(0.01)
+            record.publish(robot.read_joints(), world.data.qpos, world.time_s)
+            polled = process.poll()
+            clouds = polled if clouds is None else clouds
+            frames += process.take_video() is not None
+            time.sleep(0.01)
+        process.stop()
+    assert clouds is not None and len(clouds) == 1 and frames >= 2
