@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dualtwin.camera.video_feedback import VideoFeedbackConfig
 from dualtwin.errors import ConfigError, DualTwinError
 from dualtwin.experiments.demo_summary import DemoSummary, summarise
 from dualtwin.experiments.stylus_choice import stylus_device
@@ -67,6 +68,11 @@ class DemoConfig:
     # The browser console's segments (console/session.py made them): the operator process feeds it and
     # takes its commands; None: no console.
     console: ConsoleChannels | None = None
+
+    @property
+    def video(self) -> VideoFeedbackConfig | None:
+        """The video-feedback baseline's config (the remote's, `remote.video`); None: off."""
+        return self.remote.video
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.speed_m_s <= 0.2:
