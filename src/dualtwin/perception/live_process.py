@@ -8,7 +8,8 @@ priority (a bounded share below the servo loop, see `lower_priority`), and the t
   gripper every tick (and, SIMULATION ONLY, the physical world's qpos); the perception process reads the
   newest once a frame and never blocks the writer;
 - a bounded result queue: one message per frame (counters, timing, and the clouds when they are to be
-  sent on, see perception/cloud_updates.py); the servo loop polls it without blocking each tick.
+  sent on, see perception/cloud_updates.py), and one per video frame when the video feedback is on
+  (its JPEG bytes); the servo loop polls it without blocking each tick.
 
 This module is the remote side's handle (`PerceptionProcess`) and what it reports; the process's own
 loop is perception/live_loop.py.
@@ -118,6 +119,8 @@ class PerceptionProcess:
         self._pipeline_s: list[float] = []
         self._joints_age_s: list[float] = []
         self._polls = 0
+        self._video: tuple[bytes, float] | None = None
+        self.video_frames = 0  # JPEG frames that came (the video feedback)
         self._failure: str | None = None
         self._stopped = False
 
@@ -164,6 +167,12 @@ class PerceptionProcess:
             self.report.last_clouds = clouds
         return clouds
 
+    def take_video(self) -> tuple[bytes, float] | None:
+        """Return the newest JPEG frame that the polls brought since the last call, with the real clock's
+        wall time of what it shows; None if none came (or the video feedback is off)."""
+        video, self._video = self._video, None
+        return video
+
     def _drain(self) -> list[np.ndarray] | None:
         clouds = None
         while self._results.pending():
@@ -178,6 +187,10 @@ class PerceptionProcess:
     def _take(self, kind: str, payload) -> list[np.ndarray] | None:
         if kind == "error":
             self._fail(payload.exception, payload)
+        if kind == "video":
+            self._video = payload
+            self.video_frames += 1
+            return None
         if kind != "frame":
             return None
         frame: PerceptionFrame = payload
