@@ -90,7 +90,7 @@ def demo_config(*, device: str, duration_s: float | None, foreign_objects: bool,
         scene = SceneConfig()
     remote = RemoteConfig(scene=scene)
     if video:
-        from dualtwin.sides.remote import VideoFeedbackConfig
+        from dualtwin.camera.video_feedback import VideoFeedbackConfig
 
         remote = dataclasses.replace(remote, video=VideoFeedbackConfig())
     return DemoConfig(
