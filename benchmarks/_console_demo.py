@@ -111,9 +111,8 @@ def console_demo(
     """Run the demo with its console on a free loopback port; yield a RunningDemo; stop it at exit."""
     from dualtwin.console.options import ConsoleOptions
     from dualtwin.console.session import ConsoleSession
-    from dualtwin.sides.console_feed import ConsoleFeed
-
     from dualtwin.experiments.demo import run_demo
+    from dualtwin.sides.console_feed import ConsoleFeed
 
     config = demo_config(
         device=device, duration_s=duration_s, foreign_objects=foreign_objects, video=video, **demo

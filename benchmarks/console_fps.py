@@ -49,13 +49,23 @@ def orbit_frame_rate(page, seconds: float) -> FrameRate:
     )
 
 
+def reached(demo, condition, what: str, timeout_s: float = 90.0) -> bool:
+    """Wait up to `timeout_s` for `condition` on the scene; say so and go on if it never held."""
+    try:
+        demo.wait_for(condition, timeout_s, what)
+    except TimeoutError:
+        print(f"measuring without {what}: not reached in {timeout_s:g} s")
+        return False
+    return True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each measured window")
     parser.add_argument("--no-cloud", action="store_true", help="default scene, perception off (no cloud)")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
-    run_s = START_TIMEOUT_S / 3 + 3 * args.seconds
+    run_s = 900.0  # longer than any wait below: the demo is stopped once measured
     with (
         console_demo(device="spiral", duration_s=run_s, foreign_objects=not args.no_cloud) as demo,
         ConsoleListener(demo.url, keep_scene=True) as listener,
@@ -64,12 +74,12 @@ def main() -> None:
         page = context.new_page()
         page.goto(demo.url)
         wait_for_scene(page)
-        demo.wait_for(lambda s: s.robot_tip_m[2] < 0.003, START_TIMEOUT_S, "the pen on the paper")
+        demo.wait_for(lambda s: s.robot_state_age_s < 0.5, START_TIMEOUT_S, "robot states arriving")
+        # The pen on the paper and a cloud make the scene whole; a loaded machine may hold the robot (a
+        # late perception frame) for long: then the figure is for the scene as it is, and says so.
+        pen_on_paper = reached(demo, lambda s: s.robot_tip_m[2] < 0.003, "the pen on the paper")
         if not args.no_cloud:
-            try:
-                demo.wait_for(lambda s: demo.feed.read_cloud() is not None, 60.0, "a foreign cloud")
-            except TimeoutError as exc:
-                print(f"measuring without a cloud: {exc}")
+            reached(demo, lambda s: demo.feed.read_cloud() is not None, "a foreign cloud")
         page.wait_for_timeout(1000)  # the cloud's and the nodes' fade-in
         listener.reset_counts()
         live = measure_frame_rate(page, args.seconds)
@@ -89,6 +99,7 @@ def main() -> None:
         "scene_updates": updates.to_json(),
         "scene_nodes": dict(sorted(kinds.items())),
         "cloud_points": 0 if cloud is None else len(cloud[1]),
+        "pen_on_paper": pen_on_paper,
         "viewport": f"{VIEWPORT['width']}x{VIEWPORT['height']}",
         "webgl": "SwiftShader (software)",
         "loop1_p99_ms": summary.loop1_p99_ms,
