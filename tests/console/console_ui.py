@@ -53,17 +53,29 @@ def zoom_onto(page, watch, name: str, clicks: int = 6) -> None:
     page.wait_for_timeout(1500)  # the camera's damped move, and the page's report of where it ended
 
 
+def unhover(page) -> None:
+    """Move the pointer off the panel: a widget's hint (a tooltip) would cover its neighbours' clicks."""
+    page.mouse.move(640, 795)
+    page.wait_for_timeout(300)
+
+
 def select(page, label: str, option: str) -> None:
     """Choose `option` in the dropdown labelled `label`."""
+    unhover(page)
     page.get_by_label(label).click()
     page.get_by_role("option", name=option, exact=True).click()
+    unhover(page)
 
 
 def tick(page, label: str, ticked: bool = True) -> None:
     """Tick (or untick) the checkbox labelled `label`."""
+    unhover(page)
     page.get_by_label(label).set_checked(ticked)
+    unhover(page)
 
 
 def press(page, button: str) -> None:
     """Press the button named `button`."""
+    unhover(page)
     page.get_by_role("button", name=button, exact=True).click()
+    unhover(page)
