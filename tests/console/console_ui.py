@@ -53,29 +53,26 @@ def zoom_onto(page, watch, name: str, clicks: int = 6) -> None:
     page.wait_for_timeout(1500)  # the camera's damped move, and the page's report of where it ended
 
 
-def unhover(page) -> None:
-    """Move the pointer off the panel: a widget's hint (a tooltip) would cover its neighbours' clicks."""
-    page.mouse.move(640, 795)
-    page.wait_for_timeout(300)
+# The panel's widgets are clicked by events dispatched to them, not by the pointer at their place: the
+# readouts above them change height as the link's state changes, so a widget can move under the pointer
+# between finding it and clicking it.
 
 
 def select(page, label: str, option: str) -> None:
     """Choose `option` in the dropdown labelled `label`."""
-    unhover(page)
-    page.get_by_label(label).click()
-    page.get_by_role("option", name=option, exact=True).click()
-    unhover(page)
+    page.get_by_label(label).dispatch_event("click")
+    choice = page.get_by_role("option", name=option, exact=True)
+    choice.wait_for(state="attached")
+    choice.dispatch_event("click")
 
 
 def tick(page, label: str, ticked: bool = True) -> None:
     """Tick (or untick) the checkbox labelled `label`."""
-    unhover(page)
-    page.get_by_label(label).set_checked(ticked)
-    unhover(page)
+    box = page.get_by_label(label)
+    if box.is_checked() != ticked:
+        box.dispatch_event("click")
 
 
 def press(page, button: str) -> None:
     """Press the button named `button`."""
-    unhover(page)
-    page.get_by_role("button", name=button, exact=True).click()
-    unhover(page)
+    page.get_by_role("button", name=button, exact=True).dispatch_event("click")

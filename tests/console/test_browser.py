@@ -64,9 +64,8 @@ def console(browser_context, demo):
     watch = PageWatch(page)
     page.goto(demo.url)
     wait_for_scene(page)
-    take = page.get_by_role("button", name="Take control", exact=True)
-    if take.is_visible():
-        take.click()
+    if page.get_by_role("button", name="Take control", exact=True).is_visible():
+        press(page, "Take control")
     page.get_by_role("button", name="Release control", exact=True).wait_for(state="visible")
     tick(page, "Deadman")
     demo.wait_for(lambda s: s.deadman_held, 20.0, "the page's deadman held")
