@@ -1,0 +1,242 @@
+"""The console's 3D scene: DT1 from loop 1's snapshots, the robot's ghost, the cell, clouds and the fence.
+
+Node names (viser's scene tree; a test and the browser tests find them by name):
+
+- `/dt1/<body>`: one frame per DT1 body that has drawn geoms, at its world pose from `mj_kinematics` on
+  the snapshot's `dt1_qpos`; its meshes (from the model's geoms, console/scene_geometry.py) are children;
+- `/ghost/<body>`: the robot's measured pose (`robot_joints_rad`), translucent blue; orange and labelled
+  STALE when the newest robot state is older than `STALE_AFTER_S`; hidden before any robot state;
+- `/cell/...`: the table, the sheet and the printed spiral (its centre line, at the printed width);
+- `/target`: the green sphere (the mapped target); `/cloud`: the foreign points; `/limits/...`: the
+  geofence (green) and keep-out boxes (red), wireframe.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from dualtwin.console.scene_geometry import BodyMesh, body_meshes, body_poses, drawn_geoms, robot_bodies
+from dualtwin.twin.scene import build_scene
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.spiral import spiral_points
+from dualtwin.twin.ur3 import JOINT_NAMES
+
+STALE_AFTER_S = 0.3  # robot states come at 500 Hz: 0.3 s without one is a link that stopped
+GHOST_RGB = (70, 150, 255)
+STALE_RGB = (255, 140, 0)
+GHOST_OPACITY = 0.35
+TARGET_RGB = (40, 210, 70)
+TARGET_RADIUS_M = 0.004
+PAPER_RGB = (245, 244, 238)
+INK_RGB = (25, 30, 45)
+CLOUD_RGB = (255, 90, 40)
+FENCE_RGB = (60, 200, 90)
+KEEP_OUT_RGB = (230, 60, 60)
+POSITION_TOLERANCE_M = 1e-7  # a pose that moved less is not sent again
+QUAT_TOLERANCE = 1e-7
+MAX_KEEP_OUT_BOXES = 8
+
+
+class ConsoleScene:
+    """The scene's nodes on a viser `SceneApi` (the server's: every page sees the same scene).
+
+    Build once; then `show_snapshot`, `show_cloud`, `show_limits` as new data comes, inside the
+    server's `atomic()` so a page applies one update at a time.
+    """
+
+    def __init__(self, scene_api, scene_config: SceneConfig, model: mujoco.MjModel | None = None):
+        self.api = scene_api
+        self.config = scene_config
+        self.model = model if model is not None else build_scene(scene_config)
+        self._data = mujoco.MjData(self.model)
+        self._ghost_data = mujoco.MjData(self.model)
+        self._arm_qpos = np.array([self.model.joint(name).qposadr[0] for name in JOINT_NAMES])
+        self.body_ids = [b for b in range(1, self.model.nbody) if drawn_geoms(self.model, b)]
+        self.ghost_ids = robot_bodies(self.model)
+        self.body_frames = {}
+        self.ghost_frames = {}
+        self._ghost_meshes = []
+        self._sent: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.ghost_stale: bool | None = None
+        self.ghost_visible = False
+        self._limit_nodes = []
+        self.cloud_version: int | None = None
+        self.limits_version: int | None = None
+        self._cloud = None
+        self._build_cell()
+        self._build_bodies()
+        self._build_ghost()
+        self.target = self.api.add_icosphere(
+            "/target", radius=TARGET_RADIUS_M, color=TARGET_RGB, subdivisions=2, visible=False
+        )
+        self.ghost_label = self.api.add_label("/ghost_label", "robot", visible=False)
+        # The model's home keyframe until the first snapshot: the robot at rest where it starts.
+        home = self.model.key("home").qpos.copy() if self.model.nkey else self.model.qpos0.copy()
+        self.pose_dt1(home)
+
+    # -- building ------------------------------------------------------------------------------------
+
+    def _add_mesh(self, name: str, mesh: BodyMesh, **style):
+        return self.api.add_mesh_simple(name, mesh.vertices, mesh.faces, flat_shading=True, **style)
+
+    def _build_cell(self) -> None:
+        model = self.model
+        # The sheet's geom has a texture (the spiral image): it is drawn as paper, the spiral as lines on it.
+        for k, mesh in enumerate(body_meshes(model, 0, exclude=("sheet",))):
+            self._add_mesh(f"/cell/world_{k}", mesh, color=mesh.rgb255)
+        sheet = model.geom("sheet")
+        top_z = float(sheet.pos[2] + sheet.size[2])
+        self.api.add_box(
+            "/cell/sheet",
+            color=PAPER_RGB,
+            dimensions=(2 * sheet.size[0], 2 * sheet.size[1], 0.0004),
+            position=(sheet.pos[0], sheet.pos[1], top_z - 0.0002),
+            wxyz=tuple(sheet.quat),
+        )
+        s = self.config.sheet
+        xy = spiral_points(s.spiral, spacing_m=0.002)
+        yaw = math.radians(s.yaw_deg)
+        c, si = math.cos(yaw), math.sin(yaw)
+        world = np.stack(
+            [
+                s.centre_m[0] + c * xy[:, 0] - si * xy[:, 1],
+                s.centre_m[1] + si * xy[:, 0] + c * xy[:, 1],
+                np.full(len(xy), top_z + 0.0006),
+            ],
+            axis=1,
+        )
+        segments = np.stack([world[:-1], world[1:]], axis=1)
+        self.spiral = self.api.add_line_segments(
+            "/cell/spiral", segments, INK_RGB, thickness=s.spiral.path_width_m, thickness_units="world"
+        )
+        floor_z = -self.config.table.height_m
+        self.api.add_grid(
+            "/cell/floor", width=3.0, height=3.0, position=(0.0, 0.0, floor_z), plane="xy", cell_size=0.25
+        )
+
+    def _build_bodies(self) -> None:
+        for body_id in self.body_ids:
+            name = self.model.body(body_id).name
+            frame = self.api.add_frame(f"/dt1/{name}", show_axes=False)
+            for k, mesh in enumerate(body_meshes(self.model, body_id)):
+                self._add_mesh(f"/dt1/{name}/mesh_{k}", mesh, color=mesh.rgb255)
+            self.body_frames[name] = frame
+
+    def _build_ghost(self) -> None:
+        for body_id in self.ghost_ids:
+            name = self.model.body(body_id).name
+            frame = self.api.add_frame(f"/ghost/{name}", show_axes=False, visible=False)
+            for k, mesh in enumerate(body_meshes(self.model, body_id, merge_colours=True)):
+                self._ghost_meshes.append(
+                    self._add_mesh(
+                        f"/ghost/{name}/mesh_{k}",
+                        mesh,
+                        color=GHOST_RGB,
+                        opacity=GHOST_OPACITY,
+                        cast_shadow=False,
+                    )
+                )
+            self.ghost_frames[name] = frame
+
+    # -- updating ------------------------------------------------------------------------------------
+
+    def _set_pose(self, key: str, handle, position: np.ndarray, wxyz: np.ndarray) -> None:
+        last = self._sent.get(key)
+        if (
+            last is not None
+            and np.max(np.abs(last[0] - position)) < POSITION_TOLERANCE_M
+            and np.max(np.abs(last[1] - wxyz)) < QUAT_TOLERANCE
+        ):
+            return
+        handle.position = position
+        handle.wxyz = wxyz
+        self._sent[key] = (position.copy(), wxyz.copy())
+
+    def pose_dt1(self, qpos: np.ndarray) -> None:
+        """Put DT1's body frames at their poses for `qpos` (DT1's full qpos)."""
+        xpos, xquat = body_poses(self.model, self._data, np.asarray(qpos, dtype=float)[: self.model.nq])
+        for body_id in self.body_ids:
+            name = self.model.body(body_id).name
+            self._set_pose(f"dt1/{name}", self.body_frames[name], xpos[body_id], xquat[body_id])
+
+    def pose_ghost(self, dt1_qpos: np.ndarray, robot_joints_rad: np.ndarray, state_age_s: float) -> None:
+        """Put the ghost at the robot's measured joints (DT1's for the rest), STALE when they are old."""
+        joints = np.asarray(robot_joints_rad, dtype=float)
+        visible = bool(np.all(np.isfinite(joints)) and math.isfinite(state_age_s))
+        if visible != self.ghost_visible:
+            for frame in self.ghost_frames.values():
+                frame.visible = visible
+            self.ghost_label.visible = visible
+            self.ghost_visible = visible
+        if not visible:
+            return
+        qpos = np.asarray(dt1_qpos, dtype=float)[: self.model.nq].copy()
+        qpos[self._arm_qpos] = joints
+        xpos, xquat = body_poses(self.model, self._ghost_data, qpos)
+        for body_id in self.ghost_ids:
+            name = self.model.body(body_id).name
+            self._set_pose(f"ghost/{name}", self.ghost_frames[name], xpos[body_id], xquat[body_id])
+        stale = state_age_s > STALE_AFTER_S
+        if stale != self.ghost_stale:
+            for mesh in self._ghost_meshes:
+                mesh.color = STALE_RGB if stale else GHOST_RGB
+            self.ghost_stale = stale
+        tip = xpos[self.ghost_ids[-1]] + np.array([0.0, 0.0, 0.03])
+        self._set_pose("ghost_label", self.ghost_label, tip, np.array([1.0, 0.0, 0.0, 0.0]))
+        text = f"robot: STALE ({state_age_s:.1f} s)" if stale else "robot"
+        if self.ghost_label.text != text:
+            self.ghost_label.text = text
+
+    def show_snapshot(self, snapshot) -> None:
+        """Show one `SceneSnapshot`: DT1, the ghost, the target sphere."""
+        self.pose_dt1(snapshot.dt1_qpos)
+        self.pose_ghost(snapshot.dt1_qpos, snapshot.robot_joints_rad, snapshot.robot_state_age_s)
+        target = np.asarray(snapshot.target_m, dtype=float)
+        visible = bool(np.all(np.isfinite(target)))
+        if visible:
+            self._set_pose("target", self.target, target, np.array([1.0, 0.0, 0.0, 0.0]))
+        if self.target.visible != visible:
+            self.target.visible = visible
+
+    def show_cloud(self, version: int, points_m: np.ndarray) -> None:
+        """Show the foreign points of cloud `version` (replacing the previous cloud)."""
+        if version == self.cloud_version:
+            return
+        self.cloud_version = version
+        points = np.asarray(points_m, dtype=np.float32).reshape(-1, 3)
+        self._cloud = self.api.add_point_cloud(
+            "/cloud", points, CLOUD_RGB, point_size=0.004, point_shape="circle", precision="float32"
+        )
+
+    def show_limits(self, limits) -> None:
+        """Show the geofence and the keep-out boxes of a `ConsoleLimits` (wireframe)."""
+        if limits.version == self.limits_version:
+            return
+        self.limits_version = limits.version
+        for node in self._limit_nodes:
+            node.remove()
+        self._limit_nodes = [
+            _wire_box(self.api, "/limits/fence", limits.fence_lower_m, limits.fence_upper_m, FENCE_RGB)
+        ]
+        for k, (lower, upper) in enumerate(list(limits.keep_out_boxes_m)[:MAX_KEEP_OUT_BOXES]):
+            self._limit_nodes.append(_wire_box(self.api, f"/limits/keep_out_{k}", lower, upper, KEEP_OUT_RGB))
+
+
+BOX_EDGES = ((0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7))
+
+
+def box_edges(lower, upper) -> np.ndarray:
+    """Return the 12 edges (12, 2, 3) of the axis-aligned box from `lower` to `upper`."""
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    corners = np.array([[(upper if (k >> axis) & 1 else lower)[axis] for axis in range(3)] for k in range(8)])
+    return np.array([[corners[a], corners[b]] for a, b in BOX_EDGES])
+
+
+def _wire_box(api, name: str, lower, upper, colour):
+    # Line segments, not a wireframe box: viser's box material washes out the scene behind it.
+    return api.add_line_segments(
+        name, box_edges(lower, upper), colour, thickness=2.0, thickness_units="screen"
+    )
