@@ -35,8 +35,6 @@ INK_RGB = (25, 30, 45)
 CLOUD_RGB = (255, 90, 40)
 FENCE_RGB = (60, 200, 90)
 KEEP_OUT_RGB = (230, 60, 60)
-POSITION_TOLERANCE_M = 1e-7  # a pose that moved less is not sent again
-QUAT_TOLERANCE = 1e-7
 MAX_KEEP_OUT_BOXES = 8
 
 
@@ -143,14 +141,19 @@ class ConsoleScene:
 
     # -- updating ------------------------------------------------------------------------------------
 
+    def pose_of(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return the pose last given to node `key` ("dt1/<body>", "ghost/<body>", "target"), or None.
+
+        viser itself sends a move only when it is not `np.allclose` to the node's pose (its no-op rule:
+        rtol 1e-5, so a few µm at the arm's reach); this is the exact pose the scene computed.
+        """
+        last = self._sent.get(key)
+        return None if last is None else (last[0].copy(), last[1].copy())
+
     def _set_pose(self, key: str, handle, position: np.ndarray, wxyz: np.ndarray) -> None:
         last = self._sent.get(key)
-        if (
-            last is not None
-            and np.max(np.abs(last[0] - position)) < POSITION_TOLERANCE_M
-            and np.max(np.abs(last[1] - wxyz)) < QUAT_TOLERANCE
-        ):
-            return
+        if last is not None and np.array_equal(last[0], position) and np.array_equal(last[1], wxyz):
+            return  # unchanged (the base, a still arm): nothing to send
         handle.position = position
         handle.wxyz = wxyz
         self._sent[key] = (position.copy(), wxyz.copy())

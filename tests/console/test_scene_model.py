@@ -1,0 +1,156 @@
+"""The console's scene: a node per DT1 body at its exact pose, the robot's ghost and its STALE mark,
+the cloud and the fence, all from DT1's own MuJoCo model (no browser: the server's node state)."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from dualtwin.console.scene_geometry import body_meshes, drawn_geoms
+from dualtwin.console.scene_model import GHOST_RGB, STALE_AFTER_S, STALE_RGB, ConsoleScene, box_edges
+from dualtwin.sides.console_feed import ConsoleLimits
+from dualtwin.twin.scene import build_scene
+from dualtwin.twin.scene_config import SceneConfig
+from fakes.console_scene import home_qpos, scene_snapshot
+
+
+@pytest.fixture(scope="module")
+def server():
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def scene(server):
+    server.scene.reset()
+    return ConsoleScene(server.scene, SceneConfig())
+
+
+def _random_qpos(model: mujoco.MjModel, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    qpos = model.key("home").qpos.copy()
+    for j in range(6):
+        low, high = model.jnt_range[j]
+        qpos[model.jnt_qposadr[j]] = rng.uniform(max(low, -np.pi), min(high, np.pi))
+    return qpos
+
+
+def _kinematics(model: mujoco.MjModel, qpos: np.ndarray) -> mujoco.MjData:
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    return data
+
+
+def test_scene_has_a_node_per_dt1_body_with_drawn_geoms(scene):
+    model = build_scene(SceneConfig())
+    expected = {model.body(b).name for b in range(1, model.nbody) if drawn_geoms(model, b)}
+    assert set(scene.body_frames) == expected
+    # The robot, gripper and pen are all there; the hidden object slots are not.
+    for name in ("base_link", "shoulder_link", "wrist_3_link", "gripper_base", "left_finger", "pen"):
+        assert name in scene.body_frames
+    assert not any(name.startswith("slot_") for name in scene.body_frames)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_body_nodes_take_the_exact_poses_of_dt1s_kinematics(scene, seed):
+    model = scene.model
+    qpos = _random_qpos(model, seed)
+    scene.show_snapshot(scene_snapshot(dt1_qpos=qpos))
+    truth = _kinematics(model, qpos)
+    for name, frame in scene.body_frames.items():
+        body = model.body(name).id
+        position, wxyz = scene.pose_of(f"dt1/{name}")
+        np.testing.assert_array_equal(position, truth.xpos[body])
+        np.testing.assert_array_equal(wxyz, truth.xquat[body])
+        # The node's own pose: viser skips a move within its np.allclose of the last one.
+        np.testing.assert_allclose(frame.position, truth.xpos[body], rtol=1e-5, atol=1e-8)
+        np.testing.assert_allclose(frame.wxyz, truth.xquat[body], rtol=1e-5, atol=1e-8)
+
+
+def test_body_meshes_are_the_models_geoms_in_the_body_frame():
+    model = build_scene(SceneConfig())
+    pen = model.body("pen").id
+    vertices = np.concatenate([mesh.vertices for mesh in body_meshes(model, pen)])
+    # Every geom's centre lies within the mesh's bounds, and the mesh reaches each geom's extent.
+    for geom in drawn_geoms(model, pen):
+        centre = model.geom_pos[geom]
+        assert np.all(vertices.min(axis=0) <= centre + 1e-9)
+        assert np.all(vertices.max(axis=0) >= centre - 1e-9)
+    radius = max(model.geom_size[g][0] for g in drawn_geoms(model, pen))
+    assert np.isclose(np.abs(vertices[:, :2]).max(), radius, rtol=1e-6)
+
+
+def test_ghost_is_hidden_before_any_robot_state(scene):
+    scene.show_snapshot(scene_snapshot(robot_joints_rad=[np.nan] * 6, robot_state_age_s=np.inf))
+    assert not scene.ghost_visible
+    assert not any(frame.visible for frame in scene.ghost_frames.values())
+
+
+def test_ghost_shows_the_measured_joints_not_dt1s(scene):
+    model = scene.model
+    dt1 = home_qpos()
+    robot = dt1[:6] + np.array([0.2, -0.1, 0.05, 0.0, 0.1, -0.2])
+    scene.show_snapshot(scene_snapshot(dt1_qpos=dt1, robot_joints_rad=robot, robot_state_age_s=0.01))
+    qpos = dt1.copy()
+    qpos[:6] = robot
+    truth = _kinematics(model, qpos)
+    assert scene.ghost_visible
+    for name, frame in scene.ghost_frames.items():
+        position, wxyz = scene.pose_of(f"ghost/{name}")
+        np.testing.assert_array_equal(position, truth.xpos[model.body(name).id])
+        np.testing.assert_array_equal(wxyz, truth.xquat[model.body(name).id])
+        assert frame.visible
+    # DT1's own nodes stay at DT1's pose.
+    dt1_truth = _kinematics(model, dt1)
+    np.testing.assert_array_equal(scene.pose_of("dt1/pen")[0], dt1_truth.xpos[model.body("pen").id])
+    assert not np.allclose(scene.pose_of("ghost/pen")[0], dt1_truth.xpos[model.body("pen").id])
+
+
+def test_ghost_is_marked_stale_when_robot_states_stop(scene):
+    scene.show_snapshot(scene_snapshot(robot_state_age_s=STALE_AFTER_S - 0.01))
+    assert scene.ghost_stale is False
+    assert all(mesh.color == GHOST_RGB for mesh in scene._ghost_meshes)
+    assert "STALE" not in scene.ghost_label.text
+    scene.show_snapshot(scene_snapshot(robot_state_age_s=STALE_AFTER_S + 0.01))
+    assert scene.ghost_stale is True
+    assert all(mesh.color == STALE_RGB for mesh in scene._ghost_meshes)
+    assert "STALE" in scene.ghost_label.text
+    scene.show_snapshot(scene_snapshot(robot_state_age_s=0.002))  # states come again
+    assert scene.ghost_stale is False
+    assert all(mesh.color == GHOST_RGB for mesh in scene._ghost_meshes)
+
+
+def test_target_sphere_follows_the_mapped_target(scene):
+    scene.show_snapshot(scene_snapshot(target_m=(0.01, -0.02, 0.03)))
+    np.testing.assert_array_equal(scene.target.position, (0.01, -0.02, 0.03))
+    assert scene.target.visible
+
+
+def test_cloud_is_redrawn_only_for_a_new_version(scene):
+    points = np.array([[0.0, 0.0, 0.01], [0.01, 0.0, 0.02]])
+    scene.show_cloud(1, points)
+    first = scene._cloud
+    np.testing.assert_allclose(first.points, points.astype(np.float32))
+    scene.show_cloud(1, points * 2)  # same version: nothing changes
+    assert scene._cloud is first
+    scene.show_cloud(2, points * 2)
+    np.testing.assert_allclose(scene._cloud.points, (points * 2).astype(np.float32))
+
+
+def test_fence_and_keep_out_boxes_are_drawn_as_their_edges(scene):
+    lower, upper = np.array([-0.15, -0.11, -0.005]), np.array([0.15, 0.11, 0.15])
+    box = (np.array([0.05, 0.03, 0.0]), np.array([0.09, 0.07, 0.05]))
+    scene.show_limits(
+        ConsoleLimits(version=1, fence_lower_m=lower, fence_upper_m=upper, keep_out_boxes_m=(box,))
+    )
+    assert len(scene._limit_nodes) == 2
+    edges = scene._limit_nodes[0].points
+    assert edges.shape == (12, 2, 3)
+    np.testing.assert_allclose(edges.reshape(-1, 3).min(axis=0), lower)
+    np.testing.assert_allclose(edges.reshape(-1, 3).max(axis=0), upper)
+    # Each edge runs along one axis, the whole side of the box.
+    lengths = np.sort(np.abs(np.diff(box_edges(lower, upper), axis=1)).reshape(12, 3).max(axis=1))
+    np.testing.assert_allclose(lengths, np.sort(np.repeat(upper - lower, 4)))

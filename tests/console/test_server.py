@@ -1,0 +1,76 @@
+"""The console server's update step on the real feed: newest snapshot wins, nothing is redrawn without
+a new one, clouds and limits are shown when they come; a taken port is a ConfigError (no browser)."""
+
+import contextlib
+import io
+import socket
+
+import numpy as np
+import pytest
+
+from dualtwin.console.options import ConsoleOptions
+from dualtwin.console.server import ConsoleServer
+from dualtwin.errors import ConfigError
+from dualtwin.haptics.console_input import ConsoleInputChannel
+from dualtwin.runtime.clock import SimulatedClock
+from dualtwin.sides.console_feed import ConsoleFeed
+from dualtwin.twin.scene_config import SceneConfig
+from fakes.console_scene import home_qpos, scene_snapshot
+
+
+@pytest.fixture
+def segments():
+    with ConsoleFeed.create(len(home_qpos())) as feed, ConsoleInputChannel.create() as inputs:
+        yield feed, inputs
+
+
+@pytest.fixture
+def server(segments):
+    feed, inputs = segments
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = ConsoleServer(ConsoleOptions(port=0), SceneConfig(), feed, inputs, clock=SimulatedClock())
+    yield server
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.close()
+
+
+def test_step_shows_only_the_newest_snapshot(server, segments):
+    feed, _ = segments
+    assert not server.step()  # nothing published yet
+    qpos = home_qpos()
+    for k in range(3):
+        moved = qpos.copy()
+        moved[0] += 0.1 * (k + 1)
+        feed.write_scene(scene_snapshot(dt1_qpos=moved, ticks=k))
+    assert server.step()
+    assert server.snapshot.ticks == 2
+    np.testing.assert_array_equal(server.snapshot.dt1_qpos, moved)
+    shown = server.scene.pose_of("dt1/wrist_3_link")
+    assert not server.step()  # no new snapshot: nothing redrawn
+    np.testing.assert_array_equal(server.scene.pose_of("dt1/wrist_3_link")[0], shown[0])
+
+
+def test_step_shows_cloud_and_limits_when_they_come(server, segments):
+    feed, _ = segments
+    feed.write_cloud(np.array([[0.0, 0.0, 0.01], [0.02, 0.0, 0.01]]))
+    feed.write_limits(np.array([-0.1, -0.1, 0.0]), np.array([0.1, 0.1, 0.1]), [])
+    server.step()
+    assert server.scene.cloud_version is not None
+    assert server.scene.limits_version is not None
+    assert len(server.scene._limit_nodes) == 1
+
+
+def test_controls_start_published_and_the_heartbeat_says_no_page(server, segments):
+    _, inputs = segments
+    commands = inputs.read_commands()
+    assert commands is not None and commands.heartbeat_wall_s == 0.0
+
+
+def test_a_taken_port_is_a_config_error_naming_the_flag(segments):
+    feed, inputs = segments
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(ConfigError, match="--console-port"), contextlib.redirect_stdout(io.StringIO()):
+            ConsoleServer(ConsoleOptions(port=port), SceneConfig(), feed, inputs)
