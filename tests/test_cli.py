@@ -343,7 +343,7 @@ def test_ctrl_c_stops_the_demo_early_and_it_still_prints_and_writes_its_summary(
 
     out = tmp_path / "demo.json"
     demo = subprocess.Popen(
-        [sys.executable, "-m", "dualtwin", "demo", "--duration", "60", "--json", str(out)],
+        [sys.executable, "-m", "dualtwin", "demo", "--duration", "60", "--json", str(out), "--no-console"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -455,7 +455,15 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     )
     try:
         assert any("authenticated and encrypted with key" in b for b in before), before
-        operator = [sys.executable, "-m", "dualtwin", "operator", "--remote", f"127.0.0.1:{port}"]
+        operator = [
+            sys.executable,
+            "-m",
+            "dualtwin",
+            "operator",
+            "--remote",
+            f"127.0.0.1:{port}",
+            "--no-console",
+        ]
         # First an operator with another key: refused at the handshake, it moves nothing.
         stranger = subprocess.run(
             [*operator, "--key", str(other), "--duration", "2", "--json", str(tmp_path / "stranger.json")],

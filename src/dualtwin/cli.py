@@ -250,8 +250,9 @@ DeviceOption = Annotated[
     str,
     typer.Option(
         "--device",
-        help="The stylus: spiral (a scripted operator), touch (a Geomagic Touch) or replay:FILE "
-        "(a recording made with --record-stylus).",
+        help="The stylus: spiral (a scripted operator), touch (a Geomagic Touch), replay:FILE "
+        "(a recording made with --record-stylus) or console (the browser console's draggable gizmo and "
+        "keyboard nudges; runs until Ctrl-C or --duration).",
     ),
 ]
 DeadmanOption = Annotated[
@@ -295,6 +296,47 @@ RecordStylus = Annotated[
         "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
     ),
 ]
+ConsoleFlag = Annotated[
+    bool | None,
+    typer.Option(
+        "--console/--no-console",
+        help="Serve the operator console in the browser (DT1's scene live, controls, readouts; a "
+        "virtual stylus with --device console) and print its URL. Default: on, except with --headless "
+        "or --lockstep.",
+        show_default=False,
+    ),
+]
+ConsoleHost = Annotated[
+    str,
+    typer.Option(
+        "--console-host",
+        help="Where the console listens. Any host but loopback needs the token the printed URL carries.",
+    ),
+]
+ConsolePort = Annotated[int, typer.Option("--console-port", help="The console's port (the URL shows it).")]
+CONSOLE_PORT = 8090  # console/options.py DEFAULT_CONSOLE_PORT, without importing the console for --help
+
+
+def _console_session(enabled: bool | None, headless: bool, host: str, port: int, device: str, scene):
+    """Return the ConsoleSession to wrap the run in (not yet entered), or None without a console.
+
+    --headless (scripts) implies --no-console unless --console is given; --device console needs one.
+    """
+    from dualtwin.console import ConsoleOptions, ConsoleSession
+
+    use = enabled if enabled is not None else not headless
+    if device == "console" and not use:
+        raise ConfigError("--device console is steered from the browser console: drop --no-console")
+    if not use:
+        return None
+    options = ConsoleOptions(host=host, port=port, device_console=device == "console")
+    return ConsoleSession(options, scene)
+
+
+def _console_started(session) -> None:
+    typer.echo(f"console: open {session.url} (one page controls, others watch; --no-console runs without it)")
+
+
 GeofenceOption = Annotated[
     str | None,
     typer.Option(
@@ -540,6 +582,9 @@ def demo(
     geofence: GeofenceOption = None,
     key: KeyOption = None,
     insecure: Insecure = False,
+    console: ConsoleFlag = None,
+    console_host: ConsoleHost = "127.0.0.1",
+    console_port: ConsolePort = CONSOLE_PORT,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -549,9 +594,15 @@ def demo(
     UDP through the network emulator; the remote side's DT2 and RMPflow drive the simulated UR3 at
     500 Hz and stream its state back. With a scene file's foreign objects, perception finds them with
     the simulated camera in a third process. Prints progress, then a summary of tracking, timing,
-    bandwidth and perception.
+    bandwidth and perception. The browser console shows DT1 live (its URL is printed; --no-console).
     """
     _start_logging(log_level, log_file)
+    if lockstep and console:
+        raise ConfigError(
+            "--lockstep runs on simulated time, faster than a page could follow: drop --console"
+        )
+    import contextlib
+    import dataclasses
     import json
 
     from dualtwin.experiments.demo import DemoConfig, run_demo
@@ -608,9 +659,19 @@ def demo(
             if config.security.authenticated
             else "the link is NOT authenticated (--insecure)"
         )
+    session = (
+        None
+        if lockstep
+        else _console_session(console, headless, console_host, console_port, device, scene_config)
+    )
     run = run_lockstep if lockstep else run_demo
-    with stop_on_signals() as stop:
-        summary, ink = run(config, report=None if headless else typer.echo, stop=stop)
+    with contextlib.ExitStack() as stack:
+        if session is not None:
+            stack.enter_context(session)
+            _console_started(session)
+            config = dataclasses.replace(config, console=session.channels)
+        with stop_on_signals() as stop:
+            summary, ink = run(config, report=None if headless else typer.echo, stop=stop)
     typer.echo("")
     if stop.is_set():
         typer.echo(f"stopped early: the summary covers the {summary.duration_s:.1f} s that ran")
@@ -654,14 +715,23 @@ def operator(
     deadman: DeadmanOption = None,
     key: KeyOption = None,
     insecure: Insecure = False,
+    headless: Annotated[
+        bool, typer.Option("--headless", help="No live progress lines (for scripts); implies --no-console.")
+    ] = False,
+    console: ConsoleFlag = None,
+    console_host: ConsoleHost = "127.0.0.1",
+    console_port: ConsolePort = CONSOLE_PORT,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
     """Run the operator side (stylus, DT1, loop 1) against a remote side on another machine.
 
     The emulator options impair this end of the link (both directions), like those of `dualtwin remote`.
+    The browser console shows DT1 live (its URL is printed; --no-console).
     """
     _start_logging(log_level, log_file)
+    import contextlib
+
     from dualtwin.experiments.stylus_choice import stylus_device
     from dualtwin.link.udp import UdpConfig
     from dualtwin.runtime.signals import stop_on_signals
@@ -677,29 +747,46 @@ def operator(
         fixed_rate=fixed_rate,
         deadman=_deadman(deadman, device),
     )
-    factory, natural_s = stylus_device(device, config, speed_mm_s / 1000)
-    duration = duration_s or natural_s
-    if duration is None:
-        raise ConfigError(f"--device {device} has no end of its own: give --duration SECONDS")
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
     security = _link_security("operator side", key, insecure)
-    typer.echo(
-        f"operator side ({device}, deadman {config.deadman.to_text()}) → {host}:{port}, "
-        f"running {duration:.1f} s"
-    )
-    with stop_on_signals() as stop:
-        report = run_operator(
+    session = _console_session(console, headless, console_host, console_port, device, config.scene)
+    with contextlib.ExitStack() as stack:
+        if session is not None:
+            stack.enter_context(session)
+        channels = None if session is None else session.channels
+        factory, natural_s = stylus_device(
+            device,
             config,
-            factory,
-            udp,
-            link,
-            security,
-            duration,
-            typer.echo,
-            record_stylus=record_stylus,
-            stop=stop,
+            speed_mm_s / 1000,
+            console_input_name=None if channels is None else channels.input_name,
         )
+        duration = duration_s or natural_s
+        if duration is None and device == "console":
+            from dualtwin.experiments.demo import CONSOLE_DURATION_S
+
+            duration = CONSOLE_DURATION_S  # a person at the page: until Ctrl-C (an hour at most)
+        if duration is None:
+            raise ConfigError(f"--device {device} has no end of its own: give --duration SECONDS")
+        typer.echo(
+            f"operator side ({device}, deadman {config.deadman.to_text()}) → {host}:{port}, "
+            f"running {duration:.1f} s"
+        )
+        if session is not None:
+            _console_started(session)
+        with stop_on_signals() as stop:
+            report = run_operator(
+                config,
+                factory,
+                udp,
+                link,
+                security,
+                duration,
+                None if headless else typer.echo,
+                record_stylus=record_stylus,
+                stop=stop,
+                console=channels,
+            )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
     stats = report.stats

@@ -156,6 +156,7 @@ def _run_operator(ns_operator, dualtwin, tmp_path, emulator):
             str(tmp_path / "operator.json"),
             "--log",
             str(tmp_path / "operator.npz"),
+            "--no-console",
             *emulator,
         ],
         capture_output=True,

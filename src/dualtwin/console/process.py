@@ -14,6 +14,7 @@ import contextlib
 import io
 import logging
 import multiprocessing
+import signal
 from types import TracebackType
 from typing import Self
 
@@ -51,6 +52,8 @@ def console_process_main(
     from dualtwin.haptics.console_input import ConsoleInputChannel
     from dualtwin.sides.console_feed import ConsoleFeed
 
+    # Ctrl-C reaches the whole process group: the session stops this process through `stop`, after the run.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     server = feed = inputs = None
     parent = multiprocessing.parent_process()
     try:

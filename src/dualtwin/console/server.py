@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import math
 import threading
 
 import cv2
@@ -36,17 +37,20 @@ READOUT_RATE_HZ = 5.0
 HEARTBEAT_PERIOD_S = 0.1
 HEARTBEAT_KEY = "dualtwin-heartbeat"
 DEFAULT_VIEW = ((0.75, -0.85, 0.75), (-0.12, 0.0, 0.12))  # (position, look-at): the overview camera's
+DEFAULT_FOV_DEG = 45.0
+NEAR_M = 0.005  # micro's close-up comes within centimetres of the pen
 MICRO_VIEW_OFFSET_M = np.array([0.16, -0.18, 0.14])  # from DT1's tip: the sheet's work area fills the view
 
 logger = logging.getLogger(__name__)
 
 
-def default_view(scene: SceneConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Return (position, look-at) of the page's default camera: the scene's overview camera's."""
+def default_view(scene: SceneConfig) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+    """Return (position, look-at, vertical fov in degrees) of the page's default camera: the scene's
+    overview camera's (what `dualtwin snapshot` draws)."""
     for camera in scene.cameras:
         if camera.name == "overview":
-            return tuple(camera.pos_m), tuple(camera.look_at_m)
-    return DEFAULT_VIEW
+            return tuple(camera.pos_m), tuple(camera.look_at_m), camera.fovy_deg
+    return (*DEFAULT_VIEW, DEFAULT_FOV_DEG)
 
 
 def _refuse_share_url(*args, **kwargs) -> None:
@@ -87,7 +91,9 @@ class ConsoleServer:
         self._default_view = default_view(scene_config)
         self.viser.scene.set_up_direction("+z")
         camera = self.viser.initial_camera
-        camera.position, camera.look_at = self._default_view
+        camera.position, camera.look_at, fov_deg = self._default_view
+        camera.fov = math.radians(fov_deg)
+        camera.near = NEAR_M
         self.viser.gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         # viser opens a public tunnel (share.viser.studio) when any page asks: that would put the console,
         # its controls included, on the internet past the host binding and the token. Never.
@@ -147,7 +153,7 @@ class ConsoleServer:
 
     def reset_camera(self, client) -> None:
         """Put a page's camera back on the default view (the overview camera's)."""
-        position, look_at = self._default_view
+        position, look_at, _ = self._default_view
         self._aim(client, np.asarray(position), np.asarray(look_at))
 
     def _aim(self, client, position: np.ndarray, look_at: np.ndarray) -> None:
