@@ -13,7 +13,7 @@ import numpy as np
 from dualtwin.console.controls import AXES, SCALING_PRESETS, ConsoleControls
 
 GIZMO_NAME = "/stylus_gizmo"
-GIZMO_SCALE = 0.08  # metres: the gizmo's arms are about as long as the pen
+GIZMO_SCALE = 0.05  # metres: the gizmo's arms are about as long as the pen
 # Keyboard nudges: (hotkey, axis, sign, label). Arrows move in the table's plane, PageUp/PageDown up/down.
 NUDGE_KEYS = (
     ("arrowup", "x", 1, "Nudge +x (away from the robot)"),
@@ -34,6 +34,7 @@ class ConsolePage:
     ):
         self.client = client
         self.client_id: int = client.client_id
+        self.aim_at_s: float | None = None  # when the server gives this page its view (console/server.py)
         self._controls = controls
         gui = client.gui
         self.readouts = gui.add_markdown("Connecting…", order=0)
@@ -65,20 +66,31 @@ class ConsolePage:
 
     def _wire(self, reset_camera) -> None:
         c, cid = self._controls, self.client_id
-        self.take.on_click(lambda _: c.arbiter.take(cid))
-        self.release.on_click(lambda _: c.arbiter.release(cid))
-        self.scaling.on_update(lambda _: self._scaling_changed())
-        self.clutch.on_update(lambda _: c.set_clutch(cid, self.clutch.value) or self._revert())
-        self.deadman.on_update(lambda _: c.set_deadman(cid, self.deadman.value) or self._revert())
-        self.gripper.on_click(lambda _: c.press_gripper(cid))
-        self.home.on_click(lambda _: c.home(cid))
-        self.stop.on_click(lambda _: c.stop(cid))
-        self.resume.on_click(lambda _: c.resume(cid))
-        self.reset_view.on_click(lambda _: reset_camera(self.client))
+
+        def from_page(action):
+            # viser calls a widget's callbacks for the server's own assignments too (client_id None):
+            # showing the state in force (set_role, a refused value put back) must not act as a request.
+            return lambda event: None if event.client_id is None else action()
+
+        self.take.on_click(from_page(lambda: c.arbiter.take(cid)))
+        self.release.on_click(from_page(lambda: c.arbiter.release(cid)))
+        self.scaling.on_update(from_page(self._scaling_changed))
+        self.clutch.on_update(from_page(lambda: c.set_clutch(cid, self.clutch.value) or self._revert()))
+        self.deadman.on_update(from_page(lambda: c.set_deadman(cid, self.deadman.value) or self._revert()))
+        self.gripper.on_click(from_page(lambda: c.press_gripper(cid)))
+        self.home.on_click(from_page(lambda: c.home(cid)))
+        self.stop.on_click(from_page(lambda: c.stop(cid)))
+        self.resume.on_click(from_page(lambda: c.resume(cid)))
+        self.reset_view.on_click(from_page(lambda: reset_camera(self.client)))
 
     def _scaling_changed(self) -> None:
         if not self._controls.set_scaling(self.client_id, self.scaling.value):
             self._revert()
+
+    def show_preset(self, preset: str) -> None:
+        """Show the scaling preset in force (loop 1's), when it is one the dropdown offers."""
+        if preset in SCALING_PRESETS and self.scaling.value != preset:
+            self.scaling.value = preset
 
     def _revert(self) -> None:
         """Put a refused widget back to the state in force."""

@@ -34,12 +34,13 @@ from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.twin.scene_config import SceneConfig
 
 READOUT_RATE_HZ = 5.0
+JOIN_AIM_DELAY_S = 1.0
 HEARTBEAT_PERIOD_S = 0.1
 HEARTBEAT_KEY = "dualtwin-heartbeat"
 DEFAULT_VIEW = ((0.75, -0.85, 0.75), (-0.12, 0.0, 0.12))  # (position, look-at): the overview camera's
 DEFAULT_FOV_DEG = 45.0
 NEAR_M = 0.005  # micro's close-up comes within centimetres of the pen
-MICRO_VIEW_OFFSET_M = np.array([0.16, -0.18, 0.14])  # from DT1's tip: the sheet's work area fills the view
+MICRO_VIEW_OFFSET_M = np.array([0.2, -0.23, 0.18])  # from DT1's tip: the sheet's work area fills the view
 
 logger = logging.getLogger(__name__)
 
@@ -110,6 +111,7 @@ class ConsoleServer:
         self._scene_seq = -1
         self._video_version: int | None = None
         self._micro = False
+        self._preset: str | None = None
         self._next_readout_s = 0.0
         self.steps = 0
         self.viser.on_client_connect(self._connected)
@@ -131,6 +133,11 @@ class ConsoleServer:
             self.pages[client.client_id] = page
         if not self.arbiter.connected(client.client_id):
             self._apply_role(page)
+        snapshot = self.snapshot
+        if snapshot is not None:
+            page.show_preset(snapshot_text(snapshot.scaling_preset))
+        # A page applies viser's initial camera after it connects: its own view is set a moment later.
+        page.aim_at_s = self._clock.now() + JOIN_AIM_DELAY_S
         self._refresh_readouts(force=True)
 
     def _disconnected(self, client) -> None:
@@ -166,10 +173,14 @@ class ConsoleServer:
         with self._pages_lock:
             clients = [page.client for page in self.pages.values()]
         for client in clients:
-            if micro and np.all(np.isfinite(tip_m)):
-                self._aim(client, tip_m + MICRO_VIEW_OFFSET_M, tip_m)
+            if micro:
+                self._aim_micro(client, tip_m)
             else:
                 self.reset_camera(client)
+
+    def _aim_micro(self, client, tip_m: np.ndarray) -> None:
+        if np.all(np.isfinite(tip_m)):
+            self._aim(client, tip_m + MICRO_VIEW_OFFSET_M, tip_m)
 
     # -- the update loop ---------------------------------------------------------------------------
 
@@ -189,6 +200,7 @@ class ConsoleServer:
         with self.viser.atomic():
             if fresh:
                 self.scene.show_snapshot(self.snapshot)
+            if self.snapshot is not None:  # every step: a drag that ended, a page that just came
                 with self._pages_lock:
                     pages = list(self.pages.values())
                 for page in pages:
@@ -200,14 +212,33 @@ class ConsoleServer:
             if video is not None:
                 self._show_video(*video)
         if fresh:
-            micro = snapshot_text(self.snapshot.scaling_preset) == "micro"
+            preset = snapshot_text(self.snapshot.scaling_preset)
+            if preset != self._preset:
+                self._preset = preset
+                with self._pages_lock:
+                    pages = list(self.pages.values())
+                for page in pages:
+                    page.show_preset(preset)
+            micro = preset == "micro"
             if micro != self._micro:
                 self._micro = micro
                 self._zoom_all(micro, np.asarray(self.snapshot.dt1_tip_m, dtype=float))
+        self._aim_new_pages()
         self.controls.tick()
         self._refresh_readouts()
         self.steps += 1
         return fresh
+
+    def _aim_new_pages(self) -> None:
+        now_s = self._clock.now()
+        with self._pages_lock:
+            due = [
+                page for page in self.pages.values() if page.aim_at_s is not None and now_s >= page.aim_at_s
+            ]
+        for page in due:
+            page.aim_at_s = None
+            if self._micro and self.snapshot is not None:
+                self._aim_micro(page.client, np.asarray(self.snapshot.dt1_tip_m, dtype=float))
 
     def _show_video(self, version: int, jpeg: bytes, wall_time_s: float) -> None:
         if version == self._video_version:
