@@ -29,11 +29,12 @@ from dualtwin.console.arbitration import ControlArbiter
 from dualtwin.console.heartbeat import PageHeartbeat
 from dualtwin.errors import ConfigError
 from dualtwin.haptics.console_input import ConsoleCommands
+from dualtwin.haptics.console_stylus import CONSOLE_STYLUS_HOME_M
 from dualtwin.haptics.device import BUTTON_CLUTCH, BUTTON_GRIPPER, GEOMAGIC_TOUCH_LIMITS, HapticLimits
 from dualtwin.runtime.clock import Clock
 
 SCALING_PRESETS = ("micro", "normal", "macro")
-STYLUS_HOME_M = (0.0, 0.0, 0.045)  # experiments/stylus_choice.STYLUS_HOME_M: where a Touch rests
+STYLUS_HOME_M = CONSOLE_STYLUS_HOME_M  # where the virtual stylus reads before the page wrote anything
 GRIPPER_PRESS_S = 0.15
 NUDGE_STEP_M = 0.001  # one key press: 1 mm of stylus (0.77 mm of tool in micro, 1.43 mm in macro)
 IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
