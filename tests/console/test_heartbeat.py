@@ -3,7 +3,6 @@ in time, so the virtual stylus's deadman releases heartbeat_timeout_s after the 
 
 import threading
 
-import numpy as np
 import pytest
 
 from dualtwin.console.arbitration import ControlArbiter
@@ -103,15 +102,46 @@ def test_ping_loop_pings_the_controller_until_stopped():
     stop = threading.Event()
     pinged = []
 
+    lock = threading.Lock()
+
     def ping(client_id: int, timeout_s: float) -> bool:
-        pinged.append((client_id, timeout_s))
-        clock.advance(0.05)
-        if len(pinged) == 3:
-            stop.set()
+        with lock:
+            pinged.append((client_id, timeout_s))
+            clock.advance(0.05)
+            if len(pinged) == 3:
+                stop.set()
         return True
 
-    ping_loop(heartbeat, lambda: PAGE, ping, stop, period_s=0.0)
-    assert pinged == [(PAGE, TIMEOUT_S)] * 3
-    assert heartbeat.answers == 3
-    assert heartbeat.heartbeat_wall_s == clock.wall_time()
-    np.testing.assert_equal(heartbeat.pings, 3)
+    ping_loop(heartbeat, lambda: PAGE, ping, stop, period_s=0.0)  # returns when its pings are done
+    assert pinged[:3] == [(PAGE, TIMEOUT_S)] * 3
+    assert heartbeat.answers == heartbeat.pings == len(pinged) >= 3
+    assert heartbeat.heartbeat_wall_s <= clock.wall_time()
+
+
+def test_ping_loop_overlaps_pings_to_a_slow_page():
+    """While one ping waits for a slow page's answer, the next goes out: several are in flight."""
+    clock = SimulatedClock()
+    heartbeat = PageHeartbeat(TIMEOUT_S, clock)
+    heartbeat.controller_changed(PAGE)
+    stop, answer = threading.Event(), threading.Event()
+    in_flight, most = [0], [0]
+    lock = threading.Lock()
+
+    def ping(client_id: int, timeout_s: float) -> bool:
+        with lock:
+            in_flight[0] += 1
+            most[0] = max(most[0], in_flight[0])
+            if in_flight[0] >= 2:
+                answer.set()  # the page answers once a second ping is out
+                stop.set()
+        answer.wait(30.0)
+        with lock:
+            in_flight[0] -= 1
+        return True
+
+    guard = threading.Timer(30.0, stop.set)  # a loop that never overlaps fails instead of hanging
+    guard.start()
+    ping_loop(heartbeat, lambda: PAGE, ping, stop, period_s=0.01)
+    guard.cancel()
+    assert most[0] >= 2
+    assert heartbeat.answers == heartbeat.pings

@@ -98,9 +98,16 @@ class ConsoleControls:
                 heartbeat_wall_s=self.heartbeat.heartbeat_wall_s,
             )
 
+    def close(self) -> None:
+        """Stop writing: the channel is about to close (a page's late disconnect then changes nothing)."""
+        with self._lock:
+            self._inputs = None
+
     def publish(self) -> None:
         """Write the commands record (and, with `--device console`, the stylus record) as they stand."""
         with self._lock:
+            if self._inputs is None:
+                return
             commands = self.commands()
             self._inputs.write_commands(commands)
             if self.device_console:

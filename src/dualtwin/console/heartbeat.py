@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 from dualtwin.errors import ConfigError
 from dualtwin.runtime.clock import Clock
@@ -87,12 +88,23 @@ def ping_loop(
     stop: threading.Event,
     period_s: float,
 ) -> None:
-    """Ping the controlling page every period_s until `stop`: `ping(client_id, timeout_s)` blocks until
-    the page answers (True) or timeout_s passes (False); the answers feed `heartbeat`."""
-    while not stop.is_set():
-        client_id = controller()
-        if client_id is not None:
-            sent_s = heartbeat.ping_sent(client_id)
-            if ping(client_id, heartbeat.timeout_s):
-                heartbeat.answered(client_id, sent_s)
-        stop.wait(period_s)
+    """Ping the controlling page every period_s until `stop`; the answers feed `heartbeat`.
+
+    `ping(client_id, timeout_s)` blocks until the page answers (True) or timeout_s passes (False). Pings
+    overlap (a pool of threads, one a ping in flight): a page that answers slowly but within the timeout
+    advances the stamp every period, instead of once per round trip.
+    """
+    in_flight = max(1, math.ceil(heartbeat.timeout_s / period_s) + 1) if period_s > 0 else 1
+
+    def one(client_id: int, sent_s: float) -> None:
+        if ping(client_id, heartbeat.timeout_s):
+            heartbeat.answered(client_id, sent_s)
+
+    with ThreadPoolExecutor(max_workers=in_flight, thread_name_prefix="dualtwin-console-ping") as pool:
+        pending: set[Future] = set()
+        while not stop.is_set():
+            pending = {future for future in pending if not future.done()}
+            client_id = controller()
+            if client_id is not None and len(pending) < in_flight:
+                pending.add(pool.submit(one, client_id, heartbeat.ping_sent(client_id)))
+            stop.wait(period_s)

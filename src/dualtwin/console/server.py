@@ -303,8 +303,9 @@ class ConsoleServer:
             loop.wait()
 
     def close(self) -> None:
-        """Stop the heartbeat and the server; idempotent."""
+        """Stop the heartbeat and the server; idempotent. The channels are not written afterwards."""
         self._stop.set()
+        self.controls.close()
         if self._heartbeat_thread is not None:
             self._heartbeat_thread.join(timeout=2.0)
             self._heartbeat_thread = None
