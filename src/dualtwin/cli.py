@@ -317,10 +317,13 @@ ConsolePort = Annotated[int, typer.Option("--console-port", help="The console's 
 CONSOLE_PORT = 8090  # console/options.py DEFAULT_CONSOLE_PORT, without importing the console for --help
 
 
-def _console_session(enabled: bool | None, headless: bool, host: str, port: int, device: str, scene):
+def _console_session(
+    enabled: bool | None, headless: bool, host: str, port: int, device: str, scene, video_panel: bool = False
+):
     """Return the ConsoleSession to wrap the run in (not yet entered), or None without a console.
 
-    --headless (scripts) implies --no-console unless --console is given; --device console needs one.
+    --headless (scripts) implies --no-console unless --console is given; --device console needs one;
+    video_panel shows the video feedback's frames beside the scene (with --video-feedback).
     """
     from dualtwin.console import ConsoleOptions, ConsoleSession
 
@@ -329,7 +332,9 @@ def _console_session(enabled: bool | None, headless: bool, host: str, port: int,
         raise ConfigError("--device console is steered from the browser console: drop --no-console")
     if not use:
         return None
-    options = ConsoleOptions(host=host, port=port, device_console=device == "console")
+    options = ConsoleOptions(
+        host=host, port=port, device_console=device == "console", video_panel=video_panel
+    )
     return ConsoleSession(options, scene)
 
 

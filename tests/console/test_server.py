@@ -4,6 +4,7 @@ a new one, clouds and limits are shown when they come; a taken port is a ConfigE
 import contextlib
 import io
 import socket
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -74,3 +75,34 @@ def test_a_taken_port_is_a_config_error_naming_the_flag(segments):
         port = taken.getsockname()[1]
         with pytest.raises(ConfigError, match="--console-port"), contextlib.redirect_stdout(io.StringIO()):
             ConsoleServer(ConsoleOptions(port=port), SceneConfig(), feed, inputs)
+
+
+def test_the_video_panel_shows_the_remote_cameras_jpeg(segments):
+    import cv2
+
+    from dualtwin.console.page import ConsolePage
+
+    feed, inputs = segments
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = ConsoleServer(
+            ConsoleOptions(port=0, video_panel=True), SceneConfig(), feed, inputs, clock=SimulatedClock()
+        )
+    try:
+        client = SimpleNamespace(client_id=1, gui=server.viser.gui, scene=server.viser.scene)
+        page = ConsolePage(
+            client, server.controls, device_console=False, video_panel=True, reset_camera=lambda c: None
+        )
+        server.pages[1] = page
+        frame = np.zeros((48, 64, 3), dtype=np.uint8)
+        frame[:, :32] = (255, 0, 0)  # left half red (RGB)
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        assert ok
+        feed.write_video(jpeg.tobytes(), 0.0)
+        server.step()
+        shown = page.video.image
+        assert shown.shape == (48, 64, 3)
+        assert shown[24, 10, 0] > 200 and shown[24, 10, 2] < 60  # red stays red: decoded as RGB
+        assert shown[24, 50].max() < 60
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.close()
