@@ -143,7 +143,7 @@ class ConsoleProcess:
                 self._take(self._conn.recv())
             except EOFError:
                 break
-        if not self._stopped and not self._process.is_alive():
+        if self._process.pid is not None and not self._process.is_alive() and self._process.exitcode != 0:
             self._fail(f"it exited with code {self._process.exitcode}")
 
     def _fail(self, reason: str, failure: ChildFailure | None = None):
@@ -159,6 +159,10 @@ class ConsoleProcess:
             return
         self._stopped = True
         self._stop.set()
+        try:  # a console that failed during the run is logged (with its traceback), not raised
+            self.check()
+        except (DeviceError, ConfigError) as exc:
+            logger.warning("%s", exc)
         if self._process.pid is None:  # never started
             self._conn.close()
             return
