@@ -100,11 +100,15 @@ def ping_loop(
         if ping(client_id, heartbeat.timeout_s):
             heartbeat.answered(client_id, sent_s)
 
-    with ThreadPoolExecutor(max_workers=in_flight, thread_name_prefix="dualtwin-console-ping") as pool:
-        pending: set[Future] = set()
+    pool = ThreadPoolExecutor(max_workers=in_flight, thread_name_prefix="dualtwin-console-ping")
+    pending: set[Future] = set()
+    try:
         while not stop.is_set():
             pending = {future for future in pending if not future.done()}
             client_id = controller()
             if client_id is not None and len(pending) < in_flight:
                 pending.add(pool.submit(one, client_id, heartbeat.ping_sent(client_id)))
             stop.wait(period_s)
+    finally:
+        # Waits for the pings in flight: each ends by timeout_s, at once when its page is gone.
+        pool.shutdown(wait=True, cancel_futures=True)

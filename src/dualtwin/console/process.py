@@ -26,7 +26,7 @@ from dualtwin.runtime.cpu_share import DEFAULT_CPU_WEIGHT, lower_cgroup_weight, 
 from dualtwin.sides.console_feed import ConsoleChannels
 from dualtwin.twin.scene_config import SceneConfig
 
-STOP_TIMEOUT_S = 5.0
+STOP_TIMEOUT_S = 10.0  # viser's own stop waits up to 1 s; a loaded machine stretches it
 PROCESS_NAME = "the console process"
 
 logger = logging.getLogger(__name__)

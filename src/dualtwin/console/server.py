@@ -273,7 +273,8 @@ class ConsoleServer:
 
     def ping(self, client_id: int, timeout_s: float) -> bool:
         """Ask page `client_id`'s script for a value and wait for its answer; return whether it answered."""
-        client = self.viser.get_clients().get(client_id)
+        server = self.viser
+        client = None if server is None else server.get_clients().get(client_id)
         if client is None:
             return False
         try:
@@ -306,9 +307,9 @@ class ConsoleServer:
         """Stop the heartbeat and the server; idempotent. The channels are not written afterwards."""
         self._stop.set()
         self.controls.close()
-        if self._heartbeat_thread is not None:
-            self._heartbeat_thread.join(timeout=2.0)
-            self._heartbeat_thread = None
         if self.viser is not None:
-            self.viser.stop()
+            self.viser.stop()  # first: a ping waiting on a page then ends at once (its page is gone)
             self.viser = None
+        if self._heartbeat_thread is not None:
+            self._heartbeat_thread.join(timeout=1.0)
+            self._heartbeat_thread = None
