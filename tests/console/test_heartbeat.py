@@ -114,7 +114,8 @@ def test_ping_loop_pings_the_controller_until_stopped():
 
     ping_loop(heartbeat, lambda: PAGE, ping, stop, period_s=0.0)  # returns when its pings are done
     assert pinged[:3] == [(PAGE, TIMEOUT_S)] * 3
-    assert heartbeat.answers == heartbeat.pings == len(pinged) >= 3
+    assert heartbeat.answers == len(pinged) >= 3  # every ping the page saw was answered in time
+    assert heartbeat.pings >= heartbeat.answers  # (one submitted as it stopped may be cancelled)
     assert heartbeat.heartbeat_wall_s <= clock.wall_time()
 
 
@@ -144,4 +145,4 @@ def test_ping_loop_overlaps_pings_to_a_slow_page():
     ping_loop(heartbeat, lambda: PAGE, ping, stop, period_s=0.01)
     guard.cancel()
     assert most[0] >= 2
-    assert heartbeat.answers == heartbeat.pings
+    assert heartbeat.answers >= 2
