@@ -687,7 +687,9 @@ def demo(
     session = (
         None
         if lockstep
-        else _console_session(console, headless, console_host, console_port, device, scene_config)
+        else _console_session(
+            console, headless, console_host, console_port, device, scene_config, video_panel=video_feedback
+        )
     )
     run = run_lockstep if lockstep else run_demo
     with contextlib.ExitStack() as stack:

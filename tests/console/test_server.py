@@ -77,7 +77,9 @@ def test_a_taken_port_is_a_config_error_naming_the_flag(segments):
             ConsoleServer(ConsoleOptions(port=port), SceneConfig(), feed, inputs)
 
 
-def test_the_video_panel_shows_the_remote_cameras_jpeg(segments):
+@pytest.mark.parametrize("video_panel", [True, False])
+def test_the_video_panel_shows_the_remote_cameras_jpeg(segments, video_panel):
+    """With video_panel the page has the panel from the start; without, it comes with the first frame."""
     import cv2
 
     from dualtwin.console.page import ConsolePage
@@ -85,14 +87,23 @@ def test_the_video_panel_shows_the_remote_cameras_jpeg(segments):
     feed, inputs = segments
     with contextlib.redirect_stdout(io.StringIO()):
         server = ConsoleServer(
-            ConsoleOptions(port=0, video_panel=True), SceneConfig(), feed, inputs, clock=SimulatedClock()
+            ConsoleOptions(port=0, video_panel=video_panel),
+            SceneConfig(),
+            feed,
+            inputs,
+            clock=SimulatedClock(),
         )
     try:
         client = SimpleNamespace(client_id=1, gui=server.viser.gui, scene=server.viser.scene)
         page = ConsolePage(
-            client, server.controls, device_console=False, video_panel=True, reset_camera=lambda c: None
+            client,
+            server.controls,
+            device_console=False,
+            video_panel=video_panel,
+            reset_camera=lambda c: None,
         )
         server.pages[1] = page
+        assert (page.video is not None) == video_panel
         frame = np.zeros((48, 64, 3), dtype=np.uint8)
         frame[:, :32] = (255, 0, 0)  # left half red (RGB)
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))

@@ -55,14 +55,22 @@ class ConsolePage:
         self.reset_view = gui.add_button("Reset camera", order=2)
         self.video = None
         if video_panel:
-            with gui.add_folder("Video (remote camera, over the link)", order=3):
-                self.video = gui.add_image(VIDEO_PLACEHOLDER, label="waiting for video", format="jpeg")
+            self.add_video_panel()
         self._wire(reset_camera)
         self.gizmo = None
         self.nudges = []
         if device_console:
             self._add_stylus()
         self.set_role(controls=False, free=False)
+
+    def add_video_panel(self) -> None:
+        """Add the video panel (the remote camera's frames, delayed by the link), once."""
+        if self.video is not None:
+            return
+        with self.client.gui.add_folder("Video (remote camera, over the link)", order=3):
+            self.video = self.client.gui.add_image(
+                VIDEO_PLACEHOLDER, label="waiting for video", format="jpeg"
+            )
 
     def _wire(self, reset_camera) -> None:
         c, cid = self._controls, self.client_id

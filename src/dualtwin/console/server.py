@@ -196,7 +196,8 @@ class ConsoleServer:
                 self.snapshot, fresh = snapshot, True
         cloud = feed.read_cloud()
         limits = feed.read_limits()
-        video = feed.read_video() if self.options.video_panel else None
+        # Without video_panel the panel still appears with the first frame (a remote with --video-feedback).
+        video = feed.read_video() if self.options.video_panel or feed.video_seq() > 0 else None
         with self.viser.atomic():
             if fresh:
                 self.scene.show_snapshot(self.snapshot)
@@ -252,6 +253,7 @@ class ConsoleServer:
         with self._pages_lock:
             pages = list(self.pages.values())
         for page in pages:
+            page.add_video_panel()
             if page.video is not None:
                 page.video.image = rgb
                 page.video.label = f"remote camera, {age_ms:.0f} ms old"
