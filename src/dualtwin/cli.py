@@ -473,6 +473,25 @@ def _camera_perception(camera: str, scene_config, rate_hz: float):
     return _perception_options({"auto": None, "sim": True, "none": False}[camera], scene_config, rate_hz)
 
 
+def _robot_choice(robot: str):
+    """Return the RtdeURConfig for `remote --robot ur:HOST[,gripper=none]`, or None for `sim`."""
+    from dualtwin.robot.rtde import RtdeURConfig
+
+    if robot == "sim":
+        return None
+    kind, _, rest = robot.partition(":")
+    host, *options = rest.split(",")
+    gripper = "robotiq"
+    for option in options:
+        name, _, value = option.partition("=")
+        if name != "gripper" or value not in ("robotiq", "none"):
+            raise ConfigError(f"--robot ur:HOST takes one option, gripper=robotiq|none; got {option!r}")
+        gripper = value
+    if kind != "ur" or not host:
+        raise ConfigError(f"--robot must be sim or ur:HOST (a real UR through ur_rtde), got {robot!r}")
+    return RtdeURConfig(host=host, gripper=gripper)
+
+
 def _perception_line(perception) -> str:
     if perception is None:
         return "perception off"
@@ -750,8 +769,17 @@ def remote(
     insecure: Insecure = False,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
+    robot: Annotated[
+        str,
+        typer.Option(
+            "--robot",
+            help="The arm: sim (the simulated UR3) or ur:HOST (a real UR at HOST through ur_rtde, served at "
+            "its controller's rate; pip install 'dualtwin[ur]'; add ,gripper=none without the Robotiq "
+            "URCap). With ur, --camera auto means none.",
+        ),
+    ] = "sim",
 ) -> None:
-    """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
+    """Run the remote side (DT2, RMPflow, the simulated UR3 or a real UR) and wait for an operator's poses.
 
     Binds 127.0.0.1 unless told otherwise: give the machine's address (or 0.0.0.0) to accept operators
     from the network. With a camera, foreign-object perception runs beside it (it is up before the side
@@ -768,6 +796,11 @@ def remote(
     scene_config = _load_scene(scene)
     physical = _load_physical(scene)
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
+    real_robot = _robot_choice(robot)
+    if real_robot is not None and camera in ("auto", "sim"):
+        if camera == "sim":
+            raise ConfigError("--camera sim sees the simulated UR3's world, not a real UR: use --camera none")
+        camera = "none"
     perception = _camera_perception(camera, scene_config, perception_rate_hz)
     remote_config = RemoteConfig(scene=scene_config, safety=_safety(scene, geofence))
     _print_safety(remote_config.safety)
@@ -795,6 +828,7 @@ def remote(
             ready=listening,
             perception=perception,
             physical=physical,
+            real_robot=real_robot,
         )
     if stop.is_set():
         typer.echo("stopped: writing what was measured")

@@ -21,6 +21,8 @@ its own and tests never collide on the fixed port numbers):
 - The Robotiq URCap's socket, port 63352 (optional): "SET VAR v ...", "GET VAR" (ACT, GTO, POS, SPE, FOR,
   STA, OBJ, FLT, PRE).
 
+The script's loop runs once per controller cycle on the newest register values, as URScript's does
+between its sync() calls: a command overwritten before the next cycle is lost, as on a real controller.
 The arm is a plain model: under servoj it moves towards the newest target at up to `joint_speed_rad_s`
 times the speed scaling; otherwise it stands. It records what the client did (servoj calls with their
 arguments and arrival times, every command, the uploaded script, dashboard lines, gripper lines), and a
@@ -30,6 +32,7 @@ test drives it: speed scaling, protective and emergency stops, a silent client.
 from __future__ import annotations
 
 import contextlib
+import select
 import socket
 import struct
 import threading
@@ -209,15 +212,28 @@ class FakeUrController:
         self.last_input_s: float | None = None
         self.start_s = time.monotonic()
         # What the client did.
-        self.servoj_calls: list[ServoJCall] = []
-        self.commands: list[tuple[float, int, tuple[float, ...]]] = []  # non-real-time, as the script ran them
+        self.servoj_calls: list[ServoJCall] = []  # as they arrived
+        self.servo_cycles = 0  # controller cycles whose script took a servoJ target
+        self.commands: list[
+            tuple[float, int, tuple[float, ...]]
+        ] = []  # non-real-time, as the script ran them
         self.input_updates = 0
         self.scripts: list[str] = []
         self.dashboard_lines: list[str] = []
         self.robotiq_lines: list[str] = []
         self.tcp_offset: tuple[float, ...] | None = None
         self.payload: tuple[float, ...] | None = None
-        self.robotiq = {"ACT": 0, "GTO": 0, "POS": 0, "SPE": 0, "FOR": 0, "STA": 0, "OBJ": 0, "FLT": 0, "PRE": 0}
+        self.robotiq = {
+            "ACT": 0,
+            "GTO": 0,
+            "POS": 0,
+            "SPE": 0,
+            "FOR": 0,
+            "STA": 0,
+            "OBJ": 0,
+            "FLT": 0,
+            "PRE": 0,
+        }
         self._robotiq_target = 0
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -291,6 +307,11 @@ class FakeUrController:
             self.runtime_state = RUNTIME_STOPPED
             self.servo_target = None
 
+    def set_speed_scaling(self, scaling: float) -> None:
+        """The controller's speed scaling (the safety system's, as in reduced mode), 0–1."""
+        with self.lock:
+            self.speed_scaling = float(scaling)
+
     @property
     def program_running(self) -> bool:
         """Whether the control script is playing."""
@@ -340,10 +361,13 @@ class FakeUrController:
             and self.runtime_state == RUNTIME_PLAYING
             and self.last_input_s is not None
             and now_s - self.last_input_s > 1.0 / self.watchdog_min_frequency_hz
+            and not self._input_waiting()
         ):
             self.watchdog_tripped = True  # URScript's rtde_set_watchdog(..., "stop"): the program stops
             self.runtime_state = RUNTIME_STOPPED
             self.servo_target = None
+        if self.runtime_state == RUNTIME_PLAYING:
+            self._script_loop(now_s)  # once per controller cycle, on the registers' newest values (sync())
         moving = self.servo_target is not None and self.runtime_state == RUNTIME_PLAYING
         if moving:
             limit = self.joint_speed_rad_s * self.speed_scaling * self.target_speed_fraction * dt_s
@@ -354,6 +378,15 @@ class FakeUrController:
             self.qd = np.zeros(6)
         if self.runtime_state != RUNTIME_PLAYING:
             self.out_int[0] = 0
+
+    def _input_waiting(self) -> bool:
+        # A real controller never stalls; this process may (a loaded test machine): bytes the client sent
+        # that this process has not read yet are an input update all the same, not a silent client.
+        socks = [conn.sock for conn in self._connections if conn.started]
+        try:
+            return bool(socks and select.select(socks, [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
 
     def _output_values(self):
         status = ROBOT_STATUS_POWER_ON if self.robot_mode == ROBOT_MODE_RUNNING else 0
@@ -463,8 +496,9 @@ class FakeUrController:
             if "input_int_register_0" in values:
                 self.last_input_s = now_s  # what rtde_set_watchdog("input_int_register_0", ...) watches
                 self.input_updates += 1
-            if self.runtime_state == RUNTIME_PLAYING:
-                self._script_loop(now_s)
+                if values["input_int_register_0"] == CMD_SERVOJ:  # the client's servoJ, as it arrives
+                    d = self.in_double
+                    self.servoj_calls.append(ServoJCall(now_s, tuple(d[0:6]), d[6], d[7], d[8], d[9], d[10]))
 
     # --- the control script's main loop (rtde_control.script), played --------------------------
     def _script_loop(self, now_s: float) -> None:
@@ -484,8 +518,8 @@ class FakeUrController:
     def _run_command(self, cmd: int, now_s: float) -> None:
         d = self.in_double
         if cmd == CMD_SERVOJ:
-            self.servoj_calls.append(ServoJCall(now_s, tuple(d[0:6]), d[6], d[7], d[8], d[9], d[10]))
             self.servo_target = np.array(d[0:6])
+            self.servo_cycles += 1
             return
         if cmd in REAL_TIME_COMMANDS:
             return

@@ -24,6 +24,7 @@ from dualtwin.link.netem import LinkImpairment, NetemConfig, NetworkEmulator
 from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpTransport
 from dualtwin.perception.live_process import PerceptionOptions, PerceptionProcess
+from dualtwin.robot.rtde import RtdeUR, RtdeURConfig
 from dualtwin.robot.shm_driver import ShmRobotDriver
 from dualtwin.robot.sim_process import PhysicalTruth
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
@@ -223,8 +224,9 @@ def run_remote(
     perception: PerceptionOptions | None = None,
     physical: PhysicalVariant | None = None,
     robot_process: str | None = None,
+    real_robot: RtdeURConfig | None = None,
 ) -> RemoteReport:
-    """Run the remote side with the simulated UR3 until duration_s passes or stop is set.
+    """Run the remote side with the simulated UR3 (or `real_robot`) until duration_s passes or stop is set.
 
     With `perception`, the foreign-object pipeline runs in its own process (perception/live_process.py)
     on the simulated D415 of the robot's world: each tick publishes the measured joints to it and applies
@@ -238,7 +240,15 @@ def run_remote(
     robot process's (RobotProcessConfig), so `physical` must be None. The report then has no ground truth
     (the robot process's owner has it: `with_physical_truth`). Perception needs the robot's world in this
     process for now: with robot_process it is a ConfigError.
+
+    With `real_robot`, the robot is a real UR through ur_rtde (robot/rtde.py `RtdeUR`), served at its
+    controller's rate; robot_config and physical (the simulated world's) do not apply, and the report has
+    no ground truth.
     """
+    if real_robot is not None:
+        return _run_remote_on_rtde(
+            config, udp, link, security, duration_s, stop, ready, perception, real_robot
+        )
     if robot_process is not None:
         return _run_remote_on_robot_process(
             config, udp, link, security, duration_s, stop, ready, perception, physical, robot_process
@@ -301,6 +311,38 @@ def _run_remote_on_robot_process(
         report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None)
         if not side.faulted:  # a fault stopped it already (or its driver failed: the watchdog is left)
             robot.stop()  # a run that ends well leaves the arm stopped on purpose, not to its watchdog
+        return report
+
+
+def _run_remote_on_rtde(
+    config: RemoteConfig,
+    udp: UdpConfig,
+    link: LinkOptions,
+    security: LinkSecurity,
+    duration_s: float,
+    stop,
+    ready: Callable[[tuple[str, int]], None] | None,
+    perception: PerceptionOptions | None,
+    real_robot: RtdeURConfig,
+) -> RemoteReport:
+    """run_remote on a real UR: connected first, so that the servo loop runs at its controller's rate."""
+    if perception is not None:
+        raise ConfigError(
+            "foreign-object perception beside a real UR needs its real camera, which is not wired into the "
+            "remote side yet: run with --camera none"
+        )
+    with contextlib.ExitStack() as resources:
+        transport = resources.enter_context(open_transport(udp, link, security))
+        robot = resources.enter_context(RtdeUR(real_robot))  # this thread, the servo loop's, connects it
+        rate_hz = robot.servo_rate_hz
+        # The state rate must divide the servo rate: the nearest divisor of a CB3's 125 Hz to 100 Hz is 125.
+        state_rate_hz = rate_hz / max(1, round(rate_hz / config.state_rate_hz))
+        config = dataclasses.replace(config, servo_rate_hz=rate_hz, state_rate_hz=state_rate_hz)
+        side = RemoteSide(config, transport, robot)
+        side.start()
+        report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None)
+        if not side.faulted:
+            robot.stop()  # a run that ends well leaves the arm stopped on purpose (close() stops the script)
         return report
 
 

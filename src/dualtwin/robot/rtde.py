@@ -1,0 +1,466 @@
+"""RtdeUR: the RobotDriver of a real UR arm, through ur_rtde (SDU Robotics; pip extra `ur`).
+
+ur_rtde uploads its control script to the controller and then speaks to it over RTDE (port 30004): a
+receive interface reads the robot's state at the controller's rate, a control interface writes commands
+into the script's input registers. On top of it, this driver:
+
+- streams `servoJ` with the given lookahead and gain (UR's servoj ranges: lookahead 0.03–0.2 s, gain
+  100–2000) at the controller's rate: 500 Hz on an e-Series, 125 Hz on a CB3 (PolyScope 5 and 3, read from
+  the dashboard server at connect); the remote side's servo loop runs at `servo_rate_hz`;
+- respects the controller's speed scaling (the pendant's slider times the safety system's scaling, with
+  ur_rtde's ramp after a pause): each target moves at most scaling × the joint speed limit × dt from the
+  last one, so a slowed controller is never asked to catch up (0: the arm holds);
+- sets the controller-side watchdog (`setWatchdog(min_frequency)`: URScript's
+  `rtde_set_watchdog("input_int_register_0", f, "stop")`), so the program and the arm stop when no input
+  update arrives for 1/f s: this process hung, died, or lost the network. It is armed by the first
+  servo(), not at connect: the remote side builds its twin and RMPflow between the two (seconds, longer
+  than 1/f), and until a target is streamed the arm stands still anyway. Each servoJ writes that register,
+  so each tick's servoJ is the tick's kick; `kick_watchdog()` is for ticks that send none. A separate
+  kick after a servoJ would be wrong: it writes command 0 into the same register before the script's next
+  cycle reads it, and that cycle's target is lost;
+- sets the TCP (the pen tip) and the payload (gripper and pen) from the twin's model;
+- asks for SCHED_FIFO for the servo thread (the one that connects) where the OS grants it
+  (runtime/realtime.py), and passes the priority to ur_rtde, which gives it to its own threads on a
+  real-time kernel; `close()` gives the thread its old policy back;
+- on `stop()` calls servoStop; on `close()` stopScript;
+- raises a DeviceError on a protective or emergency stop, from any servo() or read_joints(): the remote
+  side takes a driver error as a fatal fault (it stops and tells the operator side, whose run ends with
+  the fault). Recovering is an explicit operator action: inspect the cause, then clear it on the pendant
+  or with `unlock_protective_stop()`, and start again;
+- drives the Robotiq gripper through its URCap's socket (robot/robotiq.py), or, with `gripper="none"`,
+  says at connect that gripper commands are not supported and ignores them.
+
+ur_rtde is imported inside connect(), so `import dualtwin` needs none of it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import re
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Literal, Self
+
+import numpy as np
+
+from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.robot.driver import (
+    ARM_DOF,
+    GRIPPER_MAX,
+    JointState,
+    validate_gripper_command,
+    validate_servo_target,
+)
+from dualtwin.robot.robotiq import RobotiqSocketConfig, RobotiqSocketGripper
+from dualtwin.runtime.clock import REAL_CLOCK, Clock
+from dualtwin.runtime.realtime import SchedulingGrant, request_fifo_priority, restore_scheduling
+from dualtwin.twin.gripper import GRIPPER_MASS_KG, PEN_MASS_KG, PEN_TIP_M
+from dualtwin.twin.ur3 import UR3_JOINT_SPEED_RAD_S
+
+logger = logging.getLogger(__name__)
+
+# UR servoj ranges (URScript manual; shared/notes/hardware-facts.md), as ur_rtde checks them.
+LOOKAHEAD_RANGE_S = (0.03, 0.2)
+GAIN_RANGE = (100.0, 2000.0)
+SCRIPT_START_TIMEOUT_S = 5.0  # ur_rtde's own wait for its script to play
+E_SERIES_RATE_HZ = 500.0
+CB3_RATE_HZ = 125.0
+# servoj's speed and acceleration "are not used in current version" (URScript manual, servoj); ur_rtde still
+# checks them against its joint ranges, so these are values inside them, ur_rtde's examples' own.
+SERVOJ_SPEED_RAD_S = 0.5
+SERVOJ_ACCELERATION_RAD_S2 = 0.5
+# The pen tip in the flange (tool0) frame: on the tool axis, PEN_TIP_M out (twin/gripper.py); the pen axis
+# is the flange's z, so no rotation.
+PEN_TCP_OFFSET = (0.0, 0.0, PEN_TIP_M, 0.0, 0.0, 0.0)
+# The 2F-85 and its pen: their mass (twin/gripper.py), and their centre of mass in the flange frame, which
+# the twin's model puts on the tool axis 73.4 mm out (tests/robot/test_rtde.py checks both against it).
+PEN_PAYLOAD_KG = GRIPPER_MASS_KG + PEN_MASS_KG
+PEN_PAYLOAD_COG_M = (0.0, 0.0, 0.0734)
+# What the receive interface reads: the joints, the scaling, and the safety and program state.
+RECEIVE_VARIABLES = (
+    "timestamp",
+    "actual_q",
+    "actual_qd",
+    "speed_scaling",
+    "target_speed_fraction",
+    "robot_mode",
+    "safety_mode",
+    "runtime_state",
+    "robot_status_bits",
+    "safety_status_bits",
+)
+UR_RTDE_MISSING = (
+    "ur_rtde is not installed: install the UR extra with `pip install 'dualtwin[ur]'` (it brings ur_rtde), "
+    "or run the remote side with the simulated UR3 (--robot sim)"
+)
+
+
+def _invalid(name: str, allowed: str, value: object) -> ConfigError:
+    return ConfigError(f"RtdeURConfig.{name} must be {allowed}, got {value!r}")
+
+
+def _check_range(name: str, value: float, low: float, high: float, unit: str, note: str = "") -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise _invalid(name, f"a number in [{low:g}, {high:g}]{unit}{note}", value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RtdeURConfig:
+    """How to reach and drive a real UR: its address, the servoj tuning, the watchdog, tool and gripper."""
+
+    host: str
+    # None: the controller's own rate (500 Hz e-Series, 125 Hz CB3), which is what the arm is served at.
+    servo_rate_hz: float | None = None
+    # The simulated UR3's tuning (robot/simulated_config.py: damping ratio 1), so the twins' figures hold.
+    lookahead_time_s: float = 0.05
+    gain: float = 1600.0
+    # 10 Hz: no input update for 0.1 s stops the program, the simulated UR3's watchdog_s (issue 9).
+    watchdog_min_frequency_hz: float = 10.0
+    stop_deceleration_m_s2: float = 10.0  # servoStop's tool deceleration (ur_rtde's default)
+    joint_speed_limit_rad_s: tuple[float, ...] = UR3_JOINT_SPEED_RAD_S  # scaled by the speed scaling
+    tcp_offset: tuple[float, ...] = PEN_TCP_OFFSET  # x, y, z (m), rotation vector (rad) in the flange frame
+    payload_kg: float = PEN_PAYLOAD_KG
+    payload_cog_m: tuple[float, ...] = PEN_PAYLOAD_COG_M
+    gripper: Literal["robotiq", "none"] = "robotiq"
+    gripper_speed: int = 255
+    gripper_force: int = 100
+    # Held while the gripper is "none": the position the twins are given (a pen held in closed jaws).
+    fixed_gripper: float = GRIPPER_MAX
+    realtime_priority: int | None = 80  # SCHED_FIFO for the servo thread where granted; None: do not ask
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.host, str) or not self.host.strip():
+            raise _invalid("host", "the robot's address (a host name or IP)", self.host)
+        if self.servo_rate_hz is not None and self.servo_rate_hz not in (CB3_RATE_HZ, E_SERIES_RATE_HZ):
+            raise _invalid(
+                "servo_rate_hz", "None (the controller's), 125 (CB3) or 500 (e-Series)", self.servo_rate_hz
+            )
+        _check_range("lookahead_time_s", self.lookahead_time_s, *LOOKAHEAD_RANGE_S, " s", " (UR servoj)")
+        _check_range("gain", self.gain, *GAIN_RANGE, "", " (UR servoj)")
+        _check_range("watchdog_min_frequency_hz", self.watchdog_min_frequency_hz, 1.0, 125.0, " Hz")
+        _check_range("stop_deceleration_m_s2", self.stop_deceleration_m_s2, 0.5, 40.0, " m/s²")
+        speeds = self.joint_speed_limit_rad_s
+        if len(speeds) != ARM_DOF or not all(
+            math.isfinite(v) and 0 < v <= r for v, r in zip(speeds, UR3_JOINT_SPEED_RAD_S, strict=False)
+        ):
+            rated = tuple(round(r, 3) for r in UR3_JOINT_SPEED_RAD_S)
+            raise _invalid("joint_speed_limit_rad_s", f"{ARM_DOF} positive numbers within {rated}", speeds)
+        tcp = self.tcp_offset
+        if len(tcp) != 6 or not all(math.isfinite(v) for v in tcp) or max(abs(v) for v in tcp[:3]) > 0.5:
+            raise _invalid("tcp_offset", "6 finite numbers (x, y, z within 0.5 m; a rotation vector)", tcp)
+        _check_range("payload_kg", self.payload_kg, 0.0, 3.0, " kg", " (the UR3's payload)")
+        cog = self.payload_cog_m
+        if len(cog) != 3 or not all(math.isfinite(v) and abs(v) <= 0.5 for v in cog):
+            raise _invalid("payload_cog_m", "3 numbers within 0.5 m of the flange", cog)
+        if self.gripper not in ("robotiq", "none"):
+            raise _invalid("gripper", "'robotiq' (its URCap's socket) or 'none'", self.gripper)
+        validate_gripper_command(self.fixed_gripper)
+        if self.realtime_priority is not None:
+            _check_range("realtime_priority", self.realtime_priority, 1, 99, "", " (SCHED_FIFO), or None")
+        for name in ("gripper_speed", "gripper_force"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
+                raise _invalid(name, "an integer in [0, 255] (Robotiq's scale)", value)
+
+    def gripper_config(self) -> RobotiqSocketConfig:
+        """The Robotiq socket's config for this robot."""
+        return RobotiqSocketConfig(host=self.host, speed=self.gripper_speed, force=self.gripper_force)
+
+
+def controller_rate_hz(polyscope_version: str) -> float:
+    """Return the controller's servo rate from its PolyScope version: 500 Hz for 5.x, 125 Hz for 3.x."""
+    match = re.search(r"(\d+)\.(\d+)", polyscope_version)
+    if match is None:
+        raise DeviceError(f"the UR dashboard server gave no PolyScope version: {polyscope_version!r}")
+    return E_SERIES_RATE_HZ if int(match.group(1)) >= 5 else CB3_RATE_HZ
+
+
+class RtdeUR:
+    """A real UR through ur_rtde, as a RobotDriver (module doc)."""
+
+    def __init__(self, config: RtdeURConfig, clock: Clock = REAL_CLOCK) -> None:
+        self.config = config
+        self._clock = clock  # what the recovery's wait for the script sleeps on
+        self._control = None
+        self._receive = None
+        self._dashboard = None
+        self._gripper: RobotiqSocketGripper | None = None
+        self._grant: SchedulingGrant | None = None
+        self._watchdog_armed = False
+        self._q_command = np.zeros(ARM_DOF)
+        self._step_limit = np.zeros(ARM_DOF)
+        self._speed_limit = np.array(config.joint_speed_limit_rad_s, dtype=float)
+        self.servo_rate_hz = config.servo_rate_hz or E_SERIES_RATE_HZ
+        self.polyscope_version = ""
+        self.speed_scaling = 1.0  # the newest combined speed scaling servo() read
+        self.scaled_ticks = 0  # servo() calls whose target the speed scaling held back
+        self.gripper_commands_ignored = 0
+
+    @property
+    def realtime_granted(self) -> bool:
+        """Whether the servo thread got SCHED_FIFO at connect."""
+        return self._grant is not None and self._grant.granted
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Reach the controller, upload ur_rtde's script, set watchdog, TCP and payload; the arm holds."""
+        if self._control is not None:
+            return
+        try:
+            import dashboard_client
+            import rtde_control
+            import rtde_receive
+        except ImportError as exc:
+            raise DeviceError(UR_RTDE_MISSING) from exc
+        c = self.config
+        host = c.host
+        rt_priority = c.realtime_priority or 0
+        try:
+            try:
+                self._dashboard = dashboard_client.DashboardClient(host)
+                self._dashboard.connect()
+                self.polyscope_version = self._dashboard.polyscopeVersion()
+            except RuntimeError as exc:
+                raise DeviceError(
+                    f"no UR dashboard server answers on {host}:29999 ({exc}): check the address, that the "
+                    "robot is on, and that this machine reaches it"
+                ) from exc
+            rate_hz = controller_rate_hz(self.polyscope_version)
+            self.servo_rate_hz = c.servo_rate_hz or rate_hz
+            try:
+                self._receive = rtde_receive.RTDEReceiveInterface(
+                    host, self.servo_rate_hz, list(RECEIVE_VARIABLES), False, False, rt_priority
+                )
+                self._check_safety()
+                flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
+                self._control = rtde_control.RTDEControlInterface(
+                    host, self.servo_rate_hz, flags, 50002, rt_priority
+                )
+            except RuntimeError as exc:  # ur_rtde's std::runtime_error and std::logic_error
+                raise DeviceError(
+                    f"ur_rtde could not take control of the UR at {host} ({exc}): put the robot in remote "
+                    "control (e-Series), power it on and release the brakes, and free the RTDE input "
+                    "registers (EtherNet/IP, PROFINET, MODBUS)"
+                ) from exc
+            control = self._control
+            self._watchdog_armed = False
+            for what, done in (
+                ("set the TCP", lambda: control.setTcp(list(c.tcp_offset))),
+                ("set the payload", lambda: control.setPayload(c.payload_kg, list(c.payload_cog_m))),
+            ):
+                if not done():
+                    raise DeviceError(f"the UR at {host} did not {what}: {self._program_state()}")
+            if c.gripper == "robotiq":
+                self._gripper = RobotiqSocketGripper(c.gripper_config())
+                self._gripper.connect()
+            else:
+                logger.warning(
+                    "the UR at %s runs with no gripper interface: gripper commands are not supported and are "
+                    "ignored (the jaws stay as they are; the twins are told %g)",
+                    host,
+                    c.fixed_gripper,
+                )
+            self._q_command[:] = self._receive.getActualQ()
+            # Asked for last: threads inherit their creator's policy, and ur_rtde's own (which wait in busy
+            # loops) take the priority from ur_rtde itself, on a real-time kernel only.
+            if c.realtime_priority is not None:
+                self._grant = request_fifo_priority(c.realtime_priority)
+                if not self._grant.granted:
+                    logger.warning("no real-time priority for the servo thread: %s", self._grant.reason)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Stop ur_rtde's script (the arm stops), disconnect everything; idempotent."""
+        control, receive, dashboard, gripper = self._control, self._receive, self._dashboard, self._gripper
+        self._control = self._receive = self._dashboard = self._gripper = None
+        if gripper is not None:
+            gripper.close()
+        if control is not None:
+            with contextlib.suppress(RuntimeError):
+                control.stopScript()
+            with contextlib.suppress(RuntimeError):
+                control.disconnect()
+        if receive is not None:
+            with contextlib.suppress(RuntimeError):
+                receive.disconnect()
+        if dashboard is not None:
+            with contextlib.suppress(RuntimeError):
+                dashboard.disconnect()
+        if self._grant is not None:
+            restore_scheduling(self._grant)
+            self._grant = None
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, traceback: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # --- RobotDriver -----------------------------------------------------------------------------
+    def read_joints(self) -> JointState:
+        """Return the measured joints; DeviceError on a protective or emergency stop or a lost connection."""
+        receive = self._require()[1]
+        self._check_safety()
+        gripper = self._gripper.position if self._gripper is not None else self.config.fixed_gripper
+        return JointState(
+            position_rad=np.array(receive.getActualQ()),
+            velocity_rad_s=np.array(receive.getActualQd()),
+            gripper=gripper,
+            timestamp_s=receive.getTimestamp(),
+        )
+
+    def servo(self, q_target_rad: np.ndarray, dt_s: float) -> None:
+        """Stream q_target_rad (6,) for dt_s with servoJ, held back to the controller's speed scaling."""
+        control, receive = self._require()
+        q = validate_servo_target(q_target_rad, dt_s)
+        self._check_safety()
+        if not self._watchdog_armed:
+            self._arm_watchdog(control)
+        scaling = min(1.0, max(0.0, receive.getSpeedScalingCombined()))
+        self.speed_scaling = scaling
+        step = q - self._q_command
+        np.multiply(self._speed_limit, scaling * dt_s, out=self._step_limit)
+        if np.any(np.abs(step) > self._step_limit):
+            self.scaled_ticks += 1
+            np.clip(step, -self._step_limit, self._step_limit, out=step)
+        self._q_command += step
+        c = self.config
+        sent = control.servoJ(
+            self._q_command.tolist(),
+            SERVOJ_SPEED_RAD_S,
+            SERVOJ_ACCELERATION_RAD_S2,
+            float(dt_s),
+            c.lookahead_time_s,
+            c.gain,
+        )
+        if not sent:
+            self._check_safety()
+            raise DeviceError(f"the UR at {c.host} refused servoJ: {self._program_state()}")
+
+    def command_gripper(self, value: float) -> None:
+        """Command the gripper, 0 (open) – 255 (closed): its worker sends it; ignored with gripper none."""
+        position = round(validate_gripper_command(value))
+        self._require()
+        if self._gripper is None:
+            self.gripper_commands_ignored += 1
+            return
+        self._gripper.command(position)
+
+    def stop(self) -> None:
+        """servoStop: the arm decelerates and holds (ur_rtde waits for the script's stopl to finish)."""
+        control, receive = self._require()
+        if receive.isProtectiveStopped() or receive.isEmergencyStopped() or not control.isProgramRunning():
+            return  # the controller stopped the arm already (a safety stop, or the program's end)
+        if not control.servoStop(self.config.stop_deceleration_m_s2):
+            self._check_safety()
+            raise DeviceError(f"the UR at {self.config.host} did not servoStop: {self._program_state()}")
+        self._q_command[:] = receive.getActualQ()
+
+    # --- what the controller reports, and the operator's recovery ----------------------------------
+    def kick_watchdog(self) -> None:
+        """Feed the controller's watchdog on a tick that sends no servoJ (a servoJ feeds it itself)."""
+        control, _ = self._require()
+        if not control.kickWatchdog():
+            raise DeviceError(
+                f"the UR at {self.config.host} refused the watchdog kick: {self._program_state()}"
+            )
+
+    @property
+    def watchdog_armed(self) -> bool:
+        """Whether the controller's watchdog is set (by the first servo() since connect or a recovery)."""
+        return self._watchdog_armed
+
+    @property
+    def program_running(self) -> bool:
+        """Whether ur_rtde's control script runs on the controller (False after the watchdog stopped it)."""
+        control, _ = self._require()
+        return bool(control.isProgramRunning())
+
+    def unlock_protective_stop(self) -> None:
+        """The operator's recovery after inspecting a protective stop: unlock it, restart the script.
+
+        The controller refuses within 5 s of the stop (a DeviceError with its answer). The arm holds; the
+        remote side must be started again, since it faulted.
+        """
+        control, receive = self._require()
+        assert self._dashboard is not None
+        if receive.isProtectiveStopped():
+            try:
+                self._dashboard.unlockProtectiveStop()  # raises unless "Protective stop releasing"
+            except RuntimeError as exc:
+                raise DeviceError(
+                    f"the UR at {self.config.host} did not unlock its protective stop: {exc}"
+                ) from exc
+        self._dashboard.closeSafetyPopup()
+        if not control.isProgramRunning():
+            if not control.reuploadScript():
+                raise DeviceError(f"the UR at {self.config.host} did not restart ur_rtde's script")
+            deadline_s = self._clock.now() + SCRIPT_START_TIMEOUT_S
+            while not control.isProgramRunning():  # reuploadScript does not wait for it to play
+                if self._clock.now() > deadline_s:
+                    raise DeviceError(
+                        f"ur_rtde's script did not start on the UR at {self.config.host} within "
+                        f"{SCRIPT_START_TIMEOUT_S:g} s: {self._program_state()}"
+                    )
+                self._clock.sleep(0.01)
+        c = self.config
+        self._watchdog_armed = False  # the new script's: armed again by the next servo()
+        for done in (
+            lambda: control.setTcp(list(c.tcp_offset)),
+            lambda: control.setPayload(c.payload_kg, list(c.payload_cog_m)),
+        ):
+            if not done():
+                raise DeviceError(f"the UR at {c.host} did not take its setup again: {self._program_state()}")
+        self._q_command[:] = receive.getActualQ()
+
+    # --- internals -------------------------------------------------------------------------------
+    def _require(self):
+        if self._control is None or self._receive is None:
+            raise DeviceError("RtdeUR is not connected: call connect() first, or use it in a `with` block.")
+        return self._control, self._receive
+
+    def _arm_watchdog(self, control) -> None:
+        if not control.setWatchdog(self.config.watchdog_min_frequency_hz):
+            self._check_safety()
+            raise DeviceError(
+                f"the UR at {self.config.host} did not set its watchdog: {self._program_state()}"
+            )
+        self._watchdog_armed = True
+
+    def _check_safety(self) -> None:
+        receive = self._receive
+        assert receive is not None
+        if not receive.isConnected():
+            raise DeviceError(
+                f"lost the RTDE connection to the UR at {self.config.host}: the controller's watchdog stops "
+                "the arm; check the network, then start again"
+            )
+        if receive.isEmergencyStopped():
+            raise DeviceError(
+                f"emergency stop on the UR at {self.config.host}: the arm is stopped. Find the cause, "
+                "release the emergency stop, power on and release the brakes on the pendant, then start again"
+            )
+        if receive.isProtectiveStopped():
+            raise DeviceError(
+                f"protective stop on the UR at {self.config.host} (a collision or a safety limit): the arm "
+                "is stopped. Inspect the cause, then clear it on the pendant (or RtdeUR."
+                "unlock_protective_stop()) and start again"
+            )
+
+    def _program_state(self) -> str:
+        receive = self._receive
+        if receive is None:
+            return "not connected"
+        running = self._control is not None and self._control.isProgramRunning()
+        script = "running" if running else "not running (the watchdog or the pendant stopped it)"
+        return (
+            f"control script {script}, robot mode {receive.getRobotMode()}, "
+            f"safety mode {receive.getSafetyMode()}"
+        )

@@ -1,0 +1,73 @@
+"""`dualtwin remote --robot ur:HOST`: the remote side on RtdeUR, against the loopback fake UR controller.
+
+The run is the real CLI command in this process (the fake is in its own, tests/fakes/ur_controller.py):
+it serves at the controller's rate, stops the arm with servoStop at the end and the script on close.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import pytest
+from typer.testing import CliRunner
+
+from dualtwin.cli import app
+
+pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'dualtwin[ur]')")
+
+from fakes.ur_controller import (  # noqa: E402  (after the skip)
+    CMD_SERVO_STOP,
+    CMD_SET_WATCHDOG,
+    CMD_STOP_SCRIPT,
+    FakeUrControllerProcess,
+    free_loopback_host,
+)
+
+runner = CliRunner()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.parametrize(("series", "rate_hz"), [("e", 500.0), ("cb3", 125.0)])
+def test_remote_robot_ur_serves_the_real_driver_at_the_controllers_rate(tmp_path, series, rate_hz):
+    out = tmp_path / "remote.json"
+    with FakeUrControllerProcess(free_loopback_host(), series=series) as fake:
+        result = runner.invoke(
+            app,
+            [
+                "remote",
+                "--robot",
+                f"ur:{fake.host}",
+                "--listen",
+                f"127.0.0.1:{free_udp_port()}",
+                "--duration",
+                "0.5",
+                "--json",
+                str(out),
+                "--insecure",
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        assert json.loads(out.read_text())["servo_rate_hz"] > 0
+        assert fake.call("command_types")[-3:] == [CMD_SET_WATCHDOG, CMD_SERVO_STOP, CMD_STOP_SCRIPT]
+        # No operator came: the arm was held where it stood, streamed every tick at the controller's period
+        # (its servo loop runs at the controller's rate), and the watchdog never tripped.
+        calls = fake.get("servoj_calls")
+        assert calls and all(call.time_s == pytest.approx(1.0 / rate_hz) for call in calls)
+        assert not fake.get("watchdog_tripped")
+
+
+def test_remote_robot_option_says_what_it_takes():
+    result = runner.invoke(app, ["remote", "--help"])
+    assert "--robot" in result.output and "ur:HOST" in result.output
+    result = runner.invoke(app, ["remote", "--robot", "kuka:10.0.0.2"])
+    assert result.exit_code == 2 and "sim or ur:HOST" in result.output
+    result = runner.invoke(app, ["remote", "--robot", "ur:10.0.0.2,gripper=2f140"])
+    assert result.exit_code == 2 and "gripper=robotiq|none" in result.output
+    result = runner.invoke(app, ["remote", "--robot", "ur:10.0.0.2", "--camera", "sim"])
+    assert result.exit_code == 2 and "--camera none" in result.output
