@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.link.messages import RobotState, decode
 from dualtwin.link.netem import loopback_pair
 from dualtwin.robot.driver import RobotDriver
 from dualtwin.robot.rtde import (
@@ -35,10 +36,8 @@ from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.twin.scene import build_scene
 from dualtwin.twin.scene_config import SceneConfig
-
-pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'dualtwin[ur]')")
-
-from fakes.ur_controller import (  # noqa: E402  (after the skip: it needs nothing of ur_rtde, the tests do)
+from fakes.clock_peer import sync_clocks
+from fakes.ur_controller import (
     CMD_SERVO_STOP,
     CMD_SET_PAYLOAD,
     CMD_SET_TCP,
@@ -48,12 +47,16 @@ from fakes.ur_controller import (  # noqa: E402  (after the skip: it needs nothi
     free_loopback_host,
 )
 
+NO_UR_RTDE = "ur_rtde is not installed (pip install 'dualtwin[ur]')"
+
+
 HOME_Q = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)
 
 
 @pytest.fixture
 def controller(request):
     """A fake e-Series controller (or the series the test's `series` parameter names) with a gripper."""
+    pytest.importorskip("rtde_control", reason=NO_UR_RTDE)
     kwargs = getattr(request, "param", {})
     with FakeUrControllerProcess(free_loopback_host(), initial_q_rad=HOME_Q, **kwargs) as fake:
         yield fake
@@ -136,6 +139,7 @@ def test_missing_ur_rtde_is_a_device_error_naming_the_extra(monkeypatch):
 
 
 def test_no_controller_at_the_address_is_a_device_error():
+    pytest.importorskip("rtde_control", reason=NO_UR_RTDE)
     host = free_loopback_host()  # nothing listens there
     with pytest.raises(DeviceError, match="dashboard"):
         RtdeUR(RtdeURConfig(host=host, realtime_priority=None)).connect()
@@ -295,8 +299,7 @@ def test_a_protective_stop_is_a_device_error_and_recovery_is_the_operators(contr
         assert wait_for(lambda: robot._receive.isProtectiveStopped())
         with pytest.raises(DeviceError, match="protective stop .* clear it on the pendant"):
             robot.servo(np.array(HOME_Q), 0.002)
-        with pytest.raises(DeviceError, match="protective stop"):
-            robot.read_joints()
+        np.testing.assert_allclose(robot.read_joints().position_rad, HOME_Q)  # still measured
         robot.stop()  # the controller stopped the arm: nothing to do, no error
         with pytest.raises(DeviceError, match="protective stop"):  # it does not clear by itself
             robot.servo(np.array(HOME_Q), 0.002)
@@ -321,14 +324,18 @@ def test_a_protective_stop_faults_the_remote_side_and_tells_the_operator(control
     side = RemoteSide(RemoteConfig(), remote_end, robot, clock=SimulatedClock(10.0))
     side.start()
     try:
-        for _ in range(5):
-            side.tick()
+        sync_clocks(operator_end, side.clock, side.tick)  # an operator is there: the remote answers it
         assert not side.faulted
         controller.call("protective_stop")
         assert wait_for(lambda: robot._receive.isProtectiveStopped())
         side.tick()
         assert side.faulted and "protective stop" in side.stats.fault
-        assert side.stats.hold_reason == "fault"  # the RobotState fault bit the operator side stops on
+        states = []
+        while (data := operator_end.recv(0.0)) is not None:
+            message = decode(data)
+            if isinstance(message, RobotState):
+                states.append(message)
+        assert states and states[-1].fault  # the bit the operator side stops on (OperatorStats.remote_fault)
     finally:
         robot.close()
         operator_end.close()
@@ -382,6 +389,7 @@ def test_realtime_priority_is_asked_for_and_given_back(controller):
 @pytest.mark.hardware
 def test_a_real_ur_holds_where_it_is_while_streamed_its_own_position():
     """Needs DUALTWIN_UR_HOST (a UR3 in remote control, nothing near it); the arm must not move."""
+    pytest.importorskip("rtde_control", reason=NO_UR_RTDE)
     host = os.environ.get("DUALTWIN_UR_HOST")
     if not host:
         pytest.skip("set DUALTWIN_UR_HOST to the robot's address")

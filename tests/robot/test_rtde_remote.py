@@ -13,10 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dualtwin.cli import app
-
-pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'dualtwin[ur]')")
-
-from fakes.ur_controller import (  # noqa: E402  (after the skip)
+from fakes.ur_controller import (
     CMD_SERVO_STOP,
     CMD_SET_WATCHDOG,
     CMD_STOP_SCRIPT,
@@ -35,6 +32,7 @@ def free_udp_port() -> int:
 
 @pytest.mark.parametrize(("series", "rate_hz"), [("e", 500.0), ("cb3", 125.0)])
 def test_remote_robot_ur_serves_the_real_driver_at_the_controllers_rate(tmp_path, series, rate_hz):
+    pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'dualtwin[ur]')")
     out = tmp_path / "remote.json"
     with FakeUrControllerProcess(free_loopback_host(), series=series) as fake:
         result = runner.invoke(

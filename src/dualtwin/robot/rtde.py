@@ -23,10 +23,12 @@ into the script's input registers. On top of it, this driver:
   (runtime/realtime.py), and passes the priority to ur_rtde, which gives it to its own threads on a
   real-time kernel; `close()` gives the thread its old policy back;
 - on `stop()` calls servoStop; on `close()` stopScript;
-- raises a DeviceError on a protective or emergency stop, from any servo() or read_joints(): the remote
-  side takes a driver error as a fatal fault (it stops and tells the operator side, whose run ends with
-  the fault). Recovering is an explicit operator action: inspect the cause, then clear it on the pendant
-  or with `unlock_protective_stop()`, and start again;
+- raises a DeviceError on a protective or emergency stop from servo(), which the remote side calls every
+  tick (holding too): it takes a driver error as a fatal fault, stops, and sends the operator side a
+  state with the fault bit, read with read_joints(), which therefore still answers in a safety stop (the
+  joints are still measured); the operator's run then ends with the fault. Recovering is an explicit
+  operator action: inspect the cause, then clear it on the pendant or with `unlock_protective_stop()`,
+  and start again;
 - drives the Robotiq gripper through its URCap's socket (robot/robotiq.py), or, with `gripper="none"`,
   says at connect that gripper commands are not supported and ignores them.
 
@@ -281,7 +283,8 @@ class RtdeUR:
             gripper.close()
         if control is not None:
             with contextlib.suppress(RuntimeError):
-                control.stopScript()
+                if control.isProgramRunning():  # else the watchdog or the pendant stopped it already
+                    control.stopScript()
             with contextlib.suppress(RuntimeError):
                 control.disconnect()
         if receive is not None:
@@ -305,9 +308,10 @@ class RtdeUR:
 
     # --- RobotDriver -----------------------------------------------------------------------------
     def read_joints(self) -> JointState:
-        """Return the measured joints; DeviceError on a protective or emergency stop or a lost connection."""
+        """Return the measured joints (in a safety stop too: they are still measured); DeviceError on a lost
+        connection."""
         receive = self._require()[1]
-        self._check_safety()
+        self._check_connection()
         gripper = self._gripper.position if self._gripper is not None else self.config.fixed_gripper
         return JointState(
             position_rad=np.array(receive.getActualQ()),
@@ -434,7 +438,7 @@ class RtdeUR:
             )
         self._watchdog_armed = True
 
-    def _check_safety(self) -> None:
+    def _check_connection(self) -> None:
         receive = self._receive
         assert receive is not None
         if not receive.isConnected():
@@ -442,6 +446,11 @@ class RtdeUR:
                 f"lost the RTDE connection to the UR at {self.config.host}: the controller's watchdog stops "
                 "the arm; check the network, then start again"
             )
+
+    def _check_safety(self) -> None:
+        self._check_connection()
+        receive = self._receive
+        assert receive is not None
         if receive.isEmergencyStopped():
             raise DeviceError(
                 f"emergency stop on the UR at {self.config.host}: the arm is stopped. Find the cause, "
