@@ -240,6 +240,7 @@ class FakeUrController:
         self._listeners: list[socket.socket] = []
         self._connections: list[_Connection] = []
         self._sockets: list[socket.socket] = []
+        self._robotiq_sockets: list[socket.socket] = []
 
     # --- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> FakeUrController:
@@ -306,6 +307,12 @@ class FakeUrController:
             self.robot_mode = ROBOT_MODE_POWER_OFF
             self.runtime_state = RUNTIME_STOPPED
             self.servo_target = None
+
+    def drop_gripper(self) -> None:
+        """The URCap's socket closes (the gripper's cable pulled, the URCap restarted)."""
+        for sock in self._robotiq_sockets:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
 
     def set_speed_scaling(self, scaling: float) -> None:
         """The controller's speed scaling (the safety system's, as in reduced mode), 0–1."""
@@ -599,6 +606,7 @@ class FakeUrController:
 
     # --- the Robotiq URCap's socket --------------------------------------------------------------
     def _serve_robotiq(self, sock: socket.socket) -> None:
+        self._robotiq_sockets.append(sock)
         with contextlib.suppress(OSError):
             for line in _lines(sock, self._stop):
                 with self.lock:
@@ -699,6 +707,11 @@ class FakeUrControllerProcess:
             if self._process.is_alive():
                 self._process.kill()
                 self._process.join()
+
+    def kill(self) -> None:
+        """SIGKILL the fake: the controller is gone (its sockets close with the process)."""
+        self._process.kill()
+        self._process.join()
 
     def call(self, name: str, *args):
         """Run the fake's method `name` in the child; return its result."""

@@ -289,6 +289,19 @@ def test_a_killed_remote_process_leaves_the_arm_to_the_controllers_watchdog(cont
         child.join()
 
 
+def test_a_lost_controller_is_a_device_error_and_close_still_returns(controller):
+    robot = RtdeUR(ur_config(controller))
+    robot.connect()
+    stream(robot, HOME_Q, 0.05)
+    controller.kill()
+    with pytest.raises(DeviceError, match="connection"):
+        for _ in range(1000):  # the first calls may still go out before ur_rtde notices
+            robot.servo(np.array(HOME_Q), 0.002)
+            robot.read_joints()
+            time.sleep(0.002)
+    robot.close()  # ur_rtde's disconnect would wait for ever on a dead controller: not called then
+
+
 # ---------------------------------------------------------------------------------- safety stops
 
 
@@ -355,6 +368,12 @@ def test_the_gripper_goes_through_the_robotiq_socket(controller):
         assert "SET POS 180 GTO 1" in controller.get("robotiq_lines")
         with pytest.raises(ConfigError):
             robot.command_gripper(300.0)
+        controller.call("drop_gripper")
+        with pytest.raises(DeviceError, match="Robotiq"):  # the worker's failure, at the next call
+            for _ in range(200):
+                robot.command_gripper(10.0)
+                robot.read_joints()
+                time.sleep(0.01)
 
 
 @pytest.mark.parametrize("controller", [{"robotiq": False}], indirect=True)

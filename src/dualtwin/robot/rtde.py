@@ -281,15 +281,19 @@ class RtdeUR:
         self._control = self._receive = self._dashboard = self._gripper = None
         if gripper is not None:
             gripper.close()
+        # ur_rtde's disconnect() waits for the controller's answer to its pause request: with the controller
+        # gone (the connection lost) it would wait for ever, so it is called only on a live connection.
         if control is not None:
             with contextlib.suppress(RuntimeError):
-                if control.isProgramRunning():  # else the watchdog or the pendant stopped it already
+                if control.isConnected() and control.isProgramRunning():  # else it stopped already
                     control.stopScript()
             with contextlib.suppress(RuntimeError):
-                control.disconnect()
+                if control.isConnected():
+                    control.disconnect()
         if receive is not None:
             with contextlib.suppress(RuntimeError):
-                receive.disconnect()
+                if receive.isConnected():
+                    receive.disconnect()
         if dashboard is not None:
             with contextlib.suppress(RuntimeError):
                 dashboard.disconnect()
@@ -327,7 +331,7 @@ class RtdeUR:
         self._check_safety()
         if not self._watchdog_armed:
             self._arm_watchdog(control)
-        scaling = min(1.0, max(0.0, receive.getSpeedScalingCombined()))
+        scaling = min(1.0, max(0.0, self._ur("read the speed scaling", receive.getSpeedScalingCombined)))
         self.speed_scaling = scaling
         step = q - self._q_command
         np.multiply(self._speed_limit, scaling * dt_s, out=self._step_limit)
@@ -336,7 +340,9 @@ class RtdeUR:
             np.clip(step, -self._step_limit, self._step_limit, out=step)
         self._q_command += step
         c = self.config
-        sent = control.servoJ(
+        sent = self._ur(
+            "servoJ",
+            control.servoJ,
             self._q_command.tolist(),
             SERVOJ_SPEED_RAD_S,
             SERVOJ_ACCELERATION_RAD_S2,
@@ -362,7 +368,7 @@ class RtdeUR:
         control, receive = self._require()
         if receive.isProtectiveStopped() or receive.isEmergencyStopped() or not control.isProgramRunning():
             return  # the controller stopped the arm already (a safety stop, or the program's end)
-        if not control.servoStop(self.config.stop_deceleration_m_s2):
+        if not self._ur("servoStop", control.servoStop, self.config.stop_deceleration_m_s2):
             self._check_safety()
             raise DeviceError(f"the UR at {self.config.host} did not servoStop: {self._program_state()}")
         self._q_command[:] = receive.getActualQ()
@@ -371,7 +377,7 @@ class RtdeUR:
     def kick_watchdog(self) -> None:
         """Feed the controller's watchdog on a tick that sends no servoJ (a servoJ feeds it itself)."""
         control, _ = self._require()
-        if not control.kickWatchdog():
+        if not self._ur("kick the watchdog", control.kickWatchdog):
             raise DeviceError(
                 f"the UR at {self.config.host} refused the watchdog kick: {self._program_state()}"
             )
@@ -431,12 +437,23 @@ class RtdeUR:
         return self._control, self._receive
 
     def _arm_watchdog(self, control) -> None:
-        if not control.setWatchdog(self.config.watchdog_min_frequency_hz):
+        if not self._ur("set the watchdog", control.setWatchdog, self.config.watchdog_min_frequency_hz):
             self._check_safety()
             raise DeviceError(
                 f"the UR at {self.config.host} did not set its watchdog: {self._program_state()}"
             )
         self._watchdog_armed = True
+
+    def _ur(self, what: str, call, *args):
+        # ur_rtde raises RuntimeError (std::runtime_error, std::logic_error) when it lost the controller and
+        # its own reconnection failed.
+        try:
+            return call(*args)
+        except RuntimeError as exc:
+            raise DeviceError(
+                f"ur_rtde could not {what} on the UR at {self.config.host} ({exc}): the connection is lost "
+                "and the controller's watchdog stops the arm; check the network, then start again"
+            ) from exc
 
     def _check_connection(self) -> None:
         receive = self._receive
