@@ -797,10 +797,14 @@ def remote(
     physical = _load_physical(scene)
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     real_robot = _robot_choice(robot)
-    if real_robot is not None and camera in ("auto", "sim"):
-        if camera == "sim":
-            raise ConfigError("--camera sim sees the simulated UR3's world, not a real UR: use --camera none")
-        camera = "none"
+    if real_robot is not None and camera != "none":
+        if camera in ("sim", "realsense"):
+            raise ConfigError(
+                f"--camera {camera} with --robot ur: the simulated camera sees the simulated UR3's world, "
+                "and the RealSense is not wired into perception yet (DT2's view must be rendered at its "
+                "calibrated pose and intrinsics). Use --camera none"
+            )
+        camera = "none"  # auto
     perception = _camera_perception(camera, scene_config, perception_rate_hz)
     remote_config = RemoteConfig(scene=scene_config, safety=_safety(scene, geofence))
     _print_safety(remote_config.safety)

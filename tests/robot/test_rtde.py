@@ -190,6 +190,12 @@ def test_servo_streams_servoj_with_the_configured_lookahead_and_gain_and_the_arm
         np.testing.assert_allclose(robot.read_joints().position_rad, controller.get("q"))
 
 
+@pytest.mark.parametrize("controller", [{"series": "cb3"}], indirect=True)
+def test_a_rate_faster_than_the_controllers_is_refused_at_connect(controller):
+    with pytest.raises(DeviceError, match="125 Hz"):
+        RtdeUR(ur_config(controller, servo_rate_hz=500.0)).connect()
+
+
 def test_servo_rejects_a_target_outside_the_joint_limits_before_sending(controller):
     with RtdeUR(ur_config(controller)) as robot:
         bad = np.array(HOME_Q)

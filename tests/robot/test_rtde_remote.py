@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import socket
+import sys
 
 import pytest
 from typer.testing import CliRunner
@@ -67,5 +68,13 @@ def test_remote_robot_option_says_what_it_takes():
     assert result.exit_code == 2 and "sim or ur:HOST" in result.output
     result = runner.invoke(app, ["remote", "--robot", "ur:10.0.0.2,gripper=2f140"])
     assert result.exit_code == 2 and "gripper=robotiq|none" in result.output
-    result = runner.invoke(app, ["remote", "--robot", "ur:10.0.0.2", "--camera", "sim"])
-    assert result.exit_code == 2 and "--camera none" in result.output
+    for camera in ("sim", "realsense"):
+        result = runner.invoke(app, ["remote", "--robot", "ur:10.0.0.2", "--camera", camera])
+        assert result.exit_code == 2 and "Use --camera none" in result.output
+
+
+def test_remote_robot_ur_without_ur_rtde_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rtde_control", None)  # `import rtde_control` now raises ImportError
+    args = ["remote", "--robot", "ur:10.0.0.2", "--listen", f"127.0.0.1:{free_udp_port()}", "--insecure"]
+    result = runner.invoke(app, [*args, "--duration", "1"])
+    assert result.exit_code == 2 and "pip install 'dualtwin[ur]'" in result.output

@@ -118,7 +118,7 @@ class RtdeURConfig:
     # The simulated UR3's tuning (robot/simulated_config.py: damping ratio 1), so the twins' figures hold.
     lookahead_time_s: float = 0.05
     gain: float = 1600.0
-    # 10 Hz: no input update for 0.1 s stops the program, the simulated UR3's watchdog_s (issue 9).
+    # 10 Hz: no input update for 0.1 s stops the program, as the simulated UR3's watchdog_s does.
     watchdog_min_frequency_hz: float = 10.0
     stop_deceleration_m_s2: float = 10.0  # servoStop's tool deceleration (ur_rtde's default)
     joint_speed_limit_rad_s: tuple[float, ...] = UR3_JOINT_SPEED_RAD_S  # scaled by the speed scaling
@@ -197,7 +197,7 @@ class RtdeUR:
         self.servo_rate_hz = config.servo_rate_hz or E_SERIES_RATE_HZ
         self.polyscope_version = ""
         self.speed_scaling = 1.0  # the newest combined speed scaling servo() read
-        self.scaled_ticks = 0  # servo() calls whose target the speed scaling held back
+        self.scaled_ticks = 0  # servo() calls whose step was held back to the scaled joint speed limit
         self.gripper_commands_ignored = 0
 
     @property
@@ -230,6 +230,11 @@ class RtdeUR:
                     "robot is on, and that this machine reaches it"
                 ) from exc
             rate_hz = controller_rate_hz(self.polyscope_version)
+            if c.servo_rate_hz is not None and c.servo_rate_hz > rate_hz:
+                raise DeviceError(
+                    f"the UR at {host} (PolyScope {self.polyscope_version}) runs at {rate_hz:g} Hz, slower "
+                    f"than servo_rate_hz {c.servo_rate_hz:g}: leave servo_rate_hz None (the controller's)"
+                )
             self.servo_rate_hz = c.servo_rate_hz or rate_hz
             try:
                 self._receive = rtde_receive.RTDEReceiveInterface(
