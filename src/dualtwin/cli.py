@@ -475,7 +475,7 @@ def _camera_perception(camera: str, scene_config, rate_hz: float):
 
 def _robot_choice(robot: str):
     """Return the RtdeURConfig for `remote --robot ur:HOST[,gripper=none]`, or None for `sim`."""
-    from dualtwin.robot.rtde import RtdeURConfig
+    from dualtwin.robot.rtde_config import RtdeURConfig
 
     if robot == "sim":
         return None

@@ -22,13 +22,13 @@ from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.link.messages import RobotState, decode
 from dualtwin.link.netem import loopback_pair
 from dualtwin.robot.driver import RobotDriver
-from dualtwin.robot.rtde import (
+from dualtwin.robot.rtde import RtdeUR
+from dualtwin.robot.rtde_config import (
     GAIN_RANGE,
     LOOKAHEAD_RANGE_S,
     PEN_PAYLOAD_COG_M,
     PEN_PAYLOAD_KG,
     PEN_TCP_OFFSET,
-    RtdeUR,
     RtdeURConfig,
 )
 from dualtwin.runtime.clock import SimulatedClock

@@ -24,7 +24,8 @@ from dualtwin.link.netem import LinkImpairment, NetemConfig, NetworkEmulator
 from dualtwin.link.transport import Transport
 from dualtwin.link.udp import UdpConfig, UdpTransport
 from dualtwin.perception.live_process import PerceptionOptions, PerceptionProcess
-from dualtwin.robot.rtde import RtdeUR, RtdeURConfig
+from dualtwin.robot.rtde import RtdeUR
+from dualtwin.robot.rtde_config import RtdeURConfig
 from dualtwin.robot.shm_driver import ShmRobotDriver
 from dualtwin.robot.sim_process import PhysicalTruth
 from dualtwin.robot.simulated import SimulatedUR3, SimulatedUR3Config
