@@ -564,6 +564,7 @@ class FakeUrController:
                         self.runtime_state = RUNTIME_PLAYING
                         self.executing = False
                         self.watchdog_tripped = False
+                        self.watchdog_min_frequency_hz = None  # a new program has no watchdog yet
                         self.out_int[0] = READY_FOR_COMMAND  # the script's signal_ready()
                 received = b""
 

@@ -45,14 +45,14 @@ def test_remote_robot_ur_serves_the_real_driver_at_the_controllers_rate(tmp_path
                 "--listen",
                 f"127.0.0.1:{free_udp_port()}",
                 "--duration",
-                "0.5",
+                "2",  # long enough that a loaded machine still runs ticks after the loop's set-up
                 "--json",
                 str(out),
                 "--insecure",
             ],
         )
         assert result.exit_code == 0, result.output
-        assert json.loads(out.read_text())["servo_rate_hz"] > 0
+        assert json.loads(out.read_text())["stats"]["ticks"] > 0, result.output
         assert fake.call("command_types")[-3:] == [CMD_SET_WATCHDOG, CMD_SERVO_STOP, CMD_STOP_SCRIPT]
         # No operator came: the arm was held where it stood, streamed every tick at the controller's period
         # (its servo loop runs at the controller's rate), and the watchdog never tripped.

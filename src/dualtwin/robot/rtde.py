@@ -58,7 +58,7 @@ from dualtwin.runtime.realtime import SchedulingGrant, request_fifo_priority, re
 
 logger = logging.getLogger(__name__)
 
-SCRIPT_START_TIMEOUT_S = 5.0  # ur_rtde's own wait for its script to play
+SCRIPT_START_TIMEOUT_S = 5.0  # ur_rtde's own wait for its script to play; the recovery's waits
 # servoj's speed and acceleration "are not used in current version" (URScript manual, servoj); ur_rtde still
 # checks them against its joint ranges, so these are values inside them, ur_rtde's examples' own.
 SERVOJ_SPEED_RAD_S = 0.5
@@ -317,17 +317,11 @@ class RtdeUR:
                     f"the UR at {self.config.host} did not unlock its protective stop: {exc}"
                 ) from exc
         self._dashboard.closeSafetyPopup()
+        self._wait_for("the protective stop to clear", lambda: not receive.isProtectiveStopped())
         if not control.isProgramRunning():
             if not control.reuploadScript():
                 raise DeviceError(f"the UR at {self.config.host} did not restart ur_rtde's script")
-            deadline_s = self._clock.now() + SCRIPT_START_TIMEOUT_S
-            while not control.isProgramRunning():  # reuploadScript does not wait for it to play
-                if self._clock.now() > deadline_s:
-                    raise DeviceError(
-                        f"ur_rtde's script did not start on the UR at {self.config.host} within "
-                        f"{SCRIPT_START_TIMEOUT_S:g} s: {self._program_state()}"
-                    )
-                self._clock.sleep(0.01)
+            self._wait_for("ur_rtde's script to start", control.isProgramRunning)  # reupload does not wait
         c = self.config
         self._watchdog_armed = False  # the new script's: armed again by the next servo()
         for done in (
@@ -339,6 +333,16 @@ class RtdeUR:
         self._q_command[:] = receive.getActualQ()
 
     # --- internals -------------------------------------------------------------------------------
+    def _wait_for(self, what: str, condition) -> None:
+        deadline_s = self._clock.now() + SCRIPT_START_TIMEOUT_S
+        while not condition():
+            if self._clock.now() > deadline_s:
+                raise DeviceError(
+                    f"waited {SCRIPT_START_TIMEOUT_S:g} s for {what} on the UR at {self.config.host}: "
+                    f"{self._program_state()}"
+                )
+            self._clock.sleep(0.01)
+
     def _require(self):
         if self._control is None or self._receive is None:
             raise DeviceError("RtdeUR is not connected: call connect() first, or use it in a `with` block.")
