@@ -300,7 +300,7 @@ def test_a_lost_controller_is_a_device_error_and_close_still_returns(controller)
     robot.connect()
     stream(robot, HOME_Q, 0.05)
     controller.kill()
-    with pytest.raises(DeviceError, match="connection"):
+    with pytest.raises(DeviceError, match="(?i)connection"):  # RTDE's, or the gripper's socket first
         for _ in range(1000):  # the first calls may still go out before ur_rtde notices
             robot.servo(np.array(HOME_Q), 0.002)
             robot.read_joints()
