@@ -89,6 +89,11 @@ def test_a_watchers_event_is_refused_and_its_widget_put_back(pages):
     assert watcher.deadman.value is False
     _fire(watcher.stop, WATCHER)
     assert channel.read_commands().stop_count == 1
+    watcher.show_preset("micro")  # loop 1 runs in micro
+    watcher.scaling._impl.value = "macro"  # the watcher picks macro ...
+    _fire(watcher.scaling, WATCHER)
+    assert channel.read_commands().scaling_preset is None  # ... refused
+    assert watcher.scaling.value == "micro"  # and the dropdown shows the preset in force again
 
 
 def test_take_control_after_release(pages):

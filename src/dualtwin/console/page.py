@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dualtwin.console.controls import AXES, SCALING_PRESETS, ConsoleControls
+from dualtwin.console.controls import SCALING_PRESETS, ConsoleControls
 
 GIZMO_NAME = "/stylus_gizmo"
 GIZMO_SCALE = 0.05  # metres: the gizmo's arms are about as long as the pen
@@ -35,6 +35,7 @@ class ConsolePage:
         self.client = client
         self.client_id: int = client.client_id
         self.aim_at_s: float | None = None  # when the server gives this page its view (console/server.py)
+        self._preset_in_force = "normal"  # loop 1's, as the last snapshot said (show_preset)
         self._controls = controls
         gui = client.gui
         self.readouts = gui.add_markdown("Connecting…", order=0)
@@ -97,16 +98,18 @@ class ConsolePage:
 
     def show_preset(self, preset: str) -> None:
         """Show the scaling preset in force (loop 1's), when it is one the dropdown offers."""
-        if preset in SCALING_PRESETS and self.scaling.value != preset:
-            self.scaling.value = preset
+        if preset in SCALING_PRESETS:
+            self._preset_in_force = preset
+            if self.scaling.value != preset:
+                self.scaling.value = preset
 
     def _revert(self) -> None:
         """Put a refused widget back to the state in force."""
         c = self._controls
         self.clutch.value = c.clutch_held and c.arbiter.controls(self.client_id)
         self.deadman.value = c.deadman_held and c.arbiter.controls(self.client_id)
-        if c.scaling_preset is not None and self.scaling.value != c.scaling_preset:
-            self.scaling.value = c.scaling_preset
+        if self.scaling.value != self._preset_in_force:
+            self.scaling.value = self._preset_in_force
 
     def _add_stylus(self) -> None:
         scene = self.client.scene
@@ -126,7 +129,6 @@ class ConsolePage:
                 c.drag_end(cid, position)  # the next follow_tip puts the gizmo back on DT1's tip
 
         for hotkey, axis, sign, label in NUDGE_KEYS:
-            assert axis in AXES
             command = self.client.gui.add_command(label, hotkey=hotkey)
             command.on_trigger(lambda _, axis=axis, sign=sign: c.nudge(cid, axis, sign))
             self.nudges.append(command)
