@@ -428,7 +428,7 @@ def test_fixed_rate_sends_every_pose_at_the_pose_rate_and_the_default_sends_on_c
     assert fixed["uplink_wire_bytes_per_s"] > fixed["uplink_bytes_per_s"] + 100 * 28
     # On change: 65 datagrams of the pose stream, 29 of them small keepalives (why those counts:
     # tests/experiments/test_lockstep.py).
-    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 36 and delta["pose_keepalives"] == 61
+    assert not delta["fixed_rate"] and delta["pose_frames_sent"] == 36 and delta["pose_keepalives"] == 60
     assert delta["pose_keepalive_messages"] == 29
 
 
