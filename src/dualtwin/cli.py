@@ -250,8 +250,9 @@ DeviceOption = Annotated[
     str,
     typer.Option(
         "--device",
-        help="The stylus: spiral (a scripted operator), touch (a Geomagic Touch) or replay:FILE "
-        "(a recording made with --record-stylus).",
+        help="The stylus: spiral (a scripted operator), touch (a Geomagic Touch), replay:FILE "
+        "(a recording made with --record-stylus) or console (the browser console's draggable gizmo and "
+        "keyboard nudges; runs until Ctrl-C or --duration).",
     ),
 ]
 DeadmanOption = Annotated[
@@ -295,6 +296,52 @@ RecordStylus = Annotated[
         "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
     ),
 ]
+ConsoleFlag = Annotated[
+    bool | None,
+    typer.Option(
+        "--console/--no-console",
+        help="Serve the operator console in the browser (DT1's scene live, controls, readouts; a "
+        "virtual stylus with --device console) and print its URL. Default: on, except with --headless "
+        "or --lockstep.",
+        show_default=False,
+    ),
+]
+ConsoleHost = Annotated[
+    str,
+    typer.Option(
+        "--console-host",
+        help="Where the console listens. Any host but loopback needs the token the printed URL carries.",
+    ),
+]
+ConsolePort = Annotated[int, typer.Option("--console-port", help="The console's port (the URL shows it).")]
+CONSOLE_PORT = 8090  # console/options.py DEFAULT_CONSOLE_PORT, without importing the console for --help
+
+
+def _console_session(
+    enabled: bool | None, headless: bool, host: str, port: int, device: str, scene, video_panel: bool = False
+):
+    """Return the ConsoleSession to wrap the run in (not yet entered), or None without a console.
+
+    --headless (scripts) implies --no-console unless --console is given; --device console needs one;
+    video_panel shows the video feedback's frames beside the scene (with --video-feedback).
+    """
+    from dualtwin.console import ConsoleOptions, ConsoleSession
+
+    use = enabled if enabled is not None else not headless
+    if device == "console" and not use:
+        raise ConfigError("--device console is steered from the browser console: drop --no-console")
+    if not use:
+        return None
+    options = ConsoleOptions(
+        host=host, port=port, device_console=device == "console", video_panel=video_panel
+    )
+    return ConsoleSession(options, scene)
+
+
+def _console_started(session) -> None:
+    typer.echo(f"console: open {session.url} (one page controls, others watch; --no-console runs without it)")
+
+
 GeofenceOption = Annotated[
     str | None,
     typer.Option(
@@ -490,6 +537,25 @@ def _camera_perception(camera: str, scene_config, rate_hz: float):
     return _perception_options({"auto": None, "sim": True, "none": False}[camera], scene_config, rate_hz)
 
 
+def _robot_choice(robot: str):
+    """Return the RtdeURConfig for `remote --robot ur:HOST[,gripper=none]`, or None for `sim`."""
+    from dualtwin.robot.rtde_config import RtdeURConfig
+
+    if robot == "sim":
+        return None
+    kind, _, rest = robot.partition(":")
+    host, *options = rest.split(",")
+    gripper = "robotiq"
+    for option in options:
+        name, _, value = option.partition("=")
+        if name != "gripper" or value not in ("robotiq", "none"):
+            raise ConfigError(f"--robot ur:HOST takes one option, gripper=robotiq|none; got {option!r}")
+        gripper = value
+    if kind != "ur" or not host:
+        raise ConfigError(f"--robot must be sim or ur:HOST (a real UR through ur_rtde), got {robot!r}")
+    return RtdeURConfig(host=host, gripper=gripper)
+
+
 def _perception_line(perception) -> str:
     if perception is None:
         return "perception off"
@@ -558,6 +624,9 @@ def demo(
     geofence: GeofenceOption = None,
     key: KeyOption = None,
     insecure: Insecure = False,
+    console: ConsoleFlag = None,
+    console_host: ConsoleHost = "127.0.0.1",
+    console_port: ConsolePort = CONSOLE_PORT,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -567,9 +636,15 @@ def demo(
     UDP through the network emulator; the remote side's DT2 and RMPflow drive the simulated UR3 at
     500 Hz and stream its state back. With a scene file's foreign objects, perception finds them with
     the simulated camera in a third process. Prints progress, then a summary of tracking, timing,
-    bandwidth and perception.
+    bandwidth and perception. The browser console shows DT1 live (its URL is printed; --no-console).
     """
     _start_logging(log_level, log_file)
+    if lockstep and console:
+        raise ConfigError(
+            "--lockstep runs on simulated time, faster than a page could follow: drop --console"
+        )
+    import contextlib
+    import dataclasses
     import json
 
     from dualtwin.experiments.demo import DemoConfig, run_demo
@@ -628,9 +703,21 @@ def demo(
             if config.security.authenticated
             else "the link is NOT authenticated (--insecure)"
         )
+    session = (
+        None
+        if lockstep
+        else _console_session(
+            console, headless, console_host, console_port, device, scene_config, video_panel=video_feedback
+        )
+    )
     run = run_lockstep if lockstep else run_demo
-    with stop_on_signals() as stop:
-        summary, ink = run(config, report=None if headless else typer.echo, stop=stop)
+    with contextlib.ExitStack() as stack:
+        if session is not None:
+            stack.enter_context(session)
+            _console_started(session)
+            config = dataclasses.replace(config, console=session.channels)
+        with stop_on_signals() as stop:
+            summary, ink = run(config, report=None if headless else typer.echo, stop=stop)
     typer.echo("")
     if stop.is_set():
         typer.echo(f"stopped early: the summary covers the {summary.duration_s:.1f} s that ran")
@@ -674,14 +761,23 @@ def operator(
     deadman: DeadmanOption = None,
     key: KeyOption = None,
     insecure: Insecure = False,
+    headless: Annotated[
+        bool, typer.Option("--headless", help="No live progress lines (for scripts); implies --no-console.")
+    ] = False,
+    console: ConsoleFlag = None,
+    console_host: ConsoleHost = "127.0.0.1",
+    console_port: ConsolePort = CONSOLE_PORT,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
     """Run the operator side (stylus, DT1, loop 1) against a remote side on another machine.
 
     The emulator options impair this end of the link (both directions), like those of `dualtwin remote`.
+    The browser console shows DT1 live (its URL is printed; --no-console).
     """
     _start_logging(log_level, log_file)
+    import contextlib
+
     from dualtwin.experiments.stylus_choice import stylus_device
     from dualtwin.link.udp import UdpConfig
     from dualtwin.runtime.signals import stop_on_signals
@@ -697,29 +793,46 @@ def operator(
         fixed_rate=fixed_rate,
         deadman=_deadman(deadman, device),
     )
-    factory, natural_s = stylus_device(device, config, speed_mm_s / 1000)
-    duration = duration_s or natural_s
-    if duration is None:
-        raise ConfigError(f"--device {device} has no end of its own: give --duration SECONDS")
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
     security = _link_security("operator side", key, insecure)
-    typer.echo(
-        f"operator side ({device}, deadman {config.deadman.to_text()}) → {host}:{port}, "
-        f"running {duration:.1f} s"
-    )
-    with stop_on_signals() as stop:
-        report = run_operator(
+    session = _console_session(console, headless, console_host, console_port, device, config.scene)
+    with contextlib.ExitStack() as stack:
+        if session is not None:
+            stack.enter_context(session)
+        channels = None if session is None else session.channels
+        factory, natural_s = stylus_device(
+            device,
             config,
-            factory,
-            udp,
-            link,
-            security,
-            duration,
-            typer.echo,
-            record_stylus=record_stylus,
-            stop=stop,
+            speed_mm_s / 1000,
+            console_input_name=None if channels is None else channels.input_name,
         )
+        duration = duration_s or natural_s
+        if duration is None and device == "console":
+            from dualtwin.experiments.demo import CONSOLE_DURATION_S
+
+            duration = CONSOLE_DURATION_S  # a person at the page: until Ctrl-C (an hour at most)
+        if duration is None:
+            raise ConfigError(f"--device {device} has no end of its own: give --duration SECONDS")
+        typer.echo(
+            f"operator side ({device}, deadman {config.deadman.to_text()}) → {host}:{port}, "
+            f"running {duration:.1f} s"
+        )
+        if session is not None:
+            _console_started(session)
+        with stop_on_signals() as stop:
+            report = run_operator(
+                config,
+                factory,
+                udp,
+                link,
+                security,
+                duration,
+                None if headless else typer.echo,
+                record_stylus=record_stylus,
+                stop=stop,
+                console=channels,
+            )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
     stats = report.stats
@@ -771,8 +884,17 @@ def remote(
     insecure: Insecure = False,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
+    robot: Annotated[
+        str,
+        typer.Option(
+            "--robot",
+            help="The arm: sim (the simulated UR3) or ur:HOST (a real UR at HOST through ur_rtde, served at "
+            "its controller's rate; pip install 'dualtwin[ur]'; add ,gripper=none without the Robotiq "
+            "URCap). With ur, --camera auto means none.",
+        ),
+    ] = "sim",
 ) -> None:
-    """Run the remote side (DT2, RMPflow, the simulated UR3) and wait for an operator side's poses.
+    """Run the remote side (DT2, RMPflow, the simulated UR3 or a real UR) and wait for an operator's poses.
 
     Binds 127.0.0.1 unless told otherwise: give the machine's address (or 0.0.0.0) to accept operators
     from the network. With a camera, foreign-object perception runs beside it (it is up before the side
@@ -789,6 +911,15 @@ def remote(
     scene_config = _load_scene(scene)
     physical = _load_physical(scene)
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
+    real_robot = _robot_choice(robot)
+    if real_robot is not None and camera != "none":
+        if camera in ("sim", "realsense"):
+            raise ConfigError(
+                f"--camera {camera} with --robot ur: the simulated camera sees the simulated UR3's world, "
+                "and the RealSense is not wired into perception yet (DT2's view must be rendered at its "
+                "calibrated pose and intrinsics). Use --camera none"
+            )
+        camera = "none"  # auto
     perception = _camera_perception(camera, scene_config, perception_rate_hz)
     remote_config = RemoteConfig(
         scene=scene_config, safety=_safety(scene, geofence), video=_video_config(video_feedback)
@@ -818,6 +949,7 @@ def remote(
             ready=listening,
             perception=perception,
             physical=physical,
+            real_robot=real_robot,
         )
     if stop.is_set():
         typer.echo("stopped: writing what was measured")
