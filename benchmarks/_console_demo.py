@@ -106,9 +106,12 @@ def console_demo(
     foreign_objects: bool = False,
     video: bool = False,
     port: int | None = None,
+    heartbeat_timeout_s: float | None = None,
     **demo,
 ):
-    """Run the demo with its console on a free loopback port; yield a RunningDemo; stop it at exit."""
+    """Run the demo with its console on a free loopback port; yield a RunningDemo; stop it at exit.
+
+    heartbeat_timeout_s: the page heartbeat's (None: the console's default)."""
     from dualtwin.console.options import ConsoleOptions
     from dualtwin.console.session import ConsoleSession
     from dualtwin.experiments.demo import run_demo
@@ -117,8 +120,12 @@ def console_demo(
     config = demo_config(
         device=device, duration_s=duration_s, foreign_objects=foreign_objects, video=video, **demo
     )
+    beat = {} if heartbeat_timeout_s is None else {"heartbeat_timeout_s": heartbeat_timeout_s}
     options = ConsoleOptions(
-        port=free_port() if port is None else port, device_console=device == "console", video_panel=video
+        port=free_port() if port is None else port,
+        device_console=device == "console",
+        video_panel=video,
+        **beat,
     )
     with ConsoleSession(options, config.operator.scene) as session:
         config = dataclasses.replace(config, console=session.channels)

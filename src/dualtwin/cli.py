@@ -315,10 +315,26 @@ ConsoleHost = Annotated[
 ]
 ConsolePort = Annotated[int, typer.Option("--console-port", help="The console's port (the URL shows it).")]
 CONSOLE_PORT = 8090  # console/options.py DEFAULT_CONSOLE_PORT, without importing the console for --help
+ConsoleHeartbeat = Annotated[
+    float,
+    typer.Option(
+        "--console-heartbeat-ms",
+        help="How long the controlling page may go without answering its heartbeat before its deadman "
+        "counts as released (the robot holds). Raise it where the browser renders slowly (software WebGL).",
+    ),
+]
+CONSOLE_HEARTBEAT_MS = 1000.0  # haptics/console_stylus.py DEFAULT_HEARTBEAT_TIMEOUT_S
 
 
 def _console_session(
-    enabled: bool | None, headless: bool, host: str, port: int, device: str, scene, video_panel: bool = False
+    enabled: bool | None,
+    headless: bool,
+    host: str,
+    port: int,
+    device: str,
+    scene,
+    video_panel: bool = False,
+    heartbeat_ms: float = CONSOLE_HEARTBEAT_MS,
 ):
     """Return the ConsoleSession to wrap the run in (not yet entered), or None without a console.
 
@@ -333,7 +349,11 @@ def _console_session(
     if not use:
         return None
     options = ConsoleOptions(
-        host=host, port=port, device_console=device == "console", video_panel=video_panel
+        host=host,
+        port=port,
+        device_console=device == "console",
+        video_panel=video_panel,
+        heartbeat_timeout_s=heartbeat_ms / 1000,
     )
     return ConsoleSession(options, scene)
 
@@ -627,6 +647,7 @@ def demo(
     console: ConsoleFlag = None,
     console_host: ConsoleHost = "127.0.0.1",
     console_port: ConsolePort = CONSOLE_PORT,
+    console_heartbeat_ms: ConsoleHeartbeat = CONSOLE_HEARTBEAT_MS,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -707,7 +728,14 @@ def demo(
         None
         if lockstep
         else _console_session(
-            console, headless, console_host, console_port, device, scene_config, video_panel=video_feedback
+            console,
+            headless,
+            console_host,
+            console_port,
+            device,
+            scene_config,
+            video_panel=video_feedback,
+            heartbeat_ms=console_heartbeat_ms,
         )
     )
     run = run_lockstep if lockstep else run_demo
@@ -767,6 +795,7 @@ def operator(
     console: ConsoleFlag = None,
     console_host: ConsoleHost = "127.0.0.1",
     console_port: ConsolePort = CONSOLE_PORT,
+    console_heartbeat_ms: ConsoleHeartbeat = CONSOLE_HEARTBEAT_MS,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -796,7 +825,9 @@ def operator(
     link = _link_options(rtt_ms, jitter_ms, loss, burst, burst_rate, seed)
     udp = UdpConfig(bind_host=bind_host, bind_port=bind_port, remote_host=host, remote_port=port)
     security = _link_security("operator side", key, insecure)
-    session = _console_session(console, headless, console_host, console_port, device, config.scene)
+    session = _console_session(
+        console, headless, console_host, console_port, device, config.scene, heartbeat_ms=console_heartbeat_ms
+    )
     with contextlib.ExitStack() as stack:
         if session is not None:
             stack.enter_context(session)
@@ -806,6 +837,7 @@ def operator(
             config,
             speed_mm_s / 1000,
             console_input_name=None if channels is None else channels.input_name,
+            **({} if channels is None else {"console_heartbeat_timeout_s": channels.heartbeat_timeout_s}),
         )
         duration = duration_s or natural_s
         if duration is None and device == "console":

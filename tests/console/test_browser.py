@@ -40,7 +40,11 @@ def demo():
     """The demo with its console, steered from the page (`--device console`), for this file's tests."""
     from _console_demo import console_demo
 
-    with console_demo(device="console", duration_s=900.0) as running:
+    # Chromium renders the scene in software here, on the two cores the demo's loops use too: a frame can
+    # take a few hundred ms, and the page answers its heartbeat between frames, so at the default 1 s its
+    # deadman came and went while the tests dragged (each release a hold, and the drag absorbed on
+    # re-engaging). These tests are about the drag, not the heartbeat (tests/console/test_heartbeat.py).
+    with console_demo(device="console", duration_s=900.0, heartbeat_timeout_s=3.0) as running:
         running.wait_for(
             lambda s: s.robot_state_age_s < 0.5 and np.isfinite(s.robot_tip_m).all(),
             START_TIMEOUT_S,

@@ -8,6 +8,7 @@ joints back. `hardware` tests run against a real UR at DUALTWIN_UR_HOST.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import signal
@@ -384,6 +385,7 @@ def test_the_gripper_goes_through_the_robotiq_socket(controller):
 
 @pytest.mark.parametrize("controller", [{"robotiq": False}], indirect=True)
 def test_without_the_urcap_the_gripper_is_a_clear_error_or_explicitly_not_supported(controller, caplog):
+    caplog.set_level(logging.WARNING, logger="dualtwin")  # an earlier CLI test may have set another level
     with pytest.raises(DeviceError, match="Robotiq Grippers URCap"):
         RtdeUR(ur_config(controller)).connect()
     assert not controller.get("program_running")  # the failed connect stopped the script it had started

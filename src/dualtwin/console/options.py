@@ -9,6 +9,7 @@ import socket
 from dataclasses import dataclass
 
 from dualtwin.errors import ConfigError
+from dualtwin.haptics.console_stylus import DEFAULT_HEARTBEAT_TIMEOUT_S
 
 DEFAULT_CONSOLE_PORT = 8090  # fixed, so the printed URL is the same from one run to the next
 MAX_UPDATE_RATE_HZ = 30.0  # the console never asks loop 1's snapshots for more than this
@@ -40,7 +41,7 @@ class ConsoleOptions:
     port: int = DEFAULT_CONSOLE_PORT
     token: str | None = None
     update_rate_hz: float = MAX_UPDATE_RATE_HZ
-    heartbeat_timeout_s: float = 0.5
+    heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S  # haptics/console_stylus.py says why 1 s
     video_panel: bool = False
     device_console: bool = False  # `--device console`: the page's gizmo and nudges drive the stylus
     start_timeout_s: float = 60.0  # spawning the process, building the model, starting the server

@@ -42,7 +42,11 @@ class ConsoleSession:
         try:
             self.feed = ConsoleFeed.create(build_scene(self.scene).nq)
             self.inputs = ConsoleInputChannel.create()
-            self.channels = ConsoleChannels(feed_name=self.feed.name, input_name=self.inputs.name)
+            self.channels = ConsoleChannels(
+                feed_name=self.feed.name,
+                input_name=self.inputs.name,
+                heartbeat_timeout_s=self.options.heartbeat_timeout_s,
+            )
             self.process = ConsoleProcess(self.options, self.scene, self.channels)
             self.process.start()
             self.url = self.process.wait_ready()

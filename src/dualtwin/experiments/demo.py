@@ -125,7 +125,7 @@ def _operator_process(
     try:
         _pin("operator", cores, out)  # before the device loop starts, so that it shares this core
         factory, _ = stylus_device(
-            config.device, config.operator, config.speed_m_s, console_input_name=_console_input(config)
+            config.device, config.operator, config.speed_m_s, **_console_stylus(config)
         )
         udp = UdpConfig(remote_host=address[0], remote_port=address[1])
         report = run_operator(
@@ -149,8 +149,14 @@ def _operator_process(
         out.put(("error", ChildFailure.capture("operator side", exc)))
 
 
-def _console_input(config: DemoConfig) -> str | None:
-    return None if config.console is None else config.console.input_name
+def _console_stylus(config: DemoConfig) -> dict:
+    """stylus_device's console arguments: the input channel and the page heartbeat's timeout."""
+    if config.console is None:
+        return {}
+    return {
+        "console_input_name": config.console.input_name,
+        "console_heartbeat_timeout_s": config.console.heartbeat_timeout_s,
+    }
 
 
 def child_failed(failure: ChildFailure) -> DualTwinError:
@@ -165,9 +171,7 @@ def natural_duration_s(config: DemoConfig) -> float:
 
     It also checks the device can be had (SDK present, recording readable) before any process starts.
     """
-    _, duration = stylus_device(
-        config.device, config.operator, config.speed_m_s, console_input_name=_console_input(config)
-    )
+    _, duration = stylus_device(config.device, config.operator, config.speed_m_s, **_console_stylus(config))
     if config.duration_s is not None:
         return config.duration_s
     if config.device == "console":

@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.spiral_trace import PRESS_DEPTH_M
+from dualtwin.haptics.console_stylus import DEFAULT_HEARTBEAT_TIMEOUT_S
 from dualtwin.haptics.replay import ReplayStylus, make_replay_stylus
 from dualtwin.haptics.virtual import ScriptedStylus, ScriptedStylusConfig, make_scripted_stylus
 from dualtwin.sides.operator import OperatorConfig
@@ -47,7 +48,11 @@ DEVICE_CHOICES = "spiral, touch, replay:FILE or console"
 
 
 def stylus_device(
-    spec: str, operator: OperatorConfig, speed_m_s: float, console_input_name: str | None = None
+    spec: str,
+    operator: OperatorConfig,
+    speed_m_s: float,
+    console_input_name: str | None = None,
+    console_heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
 ) -> tuple[Callable, float | None]:
     """Return (a picklable device factory, its natural duration in s or None) for --device SPEC.
 
@@ -73,6 +78,9 @@ def stylus_device(
         from dualtwin.haptics.console_stylus import ConsoleStylusConfig, make_console_stylus
 
         return functools.partial(
-            make_console_stylus, ConsoleStylusConfig(channel_name=console_input_name)
+            make_console_stylus,
+            ConsoleStylusConfig(
+                channel_name=console_input_name, heartbeat_timeout_s=console_heartbeat_timeout_s
+            ),
         ), None
     raise ConfigError(f"--device must be {DEVICE_CHOICES}, got {spec!r}")

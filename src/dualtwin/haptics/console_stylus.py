@@ -34,12 +34,19 @@ CONSOLE_STYLUS_HOME_M = (0.0, 0.0, 0.045)
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 
+# The controlling page must answer its heartbeat within this, or its deadman counts as released. A page that
+# hangs cannot move the gizmo either, so the robot holds still meanwhile; 0.5 s released the deadman on and
+# off under Chromium's software WebGL on a 2-core machine with the demo running (a frame took 0.1-0.3 s
+# there, and the page answers between frames), 1 s did not.
+DEFAULT_HEARTBEAT_TIMEOUT_S = 1.0
+
+
 @dataclass(frozen=True, kw_only=True)
 class ConsoleStylusConfig:
     """Which console input channel the stylus reads, and when the page counts as gone."""
 
     channel_name: str
-    heartbeat_timeout_s: float = 0.5  # the page's heartbeat older than this: the deadman is released
+    heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S  # the page's heartbeat older: deadman released
     limits: HapticLimits = field(default_factory=lambda: GEOMAGIC_TOUCH_LIMITS)  # the device it stands in for
 
     def __post_init__(self) -> None:

@@ -27,6 +27,7 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.haptics.console_stylus import DEFAULT_HEARTBEAT_TIMEOUT_S
 from dualtwin.runtime.shm import DEFAULT_MAX_RETRIES, SeqlockRecord, SharedSegment, attach_untracked
 
 MAGIC = 0x46435444  # b"DTCF" read as a little-endian u4
@@ -136,12 +137,17 @@ class ConsoleChannels:
 
     feed_name: str  # ConsoleFeed: operator side → console
     input_name: str  # ConsoleInputChannel: console → operator side (and the virtual stylus)
+    # The console's page heartbeat timeout (ConsoleOptions'), for the virtual stylus's deadman.
+    heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S
 
     def __post_init__(self) -> None:
         for name in ("feed_name", "input_name"):
             value = getattr(self, name)
             if not (isinstance(value, str) and value):
                 raise ConfigError(f"ConsoleChannels.{name} must name a shared-memory segment, got {value!r}")
+        timeout = self.heartbeat_timeout_s
+        if not (isinstance(timeout, int | float) and math.isfinite(timeout) and 0.05 <= timeout <= 10.0):
+            raise ConfigError(f"ConsoleChannels.heartbeat_timeout_s must be in [0.05, 10] s, got {timeout!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
