@@ -91,10 +91,6 @@ class ConsoleServer:
         self.url = options.page_url(self.port)
         self._default_view = default_view(scene_config)
         self.viser.scene.set_up_direction("+z")
-        # No shadow maps and no image-based lighting: in Chromium's software WebGL (a laptop without a GPU
-        # driver, CI) each costs the page whole frames, and the page answers its heartbeat between frames.
-        self.viser.scene.configure_default_lights(cast_shadow=False)
-        self.viser.scene.configure_environment_map(hdri=None)
         camera = self.viser.initial_camera
         camera.position, camera.look_at, fov_deg = self._default_view
         camera.fov = math.radians(fov_deg)
