@@ -25,6 +25,7 @@ def test_the_video_only_process_hands_back_jpeg_frames_of_the_cameras_view_and_n
     world = PhysicalWorld(scene)
     video = VideoFeedbackConfig(fps=10.0)
     options = PerceptionOptions(detect_foreign=False, video=video)
+    started_wall_s = REAL_CLOCK.wall_time()
     with SimulatedUR3(world=world) as robot, RobotStateRecord.create(world.model.nq) as record:
         with PerceptionProcess(options, scene, world.variant, record.name) as process:
             record.publish(robot.read_joints(), world.data.qpos, world.time_s)
@@ -42,7 +43,8 @@ def test_the_video_only_process_hands_back_jpeg_frames_of_the_cameras_view_and_n
             expected = camera.read().rgb
     assert len(frames) == 2 and clouds == [] and report.frames >= 2
     jpeg, captured_wall_s = frames[0]
-    assert 0 < REAL_CLOCK.wall_time() - captured_wall_s < FRAME_TIMEOUT_S
+    # Stamped with the wall clock when this run captured it: after the test began, not before it ended.
+    assert started_wall_s <= captured_wall_s <= REAL_CLOCK.wall_time()
     image = decode_jpeg(jpeg)
     assert image.shape == (video.height_px, video.width_px, 3)
     # The JPEG of what the camera sees: within JPEG's error of the camera's own frame.
