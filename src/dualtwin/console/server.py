@@ -73,6 +73,9 @@ class ConsoleServer:
     ):
         import viser
 
+        from dualtwin.console import viser_event
+
+        viser_event.install()  # before the server makes its buffers: see viser_event.py
         self.options = options
         self._feed = feed
         self._clock = clock
