@@ -200,6 +200,77 @@ def trace(
         typer.echo(f"\nwrote {path}: the printed spiral with the physical pen's ink in red")
 
 
+@app.command("train-detector")
+def train_detector_command(
+    data: Annotated[
+        Path,
+        typer.Option(
+            "--data", help="A `dualtwin dataset` folder (images/, labels/, data.yaml).", file_okay=False
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Folder for the run: run/weights/last.pt (the checkpoint), known_tools.onnx and "
+            "known_tools.json (the model card).",
+            file_okay=False,
+        ),
+    ],
+    epochs: Annotated[
+        int, typer.Option("--epochs", help="Epochs planned in all, over every session (resumed ones too).")
+    ],
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="Go on from --out's run/weights/last.pt (needed when it exists)."),
+    ] = False,
+    imgsz: Annotated[int, typer.Option("--imgsz", help="Training and export size (a multiple of 32).")] = 320,
+    batch: Annotated[int, typer.Option("--batch", help="Images per batch.")] = 16,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the initial weights and augmentation.")] = 0,
+    workers: Annotated[
+        int, typer.Option("--workers", help="Data-loader processes (0: load in the training process).")
+    ] = 2,
+    stop_after_min: Annotated[
+        float | None,
+        typer.Option(
+            "--stop-after-min",
+            help="Stop at the end of the epoch in which this many minutes have passed; the run stays "
+            "resumable (--resume) and what it has is exported.",
+        ),
+    ] = None,
+    log_level: LogLevel = "warning",
+    log_file: LogFile = None,
+) -> None:
+    """Train the known-tool detector (YOLOv8n, from scratch, offline) and export it to ONNX.
+
+    Needs the `train` extra: pip install 'dualtwin[train]'. SIGINT or SIGTERM stops at the next batch,
+    keeps the last completed epoch resumable, and validates and exports it. Writes --out/known_tools.onnx
+    and --out/known_tools.json (classes, data seed, image counts, epochs, this command, validation mAP50
+    and mAP50-95, the commit); `dualtwin remote --detector FILE.onnx --classes FILE.json` uses them.
+    """
+    _start_logging(log_level, log_file)
+    from dualtwin.perception.train import train_detector
+
+    result = train_detector(
+        data,
+        out,
+        epochs=epochs,
+        imgsz=imgsz,
+        batch=batch,
+        resume=resume,
+        seed=seed,
+        workers=workers,
+        stop_after_s=None if stop_after_min is None else stop_after_min * 60.0,
+        progress=typer.echo,
+    )
+    card = result.card
+    typer.echo(
+        f"{card.epochs} epochs ({result.epochs_this_session} this session, stopped by {result.stopped_by}): "
+        f"mAP50 {card.map50:.3f}, mAP50-95 {card.map50_95:.3f} on {card.images_val} held-out images"
+    )
+    typer.echo(f"wrote {result.onnx_path} and {result.card_path}; resume with: {card.resume_command}")
+
+
 Rtt = Annotated[float, typer.Option("--rtt-ms", help="Emulated round-trip time (half each way).")]
 Jitter = Annotated[
     float, typer.Option("--jitter-ms", help="Emulated delay jitter, ± each way (no reordering).")

@@ -1,0 +1,175 @@
+"""Training the known-tool detector: argument checks, the missing extra, and one tiny real training run."""
+
+import importlib.util
+import json
+import os
+import signal
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from dualtwin.cli import app
+from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.perception.train import (
+    MODEL_CARD_KEYS,
+    TrainConfig,
+    _StopRequests,
+    read_dataset,
+    train_command,
+    train_detector,
+)
+
+CLASSES = ("scalpel", "forceps", "scissors", "needle_driver", "retractor", "suction_tip")
+runner = CliRunner()
+
+
+def write_tiny_dataset(root, *, train=6, val=3, seed=0):
+    """A `dualtwin dataset`-shaped folder: grey 320×240 images with one bright box per class drawn."""
+    rng = np.random.default_rng(seed)
+    for split, count in (("train", train), ("val", val)):
+        (root / "images" / split).mkdir(parents=True)
+        (root / "labels" / split).mkdir(parents=True)
+        for index in range(count):
+            image = np.full((240, 320, 3), 90, np.uint8)
+            lines = []
+            for class_id in range(len(CLASSES)):
+                w, h = 20 + 8 * class_id, 12 + 3 * class_id
+                x0, y0 = int(rng.integers(0, 320 - w)), int(rng.integers(0, 240 - h))
+                image[y0 : y0 + h, x0 : x0 + w] = 200
+                cx, cy = (x0 + w / 2) / 320, (y0 + h / 2) / 240
+                lines.append(f"{class_id} {cx:.6f} {cy:.6f} {w / 320:.6f} {h / 240:.6f}")
+            Image.fromarray(image).save(root / "images" / split / f"{index:06d}.jpg")
+            (root / "labels" / split / f"{index:06d}.txt").write_text("\n".join(lines) + "\n")
+    names = "".join(f"  {i}: {name}\n" for i, name in enumerate(CLASSES))
+    (root / "data.yaml").write_text(f"path: {root}\ntrain: images/train\nval: images/val\nnames:\n{names}")
+    (root / "dataset.json").write_text(json.dumps({"seed": seed, "command": "dualtwin dataset --images 9"}))
+    return root
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("epochs", 0),
+        ("epochs", 1.5),
+        ("imgsz", 300),
+        ("imgsz", 32),
+        ("batch", 0),
+        ("workers", -1),
+        ("stop_after_s", 0.0),
+        ("opset", 9),
+    ],
+)
+def test_train_config_refuses_bad_values_naming_the_field(field, value):
+    kwargs = {"epochs": 1, field: value}
+    with pytest.raises(ConfigError, match=field):
+        TrainConfig(**kwargs)
+
+
+def test_read_dataset_counts_images_and_reads_the_seed(tmp_path):
+    info = read_dataset(write_tiny_dataset(tmp_path / "data", train=4, val=2, seed=7))
+    assert (info.images_train, info.images_val, info.seed) == (4, 2, 7)
+    assert info.command == "dualtwin dataset --images 9"
+
+
+def test_read_dataset_says_what_is_missing(tmp_path):
+    with pytest.raises(ConfigError, match="dualtwin dataset --images"):
+        read_dataset(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="data.yaml"):
+        read_dataset(tmp_path / "empty")
+    data = write_tiny_dataset(tmp_path / "data")
+    for image in (data / "images" / "val").iterdir():
+        image.unlink()
+    with pytest.raises(ConfigError, match="holds no image"):
+        read_dataset(data)
+
+
+def test_an_existing_run_is_not_overwritten_without_resume(tmp_path):
+    data = write_tiny_dataset(tmp_path / "data")
+    last = tmp_path / "out" / "run" / "weights" / "last.pt"
+    last.parent.mkdir(parents=True)
+    last.write_bytes(b"a checkpoint")
+    with pytest.raises(ConfigError, match="--resume"):
+        train_detector(data, tmp_path / "out", epochs=1, resume=False)
+
+
+def test_without_ultralytics_the_error_names_the_train_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ultralytics", None)  # import ultralytics now raises ImportError
+    data = write_tiny_dataset(tmp_path / "data")
+    with pytest.raises(DeviceError, match=r"pip install 'dualtwin\[train\]'"):
+        train_detector(data, tmp_path / "out", epochs=1)
+    result = runner.invoke(
+        app, ["train-detector", "--data", str(data), "--out", str(tmp_path / "out"), "--epochs", "1"]
+    )
+    assert result.exit_code == 2
+    assert "pip install 'dualtwin[train]'" in result.output
+
+
+def test_cli_help_and_bad_epochs(tmp_path):
+    result = runner.invoke(app, ["train-detector", "--help"])
+    assert result.exit_code == 0
+    for flag in ("--data", "--out", "--epochs", "--resume", "--imgsz", "--batch", "--stop-after-min"):
+        assert flag in result.output
+    data = write_tiny_dataset(tmp_path / "data")
+    result = runner.invoke(
+        app, ["train-detector", "--data", str(data), "--out", str(tmp_path), "--epochs", "0"]
+    )
+    assert result.exit_code == 2
+    assert "epochs must be" in result.output
+
+
+def test_the_recorded_command_trains_the_same_run():
+    command = train_command("/d", "out dir", TrainConfig(epochs=30, batch=8))
+    assert command == (
+        "dualtwin train-detector --data /d --out 'out dir' --epochs 30 --imgsz 320 --batch 8 --seed 0 "
+        "--workers 2"
+    )
+
+
+def test_sigterm_becomes_a_stop_request_and_the_handler_is_restored():
+    before = signal.getsignal(signal.SIGTERM)
+    with _StopRequests() as stops:
+        assert not stops.requested
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stops.requested
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    importlib.util.find_spec("ultralytics") is None,
+    reason="ultralytics is not installed (the `train` extra: pip install 'dualtwin[train]')",
+)
+def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path):
+    data = write_tiny_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    kwargs = {"epochs": 2, "imgsz": 64, "batch": 3, "workers": 0}
+    first = train_detector(data, out, stop_after_s=1e-3, **kwargs)  # any epoch outlasts the budget
+    assert (first.stopped_by, first.card.epochs, first.epochs_this_session) == ("time budget", 1, 1)
+
+    second = train_detector(data, out, resume=True, **kwargs)
+    assert (second.stopped_by, second.card.epochs, second.epochs_this_session) == ("epochs", 2, 1)
+    card = json.loads(second.card_path.read_text())
+    assert set(MODEL_CARD_KEYS) <= set(card)
+    assert card["classes"] == list(CLASSES)
+    assert (card["imgsz"], card["data_seed"], card["images_train"], card["images_val"]) == (64, 0, 6, 3)
+    assert card["command"].startswith("dualtwin train-detector --data ")
+    assert card["resume_command"] == card["command"] + " --resume"
+    assert 0.0 <= card["map50_95"] <= card["map50"] <= 1.0
+    assert set(card["ap50_per_class"]) == set(CLASSES)
+
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(second.onnx_path), providers=["CPUExecutionProvider"])
+    output = session.run(None, {session.get_inputs()[0].name: np.zeros((1, 3, 64, 64), np.float32)})[0]
+    # 4 box values + 6 class scores for each of 8² + 4² + 2² anchors (strides 8, 16, 32)
+    assert output.shape == (1, 10, 84) == tuple(card["onnx_output_shape"])
+
+    again = train_detector(data, out, resume=True, **kwargs)  # as many epochs as planned: export only
+    assert (again.stopped_by, again.card.epochs, again.epochs_this_session) == ("nothing to train", 2, 0)
+
+    more = train_detector(data, out, resume=True, **{**kwargs, "epochs": 3})  # a later session plans more
+    assert (more.stopped_by, more.card.epochs) == ("epochs", 3)
