@@ -13,7 +13,9 @@ layout: `images/{train,val}`, `labels/{train,val}`, `data.yaml`, `dataset.json`)
 Training runs from scratch, since no pretrained weights can be fetched here, with settings the code sets
 itself rather than leaving to the user: no network (`YOLO_OFFLINE=1`, no hub, no font download: a TTF
 from matplotlib's own data is put where ultralytics looks for Arial), `pretrained=False`, `amp=False`
-(CPU), plots off, and AdamW at a fixed learning rate. The optimizer is fixed because ultralytics' `auto`
+(CPU), plots off, an optimizer step every batch (ultralytics accumulates gradients to 64 images: on this
+CPU an hour is about 20,000 images, and 300 steps learn little), and AdamW at a fixed learning rate
+(0.001, what ultralytics' `auto` gives six classes). The optimizer is fixed because ultralytics' `auto`
 picks SGD or AdamW from the planned number of iterations, which changes when a resumed run asks for more
 epochs, and a checkpoint's optimizer state only loads into the optimizer that wrote it.
 
@@ -518,6 +520,7 @@ def train_detector(
                 "amp": False,
                 "optimizer": "AdamW",
                 "lr0": _LEARNING_RATE,
+                "nbs": config.batch,  # an optimizer step every batch (module doc)
                 "patience": 0,  # no early stop: the planned epochs are what the card reports
                 "plots": False,
                 "project": str(out_dir),
