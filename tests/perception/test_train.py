@@ -150,8 +150,13 @@ def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path):
     first = train_detector(data, out, stop_after_s=1e-3, **kwargs)  # any epoch outlasts the budget
     assert (first.stopped_by, first.card.epochs, first.epochs_this_session) == ("time budget", 1, 1)
 
+    moved = tmp_path / "moved"  # a later session may find the run elsewhere
+    out.rename(moved)
+    out = moved
     second = train_detector(data, out, resume=True, **kwargs)
     assert (second.stopped_by, second.card.epochs, second.epochs_this_session) == ("epochs", 2, 1)
+    assert not (tmp_path / "out").exists()
+    assert len((out / "run" / "results.csv").read_text().splitlines()) == 1 + 2  # header, two epochs
     card = json.loads(second.card_path.read_text())
     assert set(MODEL_CARD_KEYS) <= set(card)
     assert card["classes"] == list(CLASSES)

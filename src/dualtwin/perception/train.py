@@ -502,6 +502,7 @@ def train_detector(
             train_args: dict[str, Any] = {
                 "resume": str(last_pt),
                 "data": str(data_yaml),  # the dataset may have moved since
+                "save_dir": str(out_dir / RUN_NAME),  # and the run too (its checkpoint holds the old path)
                 "workers": config.workers,
                 "plots": False,
             }
