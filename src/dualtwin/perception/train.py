@@ -445,6 +445,7 @@ def train_detector(
     )
     info = read_dataset(data_dir)
     command = command or train_command(data_dir, out_dir, config)
+    commit = code_commit()  # now: the tree may change while a long run trains
     out_dir = Path(out_dir).resolve()
     last_pt = out_dir / RUN_NAME / "weights" / "last.pt"
     if last_pt.exists() and not resume:
@@ -567,7 +568,7 @@ def train_detector(
         command=command,
         map50=map50,
         map50_95=map50_95,
-        commit=code_commit(),
+        commit=commit,
         ap50_per_class=per_class,
         epochs_planned=config.epochs,
         batch=config.batch,
