@@ -14,7 +14,7 @@ Training runs from scratch, since no pretrained weights can be fetched here, wit
 itself rather than leaving to the user: no network (`YOLO_OFFLINE=1`, no hub, no font download: a TTF
 from matplotlib's own data is put where ultralytics looks for Arial), `pretrained=False`, `amp=False`
 (CPU), plots off, an optimizer step every batch (ultralytics accumulates gradients to 64 images: on this
-CPU an hour is about 20,000 images, and 300 steps learn little), and AdamW at a fixed learning rate
+CPU an hour is about 20,000 images, some 300 accumulated steps), and AdamW at a fixed learning rate
 (0.001, what ultralytics' `auto` gives six classes). The optimizer is fixed because ultralytics' `auto`
 picks SGD or AdamW from the planned number of iterations, which changes when a resumed run asks for more
 epochs, and a checkpoint's optimizer state only loads into the optimizer that wrote it.
