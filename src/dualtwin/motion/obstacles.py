@@ -30,9 +30,13 @@ def _as_array(value, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
 class Obstacles:
     """World-frame obstacles RMPflow keeps clear of; all optional, empty by default.
 
-    Boxes are oriented: `box_rotations` (B×3×3) map box-frame vectors into the world. Each point of the
-    cloud `points_m` is an obstacle of radius 0; only the nearest point to each robot sphere acts.
-    The table plane z = `table_height_m` (None disables it) is not checked against the gripper and pen.
+    Boxes are oriented: `box_rotations` (B×3×3) map box-frame vectors into the world. A box marked in
+    `box_pen_touchable` (B bools; None: none) is a surface the pen may touch, as the table is: the
+    gripper's and the pen's spheres are not checked against it, the arm's are (a known tool on the table,
+    whose box is its bounding box: perception/tool_placement.py; the gripper's spheres reach within ~4 cm
+    of the pen tip, so a field on them would hold the pen off a tool's top). Each point of the cloud
+    `points_m` is an obstacle of radius 0; only the nearest point to each robot sphere acts. The table
+    plane z = `table_height_m` (None disables it) is not checked against the gripper and pen.
     """
 
     sphere_centres_m: np.ndarray = field(default_factory=lambda: _empty(3))
@@ -40,6 +44,7 @@ class Obstacles:
     box_centres_m: np.ndarray = field(default_factory=lambda: _empty(3))
     box_half_sizes_m: np.ndarray = field(default_factory=lambda: _empty(3))
     box_rotations: np.ndarray | None = None  # None: axis-aligned boxes
+    box_pen_touchable: np.ndarray | None = None  # None: no box is (every sphere keeps clear of each)
     points_m: np.ndarray = field(default_factory=lambda: _empty(3))
     table_height_m: float | None = 0.0
 
@@ -55,6 +60,16 @@ class Obstacles:
         )
         set_(self, "box_rotations", _as_array(rotations, (3, 3), "box_rotations"))
         set_(self, "points_m", _as_array(self.points_m, (3,), "points_m"))
+        touchable = (
+            np.zeros(n_boxes, dtype=bool) if self.box_pen_touchable is None else self.box_pen_touchable
+        )
+        touchable = np.array(touchable, dtype=bool).reshape(-1)
+        if len(touchable) != n_boxes:
+            raise ConfigError(
+                f"Obstacles: {n_boxes} boxes need as many box_pen_touchable flags, got {len(touchable)}"
+            )
+        touchable.flags.writeable = False
+        set_(self, "box_pen_touchable", touchable)
         if len(self.sphere_radii_m) != len(self.sphere_centres_m) or np.any(self.sphere_radii_m < 0):
             raise ConfigError(
                 f"Obstacles: {len(self.sphere_centres_m)} sphere centres need as many "

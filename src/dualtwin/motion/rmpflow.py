@@ -121,6 +121,10 @@ class RmpFlow:
         self._table_spheres = np.array(
             [i for i, n in enumerate(self.sphere_names) if not n.startswith(TABLE_EXEMPT_PREFIXES)], dtype=int
         )
+        # Not checked against the table, nor against the boxes the pen may touch (Obstacles).
+        self._surface_exempt = np.array(
+            [n.startswith(TABLE_EXEMPT_PREFIXES) for n in self.sphere_names], dtype=bool
+        )
         # Collision Jacobians come from the joint axes: for a hinge j that moves sphere k (an ancestor of its
         # body), ∂c_k/∂q_j = a_j × (c_k − o_j): cheaper than one mj_jacBody per link plus a per-sphere shift,
         # with the same result (tested against mj_jac).
@@ -216,11 +220,15 @@ class RmpFlow:
         every = np.arange(n_s)
         n_sph, n_box = len(obstacles.sphere_centres_m), len(obstacles.box_centres_m)
         points = every if len(obstacles.points_m) else every[:0]
+        # Sphere-major pairs with every box, less the gripper's and pen's with the boxes the pen may touch.
+        box_spheres, box_ids = np.repeat(every, n_box), np.tile(np.arange(n_box), n_s)
+        checked = ~(self._surface_exempt[box_spheres] & obstacles.box_pen_touchable[box_ids])
+        box_spheres, box_ids = box_spheres[checked], box_ids[checked]
         # One row per pair, in this order: table, spheres, boxes, nearest point (sphere-major within each).
         groups = [
             (table, PAIR_TABLE, np.zeros(len(table), dtype=int)),
             (np.repeat(every, n_sph), PAIR_SPHERE, np.tile(np.arange(n_sph), n_s)),
-            (np.repeat(every, n_box), PAIR_BOX, np.tile(np.arange(n_box), n_s)),
+            (box_spheres, PAIR_BOX, box_ids),
             (points, PAIR_POINT, np.zeros(len(points), dtype=int)),
         ]
         self._pair_sphere = np.concatenate([g[0] for g in groups]).astype(np.int64)
