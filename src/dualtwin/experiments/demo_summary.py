@@ -115,6 +115,13 @@ class DemoSummary:
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
     loop1_missed_ticks: int = 0  # loop 1 ticks that missed their deadline (its DeadlineLoop.missed)
+    # The known-tool detector beside the discrepancy path (None / 0 when it is off): the tools in view in
+    # its last frame, the ObjectUpdates the remote sent and the operator took in, and the frames per second
+    # its cost per frame allows (1 / the median of detection, 3D and tracking), beside the servo loop.
+    known_objects_seen: int | None = None
+    object_updates_sent: int = 0
+    object_updates_received: int = 0
+    detector_fps: float | None = None
     not_computed: dict[str, str] = field(default_factory=dict)  # figure group → why it is None
 
     def to_json(self) -> dict:
@@ -263,6 +270,10 @@ def summarise(
             (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
         ),
         loop1_missed_ticks=stats.missed_ticks,
+        known_objects_seen=p.known_objects_seen if p and p.known else None,
+        object_updates_sent=rstats.object_updates_sent,
+        object_updates_received=stats.object_updates_received,
+        detector_fps=_round(p.detector_fps, 1) if p and p.known else None,
         not_computed=not_computed,
     )
 
@@ -306,8 +317,13 @@ SUMMARY_LABELS = [
     ("foreign_objects_seen", "foreign objects seen (last frame)", ""),
     ("clouds_sent", "foreign-object clouds sent (remote)", ""),
     ("clouds_received", "foreign-object clouds received (operator)", ""),
+    ("detector_fps", "known-tool detector, frames per second its cost allows", "fps"),
+    ("known_objects_seen", "known tools in view (last frame)", ""),
+    ("object_updates_sent", "known-tool updates sent (remote)", ""),
+    ("object_updates_received", "known-tool updates received (operator)", ""),
 ]
 _PERCEPTION_KEYS = {"perception_fps", "perception_frame_ms_median", "foreign_objects_seen"}
+_KNOWN_KEYS = {"detector_fps", "known_objects_seen"}
 _VIDEO_KEYS = {"video_bytes_per_s", "video_frames_per_s", "video_frames_dropped"}  # shown when video is on
 
 
@@ -321,7 +337,11 @@ def format_summary(summary: DemoSummary) -> str:
         value = getattr(summary, key)
         if value is None:
             # A part that did not run (perception off, no pinning), or a figure this run could not give.
-            off = key == "pinned_cores" or (key in _PERCEPTION_KEYS and not summary.perception)
+            off = (
+                key == "pinned_cores"
+                or (key in _PERCEPTION_KEYS and not summary.perception)
+                or (key in _KNOWN_KEYS and summary.known_objects_seen is None)  # the detector is off
+            )
             text, unit = ("off" if off else "none" if key == "fault" else "n/a"), ""
         elif isinstance(value, dict):  # pinned_cores: side → cores
             text = ", ".join(f"{side} {','.join(map(str, cores))}" for side, cores in value.items())

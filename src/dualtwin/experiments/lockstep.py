@@ -94,8 +94,12 @@ class _LockstepPerception:
         self.pipeline = FramePipeline(options, scene)
         self.camera = SimulatedD415(world, options.camera)  # SIMULATION ONLY: renders the physical world
         self.camera.connect()
-        self.report = PerceptionReport(priority="lock-step (in-process, simulated time)")
+        self.report = PerceptionReport(
+            priority="lock-step (in-process, simulated time)", known=options.known is not None
+        )
         self.pending: list[np.ndarray] | None = None  # clouds for the next servo tick to apply
+        self.pending_updates: list = []  # the known tools' ObjectUpdates, likewise
+        self._detector_s: list[float] = []
         self.first_frame_s: float | None = None
         self._frame_s: list[float] = []
         self._camera_s: list[float] = []
@@ -118,6 +122,13 @@ class _LockstepPerception:
         report = self.report
         report.frames += 1
         report.objects_last_seen = len(found)
+        if self.pipeline.known is not None:
+            updates = self.pipeline.take_object_updates()
+            self.pending_updates.extend(updates)
+            report.object_updates += len(updates)
+            report.known_objects_seen = self.pipeline.known_objects
+            report.detector_frames += 1
+            self._detector_s.append(self.pipeline.detector_s)
         self._camera_s.append(camera_done - started)
         self._pipeline_s.append(done - camera_done)
         self._frame_s.append(done - started)
@@ -130,6 +141,9 @@ class _LockstepPerception:
             self.report.clouds_applied += 1
             self.report.last_clouds = self.pending
             self.pending = None
+        for update in self.pending_updates:
+            side.send_object_update(update)
+        self.pending_updates.clear()
 
     def finish(self, end_s: float) -> PerceptionReport:
         """Return the report: frames per simulated second, the host's frame times (medians)."""
@@ -141,8 +155,11 @@ class _LockstepPerception:
             ("camera_ms_median", self._camera_s),
             ("pipeline_ms_median", self._pipeline_s),
             ("joints_age_ms_median", self._joints_age_s),
+            ("detector_ms_median", self._detector_s),
         ):
             setattr(report, name, round(1000 * float(np.median(samples)), 2) if samples else math.nan)
+        if report.detector_ms_median > 0:  # NaN when it never ran
+            report.detector_fps = round(1000 / report.detector_ms_median, 1)
         return report
 
     def close(self) -> None:

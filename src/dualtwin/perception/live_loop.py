@@ -8,9 +8,10 @@ put one message on the bounded result queue. With `video` (the video-feedback ba
 JPEG-encoded too, at the video's fps, each put on the queue in a message of its own as soon as it is
 encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
 feeds the video (no DT2 copy, no detector): the camera's rendering then still never runs in the servo
-loop's process. Known objects (`known = true`) are placed
-in that DT2 copy as the known-object detector would report them (that detector is not live yet), so
-they are masked like the robot; foreign ones are what is left.
+loop's process. With `known` (the known-tool detector, perception/live_known.py), the detector and its
+tracker run on the same frame before the discrepancy check, and the tools they report are placed in
+that DT2 copy, so they are masked like the robot; foreign objects are what is left. The scene file's
+`known` objects are never read here: tools come from the camera only.
 
 The queue holds at most `QUEUE_FRAMES` messages, with a shared count of the messages put in it (the
 remote side's poll each tick is then one memory read, and touches the queue, a lock and a syscall of
@@ -37,6 +38,7 @@ from dualtwin.camera.video_feedback import VideoFeedbackConfig, encode_jpeg
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.perception.cloud_updates import CloudUpdateConfig, CloudUpdates
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
+from dualtwin.perception.live_known import KnownToolOptions
 from dualtwin.runtime.children import ChildFailure
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.cpu_share import DEFAULT_CPU_WEIGHT, lower_cgroup_weight, renice_process
@@ -67,10 +69,13 @@ class PerceptionOptions:
     start_timeout_s: float = 120.0  # spawning, building the worlds and the GL contexts
     detect_foreign: bool = True  # False: the camera only feeds the video (video-only mode)
     video: VideoFeedbackConfig | None = None  # JPEG frames for the video-feedback baseline; None: none
+    known: KnownToolOptions | None = None  # the known-tool detector beside the discrepancy path; None: off
 
     def __post_init__(self) -> None:
         if not self.detect_foreign and self.video is None:
             raise ConfigError("perception with detect_foreign=False and no video has nothing to do")
+        if not self.detect_foreign and self.known is not None:
+            raise ConfigError("the known-tool detector runs beside foreign-object detection: detect_foreign")
         if not (np.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 60.0):
             raise ConfigError(f"perception rate_hz must be in [0.1, 60] Hz, got {self.rate_hz!r}")
         if not (isinstance(self.niceness, int) and 0 <= self.niceness <= 19):
@@ -97,6 +102,11 @@ class PerceptionFrame:
     camera_s: float  # posing the world mirror and reading the (simulated) camera
     pipeline_s: float  # DT2 sync and render, the detector, the update policy
     joints_age_s: float  # how old the robot state was that posed DT2
+    # The known-tool detector (empty, 0 and NaN when it is off): the updates to send on (since the last
+    # message that went: the newest per object), the tools in view, its cost on this frame (s).
+    object_updates: list = field(default_factory=list)
+    known_objects: int = 0
+    detector_s: float = float("nan")
 
 
 def lower_priority(niceness: int, idle: bool = False, cpu_weight: int | None = DEFAULT_CPU_WEIGHT) -> str:
@@ -172,31 +182,61 @@ class FramePipeline:
     """What perception does with one camera frame: sync its copy of DT2, detect, decide what to send on.
 
     The perception process runs it on each frame of its mirror of the physical world; the lock-step demo
-    runs it synchronously, on simulated time, on the robot's world itself. Known objects (`known = true`)
-    are placed in the DT2 copy as the known-object detector would report them, so they are masked.
+    runs it synchronously, on simulated time, on the robot's world itself. With `options.known`, the
+    known-tool detector runs first, and the tools it reports are placed in the DT2 copy, so they are
+    masked (perception/live_known.py); `take_object_updates` hands its updates over. `timer` measures the
+    detector's cost on the host.
     """
 
-    def __init__(self, options: PerceptionOptions, scene: SceneConfig):
-        from dualtwin.perception.twin_view import place_known_objects
+    def __init__(self, options: PerceptionOptions, scene: SceneConfig, timer: Clock = REAL_CLOCK):
+        from dualtwin.perception.live_known import LiveKnownTools
+        from dualtwin.perception.tool_placement import ToolPlacement
         from dualtwin.twin.twin import DigitalTwin
 
         self.twin = DigitalTwin(scene, name="DT2 (perception)")
-        self.ignore_geom_ids = place_known_objects(self.twin, scene)
+        self.tools = ToolPlacement(self.twin)
+        self.known = LiveKnownTools(options.known, self.tools) if options.known is not None else None
         self.detector = DiscrepancyDetector(options.detector)
         self.updates = CloudUpdates(options.updates)
         self._camera_name = options.camera.camera
+        self._timer = timer
+        self._object_updates: dict[int, object] = {}  # the newest per object id, until taken
+        self.detector_s = float("nan")  # the known-tool detector's cost on the last frame
 
     def process(self, frame, joint_position_rad: np.ndarray, gripper: float, now_s: float):
         """Return (the frame's foreign objects, the clouds due to be sent now or None) for a camera frame.
 
         joint_position_rad and gripper: the measured robot when the frame was taken; now_s: the time on
-        the caller's clock, for the update policy.
+        the caller's clock, for the update policies.
         """
-        from dualtwin.perception.twin_view import detect_against_twin
+        from dualtwin.perception.twin_view import detect_in_view, render_twin_view
 
-        self.twin.sync_joints(joint_position_rad, gripper=gripper)
-        found = detect_against_twin(self.detector, frame, self.twin, self.ignore_geom_ids, self._camera_name)
+        twin = self.twin
+        twin.sync_joints(joint_position_rad, gripper=gripper)
+        view = render_twin_view(self.detector, frame, twin, self._camera_name)
+        if self.known is not None:
+            started_s = self._timer.now()
+            object_updates, changed = self.known.update(frame, view.segmentation, twin.robot_geom_ids, now_s)
+            self.detector_s = self._timer.now() - started_s
+            for update in object_updates:
+                self._object_updates.pop(update.object_id, None)  # newest last, in the order they came
+                self._object_updates[update.object_id] = update
+            if changed:  # DT2 shows a tool found or moved in this frame: compare against that
+                view = render_twin_view(self.detector, frame, twin, self._camera_name)
+        ignore = np.concatenate([twin.robot_geom_ids, self.tools.geom_ids()]).astype(int)
+        found = detect_in_view(self.detector, frame, view, ignore)
         return found, self.updates.update([obj.points_m for obj in found], now_s)
+
+    def take_object_updates(self) -> list:
+        """Return the known-tool updates since the last call (the newest per object), oldest first."""
+        updates = list(self._object_updates.values())
+        self._object_updates.clear()
+        return updates
+
+    @property
+    def known_objects(self) -> int:
+        """The known tools in view (placed in the DT2 copy and not stale); 0 with the detector off."""
+        return self.known.tools_in_view if self.known is not None else 0
 
     def close(self) -> None:
         """Release the DT2 copy."""
@@ -245,6 +285,7 @@ def run_perception_loop(
         results.put("ready", priority)
         loop = DeadlineLoop(options.frame_rate_hz, clock)
         frames, first_s, pending, found = 0, None, None, []
+        object_updates: dict[int, object] = {}  # not sent yet (a dropped message's): the newest per object
         while not stop.is_set() and (parent is None or parent.is_alive()):
             sample = record.read()
             if sample is None:  # the servo loop has not published yet
@@ -260,10 +301,15 @@ def run_perception_loop(
                 video_credit -= 1.0
                 captured_wall_s = clock.wall_time() - (start_s - sample.published_s)
                 results.offer_video(encode_jpeg(frame.rgb, video), captured_wall_s)
+            detector_s = float("nan")  # this frame's, when the known-tool detector ran on it
             if pipeline is not None and detect_credit >= 1.0 - 1e-9:
                 detect_credit -= 1.0
                 found, due = pipeline.process(frame, sample.joint_position_rad, sample.gripper, start_s)
                 pending = due if due is not None else pending
+                detector_s = pipeline.detector_s if pipeline.known is not None else detector_s
+                for update in pipeline.take_object_updates():
+                    object_updates.pop(update.object_id, None)
+                    object_updates[update.object_id] = update
             detect_credit, video_credit = detect_credit + detect_share, video_credit + video_share
             frames += 1
             end_s = clock.now()
@@ -276,9 +322,13 @@ def run_perception_loop(
                 camera_s=camera_done_s - start_s,
                 pipeline_s=end_s - camera_done_s,
                 joints_age_s=start_s - sample.published_s,
+                object_updates=list(object_updates.values()),
+                known_objects=pipeline.known_objects if pipeline is not None else 0,
+                detector_s=detector_s,
             )
             if results.offer(message):
-                pending = None  # sent; a dropped message keeps its clouds for the next frame
+                pending = None  # sent; a dropped message keeps its clouds and updates for the next frame
+                object_updates.clear()
         if parent is not None and not parent.is_alive():
             results.queue.cancel_join_thread()  # nobody will read: do not wait on the queue at exit
     finally:

@@ -67,6 +67,15 @@ class PerceptionReport:
     results_dropped: int = 0
     priority: str = ""  # how the process was lowered: its nice value (and cgroup cpu.weight), or SCHED_IDLE
     last_clouds: list = field(default_factory=list)
+    # The known-tool detector (perception/live_known.py; off: known False, the rest 0 or NaN): the tools in
+    # view in the last frame, the updates it made, the frames it ran on, its cost per frame (detection,
+    # 3D, tracking), and the rate that cost allows (1 / the median), measured beside the servo loop.
+    known: bool = False
+    known_objects_seen: int = 0
+    object_updates: int = 0
+    detector_frames: int = 0
+    detector_ms_median: float = float("nan")
+    detector_fps: float = float("nan")
 
     def to_json(self) -> dict:
         """Return the report as the `perception` object of `dualtwin remote --json` (clouds as lists)."""
@@ -118,6 +127,9 @@ class PerceptionProcess:
         self._camera_s: list[float] = []
         self._pipeline_s: list[float] = []
         self._joints_age_s: list[float] = []
+        self._detector_s: list[float] = []
+        self._object_updates: list = []  # come with the frames' messages, until taken
+        self.report.known = options.known is not None
         self._polls = 0
         self._video: tuple[bytes, float] | None = None
         self.video_frames = 0  # JPEG frames that came (the video feedback)
@@ -167,6 +179,11 @@ class PerceptionProcess:
             self.report.last_clouds = clouds
         return clouds
 
+    def take_object_updates(self) -> list:
+        """Return the known-tool ObjectUpdates that the polls brought since the last call, oldest first."""
+        updates, self._object_updates = self._object_updates, []
+        return updates
+
     def take_video(self) -> tuple[bytes, float] | None:
         """Return the newest JPEG frame that the polls brought since the last call, with the real clock's
         wall time of what it shows; None if none came (or the video feedback is off)."""
@@ -203,6 +220,13 @@ class PerceptionProcess:
         self._camera_s.append(frame.camera_s)
         self._pipeline_s.append(frame.pipeline_s)
         self._joints_age_s.append(frame.joints_age_s)
+        if frame.object_updates:
+            self._object_updates.extend(frame.object_updates)
+            report.object_updates += len(frame.object_updates)
+        report.known_objects_seen = frame.known_objects
+        if np.isfinite(frame.detector_s):
+            self._detector_s.append(frame.detector_s)
+            report.detector_frames += 1
         return frame.clouds
 
     def _fail(self, reason: str, failure: ChildFailure | None = None) -> None:
@@ -264,6 +288,9 @@ class PerceptionProcess:
         report.camera_ms_median = _median_ms(self._camera_s)
         report.pipeline_ms_median = _median_ms(self._pipeline_s)
         report.joints_age_ms_median = _median_ms(self._joints_age_s)
+        report.detector_ms_median = _median_ms(self._detector_s)
+        if np.isfinite(report.detector_ms_median) and report.detector_ms_median > 0:
+            report.detector_fps = round(1000 / report.detector_ms_median, 1)
 
     def __enter__(self) -> Self:
         """Start the process and return self."""

@@ -34,14 +34,10 @@ def place_known_objects(twin: DigitalTwin, scene: SceneConfig) -> np.ndarray:
     return np.concatenate([twin.robot_geom_ids, known]).astype(int)
 
 
-def detect_against_twin(
-    detector: DiscrepancyDetector,
-    frame: RgbdFrame,
-    twin: DigitalTwin,
-    ignore_geom_ids: np.ndarray,
-    camera: str = "d415",
-) -> list[ForeignObject]:
-    """Render the twin's `camera` as it is now (sync it first) and return the frame's foreign objects."""
+def render_twin_view(
+    detector: DiscrepancyDetector, frame: RgbdFrame, twin: DigitalTwin, camera: str = "d415"
+):
+    """Render the twin's `camera` as it is now (sync it first) at the detector's size, with segmentation."""
     k = frame.intrinsics
     factor = detector.config.ssim_downsample_factor
     if k.width % factor or k.height % factor:
@@ -50,14 +46,31 @@ def detect_against_twin(
     scale = SEGMENTATION_SCALE
     if factor * scale > 4 or width % scale or height % scale:
         scale = 1  # the detector takes a segmentation down to 1/4 of the camera's size
-    synth = twin.render(camera, width=width, height=height, segmentation=True, segmentation_scale=scale)
+    return twin.render(camera, width=width, height=height, segmentation=True, segmentation_scale=scale)
+
+
+def detect_in_view(
+    detector: DiscrepancyDetector, frame: RgbdFrame, synth, ignore_geom_ids: np.ndarray
+) -> list[ForeignObject]:
+    """Return the frame's foreign objects against a render of the twin (`render_twin_view`)."""
     return detector.detect(
         frame.rgb,
         frame.depth_m,
         synth.rgb,
         synth.depth,
         synth.segmentation,
-        intrinsics=k,
+        intrinsics=frame.intrinsics,
         camera_pose=frame.camera_pose,
         ignore_geom_ids=ignore_geom_ids,
     )
+
+
+def detect_against_twin(
+    detector: DiscrepancyDetector,
+    frame: RgbdFrame,
+    twin: DigitalTwin,
+    ignore_geom_ids: np.ndarray,
+    camera: str = "d415",
+) -> list[ForeignObject]:
+    """Render the twin's `camera` as it is now (sync it first) and return the frame's foreign objects."""
+    return detect_in_view(detector, frame, render_twin_view(detector, frame, twin, camera), ignore_geom_ids)

@@ -56,6 +56,7 @@ from dualtwin.link.chunks import PointCloudAssembler
 from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.messages import (
     Heartbeat,
+    ObjectUpdate,
     PointCloudChunk,
     PoseFrame,
     PoseKeepalive,
@@ -70,10 +71,11 @@ from dualtwin.link.messages import (
 )
 from dualtwin.link.transport import Transport
 from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig, ToolTarget
-from dualtwin.motion.rmpflow import Obstacles, RmpFlow
+from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.motion.safety import Fence
 from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyConfig
 from dualtwin.perception.foreign import voxel_downsample
+from dualtwin.perception.tool_placement import ToolPlacement
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
@@ -198,6 +200,11 @@ class OperatorStats:
     video_bytes_received: int = 0
     video_frames_received: int = 0
     video_frames_dropped: int = 0
+    # The known tools (ObjectUpdates, perception/tool_placement.py): updates taken in, those dropped (bad:
+    # an unknown class, a non-finite pose, no free slot; or older than one already applied), tools in DT1.
+    object_updates_received: int = 0
+    object_updates_dropped: int = 0
+    known_tools_placed: int = 0
 
 
 class OperatorSide:
@@ -254,6 +261,9 @@ class OperatorSide:
         self._last_state_rx_s: float | None = None
         self._reengage_tool: Pose | None = None  # while set, DT1's target waits on the held robot
         self._clouds = PointCloudAssembler()
+        # The remote's known tools in DT1: rendered, RMPflow's obstacles, surfaces the pen touches.
+        self.known_tools = ToolPlacement(self.twin)
+        self._object_seq: dict[int, int] = {}  # by object id: the newest update's seq (newest wins)
         self.video = VideoReceiver()  # the remote's video frames, when it sends them (the video baseline)
         self.foreign_cloud_m = np.zeros((0, 3))
         self._last_target: np.ndarray | None = None
@@ -556,6 +566,8 @@ class OperatorSide:
                 self._take_heartbeat(message)
             elif isinstance(message, VideoChunk):
                 self._take_video_chunk(message, len(data))
+            elif isinstance(message, ObjectUpdate):
+                self._take_object_update(message)
 
     def _take_video_chunk(self, chunk: VideoChunk, datagram_bytes: int) -> None:
         """A chunk of the video baseline: counted apart from the twin's downlink; a frame it completes
@@ -633,9 +645,29 @@ class OperatorSide:
         """The remote's foreign objects: DT1 keeps clear of them too, and shows them (and feels them)."""
         self.foreign_cloud_m = points_m
         self.stats.clouds_received += 1
-        self.rmp.set_obstacles(Obstacles(points_m=points_m))
+        self.rmp.set_obstacles(self.known_tools.obstacles(points_m))
         shown = voxel_downsample(points_m, DISPLAY_VOXEL_M)[: self.twin.objects.capacity("sphere")]
         self.twin.set_obstacle_spheres(shown, DISPLAY_VOXEL_M / 2)
+
+    def _take_object_update(self, update: ObjectUpdate) -> None:
+        """A known tool the remote detected: DT1 places, moves, removes or marks it stale (newest wins
+        per tool; a remote silent for LINK_SILENT_S may have restarted its seq). Bad ones are counted."""
+        stats = self.stats
+        stats.object_updates_received += 1
+        if self._remote_silent():
+            self._object_seq.clear()
+        last = self._object_seq.get(update.object_id)
+        if last is not None and not seq_is_newer(update.seq, last):
+            stats.object_updates_dropped += 1
+            return
+        self._object_seq[update.object_id] = update.seq
+        tools = self.known_tools
+        if tools.apply(update):
+            self.rmp.set_obstacles(tools.obstacles(self.foreign_cloud_m))
+        stats.object_updates_dropped = tools.counts.dropped + (
+            stats.object_updates_received - tools.counts.updates
+        )
+        stats.known_tools_placed = len(tools.tools)
 
     def _take_robot_state(self, state: RobotState) -> None:
         if (

@@ -49,6 +49,7 @@ its runner writes the report and the command exits non-zero.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -64,6 +65,7 @@ from dualtwin.link.messages import (
     MAX_KEEP_OUT_BOXES,
     Heartbeat,
     HoldReason,
+    ObjectUpdate,
     PoseFrame,
     PoseKeepalive,
     RobotState,
@@ -76,9 +78,10 @@ from dualtwin.link.messages import (
     seq_is_newer,
 )
 from dualtwin.link.transport import Transport
-from dualtwin.motion.rmpflow import Obstacles, RmpFlow
+from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.motion.safety import SafetyFilter
 from dualtwin.motion.safety_config import FenceBox, SafetyConfig
+from dualtwin.perception.tool_placement import ToolPlacement
 from dualtwin.robot.driver import JointState, RobotDriver
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
@@ -212,6 +215,7 @@ class RemoteStats:
     video_chunks_sent: int = 0
     video_bytes_sent: int = 0
     video_frames_too_large: int = 0  # over MAX_VIDEO_FRAME_BYTES: not sent
+    object_updates_sent: int = 0  # the known tools' ObjectUpdates sent to the operator
 
 
 class RemoteSide:
@@ -274,6 +278,8 @@ class RemoteSide:
         self.last_pose_applied_at_s: float | None = None
         self.last_joints: JointState | None = None  # what the last tick measured (perception reads it)
         self._cloud_m = np.zeros((0, 3))
+        self.known_tools = ToolPlacement(self.twin)  # what perception's detector reports (send_object_update)
+        self._object_seq = 0
         self._cloud_id = 0
         self._cloud_queue: list = []
         self._cloud_sent_s: float | None = None
@@ -324,8 +330,26 @@ class RemoteSide:
             else np.zeros((0, 3))
         )
         self._cloud_m = points
-        self.rmp.set_obstacles(Obstacles(points_m=points))
+        self.rmp.set_obstacles(self.known_tools.obstacles(points))
         self._queue_cloud()
+
+    def send_object_update(self, update: ObjectUpdate) -> None:
+        """Take a known tool's update from perception's tracker: DT2 places it (its RMPflow keeps the robot
+        clear of it at once), and it goes to the operator, stamped with this side's seq and clock.
+
+        Before the operator's first pose there is nobody to send it to: the tracker's keepalive sends the
+        tool again within a second, and the operator places a tool it hears of first in a keepalive.
+        """
+        if self.known_tools.apply(update):
+            self.rmp.set_obstacles(self.known_tools.obstacles(self._cloud_m))
+        if not self._answering:
+            return
+        message = dataclasses.replace(update, seq=self._object_seq, send_time_us=now_us(self.clock))
+        self._object_seq = (self._object_seq + 1) & 0xFFFF_FFFF
+        data = encode(message)
+        self.transport.send(data)
+        self.stats.bytes_sent += len(data)
+        self.stats.object_updates_sent += 1
 
     def _queue_cloud(self) -> None:
         self._cloud_id = (self._cloud_id + 1) & 0xFFFF_FFFF

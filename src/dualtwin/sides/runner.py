@@ -416,14 +416,18 @@ def _run_remote_side(
         log.record(s)
         if perception is not None and state_record is not None and s.last_joints is not None:
             state_record.publish(s.last_joints, world_state.qpos, world_state.time)
+            frames = perception.report.frames
             try:
                 clouds = perception.poll()
             except DeviceError as exc:  # the perception process died: a fatal fault
                 s.fault(f"perception failed: {exc}")
                 return
-            if clouds is not None:
+            if perception.report.frames != frames:  # a frame was processed, new clouds or not
                 s.perception_frame()
+            if clouds is not None:
                 s.set_foreign_clouds(clouds)
+            for update in perception.take_object_updates():  # the known tools' (detector on)
+                s.send_object_update(update)
             if s.config.video is not None and (video := perception.take_video()) is not None:
                 s.send_video_frame(*video)
 
