@@ -509,6 +509,35 @@ PerceptionRate = Annotated[
     ),
 ]
 CAMERA_CHOICES = ("auto", "sim", "none", "realsense")
+DetectorModel = Annotated[
+    Path | None,
+    typer.Option(
+        "--detector",
+        help="The known-tool detector, a YOLOv8 ONNX export (any user-trained one, with --classes), run "
+        "beside foreign-object perception on the same frame; the tools it finds go to both twins as "
+        "coordinates. Default: the shipped model (src/dualtwin/assets/detector/known_tools.onnx) where "
+        "present, else off.",
+        dir_okay=False,
+        show_default=False,
+    ),
+]
+DetectorClasses = Annotated[
+    Path | None,
+    typer.Option(
+        "--classes",
+        help='The detector\'s class list: a .json model card with "classes", or a .txt with one name a line '
+        "(catalogue names). Default: the model card beside the model.",
+        dir_okay=False,
+        show_default=False,
+    ),
+]
+NoDetector = Annotated[
+    bool,
+    typer.Option(
+        "--no-detector",
+        help="No known-tool detection: known tools the camera sees are then foreign objects to perception.",
+    ),
+]
 VideoFeedback = Annotated[
     bool,
     typer.Option(
@@ -528,24 +557,44 @@ def _video_config(enabled: bool):
     return VideoFeedbackConfig() if enabled else None
 
 
-def _has_foreign_objects(scene_config) -> bool:
-    return any(not obj.known for obj in scene_config.objects)
+def _has_objects(scene_config) -> bool:
+    """Whether the scene file puts objects in view: foreign ones, or known tools for the detector."""
+    return bool(scene_config.objects)
 
 
-def _perception_options(enabled: bool | None, scene_config, rate_hz: float, seed: int = 0):
-    """Return the perception options, or None for off; enabled None: on when the scene has foreign objects.
+def _perception_options(
+    enabled: bool | None, scene_config, rate_hz: float, seed: int = 0, known=None, known_given: bool = False
+):
+    """Return the perception options, or None for off; enabled None: on when the scene has objects.
 
-    seed: the simulated camera's noise.
+    seed: the simulated camera's noise; known: the known-tool detector's options (None: off), which run
+    only with perception; known_given: the user named the detector (then perception off is an error).
     """
     from dualtwin.camera.simulated import SimulatedD415Config
     from dualtwin.perception.live_process import PerceptionOptions
 
     if enabled is None:
-        enabled = _has_foreign_objects(scene_config)
-    return PerceptionOptions(rate_hz=rate_hz, camera=SimulatedD415Config(seed=seed)) if enabled else None
+        enabled = _has_objects(scene_config)
+    if not enabled and known_given:
+        raise ConfigError(
+            "--detector runs in the perception process, which is off: turn it on (--camera sim, --perception)"
+        )
+    if not enabled:
+        return None
+    return PerceptionOptions(rate_hz=rate_hz, camera=SimulatedD415Config(seed=seed), known=known)
 
 
-def _camera_perception(camera: str, scene_config, rate_hz: float):
+def _known_tools(detector: Path | None, classes: Path | None, no_detector: bool):
+    """The known-tool detector's options (None: off); says once when the shipped model is absent."""
+    from dualtwin.perception.live_known import known_tool_options
+
+    options, line = known_tool_options(detector, classes, enabled=not no_detector)
+    if line is not None:
+        typer.echo(line)
+    return options
+
+
+def _camera_perception(camera: str, scene_config, rate_hz: float, known=None, known_given: bool = False):
     """Return the perception options for `remote --camera CAMERA`, or None for none."""
     if camera not in CAMERA_CHOICES:
         raise ConfigError(f"--camera must be one of {', '.join(CAMERA_CHOICES)}, got {camera!r}")
@@ -554,7 +603,8 @@ def _camera_perception(camera: str, scene_config, rate_hz: float):
             "--camera realsense is not wired into the remote side yet: it drives the simulated UR3, whose "
             "world only the simulated camera sees. Use --camera sim (or none)."
         )
-    return _perception_options({"auto": None, "sim": True, "none": False}[camera], scene_config, rate_hz)
+    enabled = {"auto": None, "sim": True, "none": False}[camera]
+    return _perception_options(enabled, scene_config, rate_hz, known=known, known_given=known_given)
 
 
 def _robot_choice(robot: str):
@@ -583,6 +633,12 @@ def _perception_line(perception) -> str:
         f"perception: {perception.frames} frames at {perception.fps:g} fps "
         f"({perception.frame_ms_median:g} ms median), {perception.objects_last_seen} foreign object(s) in "
         f"the last frame, {perception.clouds_applied} cloud update(s) sent"
+        + (
+            f"; known tools: {perception.known_objects_seen} in view, {perception.object_updates} update(s), "
+            f"detector {perception.detector_ms_median:g} ms a frame ({perception.detector_fps:g} fps)"
+            if perception.known
+            else ""
+        )
     )
 
 
@@ -631,6 +687,9 @@ def demo(
         ),
     ] = None,
     perception_rate_hz: PerceptionRate = 15.0,
+    detector: DetectorModel = None,
+    classes: DetectorClasses = None,
+    no_detector: NoDetector = False,
     video_feedback: VideoFeedback = False,
     pin: Annotated[
         bool,
@@ -697,7 +756,14 @@ def demo(
         duration_s=duration_s,
         device=device,
         record_stylus=None if record_stylus is None else str(record_stylus),
-        perception=_perception_options(perception, scene_config, perception_rate_hz, seed),
+        perception=_perception_options(
+            perception,
+            scene_config,
+            perception_rate_hz,
+            seed,
+            known=_known_tools(detector, classes, no_detector) if perception is not False else None,
+            known_given=detector is not None,
+        ),
         pin_cores=pin,
     )
     looking = (
@@ -705,6 +771,8 @@ def demo(
         if config.perception is not None
         else ", perception off"
     )
+    if config.perception is not None and config.perception.known is not None:
+        looking += f" with the known-tool detector {config.perception.known.model_path.name}"
     where = (
         "lock-step: both sides, the device and the link in one process on simulated time"
         if lockstep
@@ -910,6 +978,9 @@ def remote(
         ),
     ] = "auto",
     perception_rate_hz: PerceptionRate = 15.0,
+    detector: DetectorModel = None,
+    classes: DetectorClasses = None,
+    no_detector: NoDetector = False,
     video_feedback: VideoFeedback = False,
     geofence: GeofenceOption = None,
     key: KeyOption = None,
@@ -952,7 +1023,10 @@ def remote(
                 "calibrated pose and intrinsics). Use --camera none"
             )
         camera = "none"  # auto
-    perception = _camera_perception(camera, scene_config, perception_rate_hz)
+    known = _known_tools(detector, classes, no_detector) if camera != "none" else None
+    perception = _camera_perception(
+        camera, scene_config, perception_rate_hz, known=known, known_given=detector is not None
+    )
     remote_config = RemoteConfig(
         scene=scene_config, safety=_safety(scene, geofence), video=_video_config(video_feedback)
     )

@@ -29,6 +29,7 @@ it, and the robot mask is computed only when the tracker asks.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,12 +40,11 @@ from dualtwin.camera.source import RgbdFrame, project_points
 from dualtwin.errors import ConfigError
 from dualtwin.link.messages import ObjectUpdate
 from dualtwin.perception.tool_placement import ToolPlacement
-from dualtwin.spatial import quat_to_matrix
-from dualtwin.twin.tools import tool_kind
+from dualtwin.twin.tools import CLASS_NAMES
 
 logger = logging.getLogger(__name__)
 
-# The box of a tool whose kind the tracker does not name (a 2 cm cube about its reference point).
+# The box of a tool whose size the tracker does not know (a 2 cm cube about its reference point).
 _UNKNOWN_KIND_DIMENSIONS_M = np.array([0.02, 0.02, 0.02])
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
@@ -110,10 +110,19 @@ class ToolVisibility:
         self._robot_geom_ids = robot_geom_ids
         self._robot_mask: np.ndarray | None = None  # computed at the first question
 
-    def could_see(self, position_m, kind: str | int | None = None, quat=None) -> bool:
-        """Whether a tool (of `kind`, at orientation `quat`, w x y z) at position_m was in plain view."""
-        dimensions = _UNKNOWN_KIND_DIMENSIONS_M if kind is None else np.array(tool_kind(kind).dimensions_m)
-        rotation = np.eye(3) if quat is None else quat_to_matrix(np.asarray(quat, dtype=float))
+    def could_see(self, track) -> bool:
+        """Whether a tracked tool (perception/known_tracker.py `TrackedTool`: its reference point, yaw and
+        bounding box) was in plain view in this frame; the tracker's `could_see`."""
+        return self.sees_box(track.position_m, track.yaw_rad, track.size_m)
+
+    def sees_box(self, position_m, yaw_rad: float, size_m) -> bool:
+        """Whether a tool's box (size_m, zeros: a 2 cm cube) at position_m, turned by yaw_rad about +z, was
+        in plain view: nearer than min_depth_m, near the border or hidden by the robot, it was not."""
+        dimensions = np.asarray(size_m, dtype=float)
+        if not np.all(dimensions > 0):
+            dimensions = _UNKNOWN_KIND_DIMENSIONS_M
+        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         corners = np.asarray(position_m, dtype=float) + (_CORNER_SIGNS * dimensions / 2) @ rotation.T
         in_camera = self._world_to_camera.apply(corners)
         if np.any(in_camera[:, 2] < max(self.options.min_depth_m, 1e-3)):
@@ -141,7 +150,13 @@ class ToolVisibility:
 
 
 class LiveKnownTools:
-    """The detector, its tracker and the DT2 copy's placement, frame by frame (see the module doc)."""
+    """The detector, its tracker and the DT2 copy's placement, frame by frame (see the module doc).
+
+    The tracker's class ids are the model's; the updates carry the catalogue's (twin/tools.py), which
+    both twins place by: a user-trained model may list its classes in another order. A class the
+    catalogue does not have cannot be placed in a twin: its updates are dropped (counted in
+    `unplaceable_updates`), and the discrepancy path reports the tool as a foreign object.
+    """
 
     def __init__(self, options: KnownToolOptions, placement: ToolPlacement):
         from dualtwin.perception.known import KnownToolTracker
@@ -150,6 +165,18 @@ class LiveKnownTools:
         self.detector = options.load_detector()
         self.tracker = KnownToolTracker()
         self.placement = placement
+        self._catalogue_id = [
+            CLASS_NAMES.index(n) if n in CLASS_NAMES else -1 for n in self.detector.class_names
+        ]
+        self.unplaceable_updates = 0
+        outside = [n for n in self.detector.class_names if n not in CLASS_NAMES]
+        if outside:
+            logger.warning(
+                "the detector's classes %s are not in the tool catalogue (%s): those tools cannot be shown "
+                "in the twins and stay foreign objects",
+                outside,
+                ", ".join(CLASS_NAMES),
+            )
 
     def update(
         self, frame: RgbdFrame, segmentation: np.ndarray | None, robot_geom_ids: np.ndarray, now_s: float
@@ -160,13 +187,51 @@ class LiveKnownTools:
         """
         observations = self.detector.observe(frame, frame.camera_pose)
         visibility = ToolVisibility(self.options, frame, segmentation, robot_geom_ids)
-        updates = self.tracker.update(observations, now_s, could_see=visibility.could_see)
+        updates = []
         changed = False
-        for update in updates:
+        for update in self.tracker.update(observations, now_s, could_see=visibility.could_see):
+            class_id = self._catalogue_id[update.class_id]
+            if class_id < 0:
+                self.unplaceable_updates += 1
+                continue
+            if class_id != update.class_id:
+                update = dataclasses.replace(update, class_id=class_id)
             changed |= self.placement.apply(update)
+            updates.append(update)
         return updates, changed
 
     @property
     def tools_in_view(self) -> int:
         """The tools DT2 holds that the camera saw lately (placed and not stale)."""
         return sum(not tool.stale for tool in self.placement.tools.values())
+
+
+def known_tool_options(
+    model_path: Path | None, classes_path: Path | None, enabled: bool = True
+) -> tuple[KnownToolOptions | None, str | None]:
+    """Resolve the CLI's `--detector FILE.onnx --classes FILE` / `--no-detector` into options, and the line
+    to tell the user, if any; the detector is loaded once here, so a bad file is a ConfigError naming it
+    before any robot starts.
+
+    No model given: the shipped one (src/dualtwin/assets/detector/), or, where it is absent, None and a
+    line saying known-tool detection is off. `classes_path` alone goes with the shipped model.
+    """
+    if not enabled:
+        if model_path is not None or classes_path is not None:
+            raise ConfigError("--no-detector turns known-tool detection off: drop --detector and --classes")
+        return None, None
+    if model_path is None:
+        options = shipped_detector_options()
+        if options is None:
+            from dualtwin.perception.known import DEFAULT_MODEL_PATH
+
+            return None, (
+                f"known-tool detection off: the shipped model {DEFAULT_MODEL_PATH} is absent "
+                "(give --detector FILE.onnx --classes FILE)"
+            )
+        if classes_path is not None:
+            options = KnownToolOptions(model_path=options.model_path, classes_path=classes_path)
+    else:
+        options = KnownToolOptions(model_path=model_path, classes_path=classes_path)
+    options.load_detector()
+    return options, None

@@ -240,7 +240,9 @@ def run_remote(
 
     With `perception`, the foreign-object pipeline runs in its own process (perception/live_process.py)
     on the simulated D415 of the robot's world: each tick publishes the measured joints to it and applies
-    the clouds it sends. It is up before `ready` is called; if it fails, the run ends with a DeviceError.
+    the clouds it sends, and the known tools' updates when its `known` detector is on (loaded here first,
+    so that a bad model file is an error before the robot starts). It is up before `ready` is called; if
+    it fails, the run ends with a DeviceError.
     The robot's world is a PhysicalWorld of the remote's scene with the `physical` variant (a scene file's
     [physical]; the default variant if None).
 
@@ -258,6 +260,8 @@ def run_remote(
     controller's rate; robot_config and physical (the simulated world's) do not apply, and the report has
     no ground truth.
     """
+    if perception is not None and perception.known is not None:
+        perception.known.load_detector()  # a bad model or class file fails here, before any robot starts
     if real_robot is not None:
         return _run_remote_on_rtde(
             config, udp, link, security, duration_s, stop, ready, perception, real_robot

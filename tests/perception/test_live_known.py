@@ -1,0 +1,148 @@
+"""The live perception pipeline learns about known tools from the camera only: a real ONNX detector with
+a fixed output (tests/fakes/yolo_onnx.py) reports one of the scene's two tools; DT2's copy places that
+one (so it is masked) and never the scene file's other known tool, which is then a foreign object. The
+blind spots of the tracker's `could_see` come from DT2's view of the frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dualtwin.camera.simulated import SimulatedD415
+from dualtwin.camera.source import project_points
+from dualtwin.errors import ConfigError
+from dualtwin.perception.live_known import KnownToolOptions, ToolVisibility, known_tool_options
+from dualtwin.perception.live_loop import FramePipeline, PerceptionOptions
+from dualtwin.robot.simulated import SimulatedUR3
+from dualtwin.sim.world import PhysicalWorld
+from dualtwin.spatial import quat_from_euler_xyz, quat_to_matrix
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.scene_objects import SceneObject
+from dualtwin.twin.tools import CLASS_NAMES, tool_kind
+from fakes.yolo_onnx import write_wrong_output_onnx, write_yolo_onnx, yolo_output
+
+# Two tools standing out of the table enough for the discrepancy path to see either (38 mm and 12 mm).
+RETRACTOR = SceneObject(known=True, kind="retractor", pos_m=(0.20, -0.17, 0.019), euler_deg=(0, 0, 10))
+SUCTION = SceneObject(known=True, kind="suction_tip", pos_m=(0.00, 0.22, 0.006), euler_deg=(0, 0, 5))
+SCENE = SceneConfig(objects=(RETRACTOR, SUCTION))
+INPUT_PX = 320
+
+
+def box_in_image(frame, obj: SceneObject) -> np.ndarray:
+    """The (u0, v0, u1, v1) pixel box of a scene tool's bounding box as the camera sees it."""
+    kind = tool_kind(obj.kind)
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    rotation = quat_to_matrix(quat_from_euler_xyz(np.radians(obj.euler_deg)))
+    corners = np.array(obj.pos_m) + (signs * np.array(kind.dimensions_m) / 2) @ rotation.T
+    pixels = project_points(frame.intrinsics, frame.camera_pose.inverse().apply(corners))
+    return np.concatenate([pixels.min(axis=0), pixels.max(axis=0)])
+
+
+def detector_seeing(tmp_path, frame, obj: SceneObject, score: float = 0.97) -> KnownToolOptions:
+    """A real ONNX model that reports this one tool, where the camera sees it, in every frame."""
+    u0, v0, u1, v1 = box_in_image(frame, obj)
+    scale = INPUT_PX / frame.intrinsics.width  # 640×480 letterboxed into 320: ×0.5, 40 px above
+    pad_y = (INPUT_PX - frame.intrinsics.height * scale) / 2
+    box = [(u0 + u1) / 2 * scale, (v0 + v1) / 2 * scale + pad_y, (u1 - u0) * scale, (v1 - v0) * scale]
+    output = yolo_output([box], [tool_kind(obj.kind).class_id], [score], num_classes=len(CLASS_NAMES))
+    model = write_yolo_onnx(tmp_path / "tools.onnx", output, names=CLASS_NAMES)
+    classes = tmp_path / "tools.txt"
+    classes.write_text("\n".join(CLASS_NAMES) + "\n")
+    return KnownToolOptions(model_path=model, classes_path=classes)
+
+
+@pytest.fixture(scope="module")
+def world_frame():
+    world = PhysicalWorld(SCENE)
+    with SimulatedUR3(world=world) as robot, SimulatedD415(world) as camera:
+        yield camera.read(), robot.read_joints()
+
+
+def on_tool(obj, tool: SceneObject) -> bool:
+    """Whether a foreign object's centroid lies on a scene tool (within its half length, 2 cm more): a
+    long tool seen as foreign may break into pieces."""
+    reach = max(tool_kind(tool.kind).dimensions_m) / 2 + 0.02
+    return bool(np.linalg.norm(obj.centroid_m[:2] - np.array(tool.pos_m[:2])) < reach)
+
+
+def run_frames(pipeline, frame, joints, n=3):
+    results = [pipeline.process(frame, joints.position_rad, joints.gripper, 0.1 * k) for k in range(n)]
+    return results[-1][0]
+
+
+def test_dt2_places_only_what_the_detector_reports_never_the_scene_files_known_tools(tmp_path, world_frame):
+    frame, joints = world_frame
+    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, RETRACTOR))
+    pipeline = FramePipeline(options, SCENE)
+    try:
+        found = run_frames(pipeline, frame, joints)
+        placed = pipeline.twin.tools.placed
+        assert [h.kind for h in placed] == ["retractor"]  # the suction tip is in the scene file, not seen
+        (tool,) = pipeline.tools.tools.values()
+        assert np.linalg.norm(tool.position_m[:2] - RETRACTOR.pos_m[:2]) < 0.02
+        updates = pipeline.take_object_updates()
+        assert [u.class_id for u in updates] == [tool_kind("retractor").class_id]
+        assert pipeline.known_objects == 1 and np.isfinite(pipeline.detector_s)
+        # The retractor is masked (DT2 shows it); the suction tip, which no detection placed, is foreign.
+        assert not any(on_tool(obj, RETRACTOR) for obj in found)
+        assert any(on_tool(obj, SUCTION) for obj in found)
+    finally:
+        pipeline.close()
+
+
+def test_without_a_detector_the_known_tools_are_foreign_objects(world_frame):
+    frame, joints = world_frame
+    pipeline = FramePipeline(PerceptionOptions(), SCENE)
+    try:
+        found = run_frames(pipeline, frame, joints, n=1)
+        assert pipeline.twin.tools.placed == [] and pipeline.take_object_updates() == []
+        for tool in (RETRACTOR, SUCTION):
+            assert any(on_tool(obj, tool) for obj in found), tool.kind
+    finally:
+        pipeline.close()
+
+
+def test_the_blind_spots_are_the_border_the_near_range_and_the_robot_in_dt2s_view(tmp_path, world_frame):
+    frame, _ = world_frame
+    options = KnownToolOptions(model_path=tmp_path / "unused.onnx")
+    k = frame.intrinsics
+    size = tool_kind("forceps").dimensions_m
+    in_view = np.array(RETRACTOR.pos_m)
+    # Table under it, no robot: seen.
+    table_only = np.full((k.height // 4, k.width // 4), 5, dtype=np.int32)
+    robot_ids = np.array([100, 101])
+    assert ToolVisibility(options, frame, table_only, robot_ids).sees_box(in_view, 0.0, size)
+    # The robot over the tool's box in DT2's view: hidden.
+    robot_over = table_only.copy()
+    u0, v0, u1, v1 = (box_in_image(frame, RETRACTOR) / 4).astype(int)
+    robot_over[v0 : v1 + 1, u0 : u1 + 1] = 100
+    assert not ToolVisibility(options, frame, robot_over, robot_ids).sees_box(in_view, 0.0, size)
+    # At the border: a point projecting 3 px from the image's left edge.
+    camera = frame.camera_pose
+    edge_ray = np.array([(3 - k.cx) / k.fx, 0.0, 1.0]) * 0.5
+    at_edge = camera.apply(edge_ray[None])[0]
+    assert not ToolVisibility(options, frame, table_only, robot_ids).sees_box(at_edge, 0.0, (0.004,) * 3)
+    # Too close to the camera: 0.2 m along its axis.
+    near = camera.apply(np.array([[0.0, 0.0, 0.2]]))[0]
+    assert not ToolVisibility(options, frame, table_only, robot_ids).sees_box(near, 0.0, (0.004,) * 3)
+
+
+def test_a_bad_model_or_class_list_is_a_clear_error_naming_the_file(tmp_path):
+    missing = tmp_path / "nope.onnx"
+    with pytest.raises(ConfigError, match="nope.onnx"):
+        known_tool_options(missing, None)
+    wrong = write_wrong_output_onnx(tmp_path / "transposed.onnx")
+    classes = tmp_path / "classes.txt"
+    classes.write_text("\n".join(CLASS_NAMES) + "\n")
+    with pytest.raises(ConfigError, match="transposed.onnx"):
+        known_tool_options(wrong, classes)
+    three = tmp_path / "three.txt"
+    three.write_text("scalpel\nforceps\nscissors\n")
+    good = write_yolo_onnx(tmp_path / "six.onnx", yolo_output([], [], [], num_classes=6))
+    with pytest.raises(ConfigError, match="three.txt|six.onnx"):
+        known_tool_options(good, three)
+    with pytest.raises(ConfigError, match="--no-detector"):
+        known_tool_options(good, None, enabled=False)
+    assert known_tool_options(None, None, enabled=False) == (None, None)
+    options, line = known_tool_options(good, classes)
+    assert line is None and options.model_path == good
