@@ -9,46 +9,21 @@ import numpy as np
 import pytest
 
 from dualtwin.camera.simulated import SimulatedD415
-from dualtwin.camera.source import project_points
 from dualtwin.errors import ConfigError
 from dualtwin.perception.live_known import KnownToolOptions, ToolVisibility, known_tool_options
 from dualtwin.perception.live_loop import FramePipeline, PerceptionOptions
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.sim.world import PhysicalWorld
-from dualtwin.spatial import quat_from_euler_xyz, quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.scene_objects import SceneObject
 from dualtwin.twin.tools import CLASS_NAMES, tool_kind
+from fakes.tool_detections import box_in_image, detector_seeing
 from fakes.yolo_onnx import write_wrong_output_onnx, write_yolo_onnx, yolo_output
 
 # Two tools standing out of the table enough for the discrepancy path to see either (38 mm and 12 mm).
 RETRACTOR = SceneObject(known=True, kind="retractor", pos_m=(0.20, -0.17, 0.019), euler_deg=(0, 0, 10))
 SUCTION = SceneObject(known=True, kind="suction_tip", pos_m=(0.00, 0.22, 0.006), euler_deg=(0, 0, 5))
 SCENE = SceneConfig(objects=(RETRACTOR, SUCTION))
-INPUT_PX = 320
-
-
-def box_in_image(frame, obj: SceneObject) -> np.ndarray:
-    """The (u0, v0, u1, v1) pixel box of a scene tool's bounding box as the camera sees it."""
-    kind = tool_kind(obj.kind)
-    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
-    rotation = quat_to_matrix(quat_from_euler_xyz(np.radians(obj.euler_deg)))
-    corners = np.array(obj.pos_m) + (signs * np.array(kind.dimensions_m) / 2) @ rotation.T
-    pixels = project_points(frame.intrinsics, frame.camera_pose.inverse().apply(corners))
-    return np.concatenate([pixels.min(axis=0), pixels.max(axis=0)])
-
-
-def detector_seeing(tmp_path, frame, obj: SceneObject, score: float = 0.97) -> KnownToolOptions:
-    """A real ONNX model that reports this one tool, where the camera sees it, in every frame."""
-    u0, v0, u1, v1 = box_in_image(frame, obj)
-    scale = INPUT_PX / frame.intrinsics.width  # 640×480 letterboxed into 320: ×0.5, 40 px above
-    pad_y = (INPUT_PX - frame.intrinsics.height * scale) / 2
-    box = [(u0 + u1) / 2 * scale, (v0 + v1) / 2 * scale + pad_y, (u1 - u0) * scale, (v1 - v0) * scale]
-    output = yolo_output([box], [tool_kind(obj.kind).class_id], [score], num_classes=len(CLASS_NAMES))
-    model = write_yolo_onnx(tmp_path / "tools.onnx", output, names=CLASS_NAMES)
-    classes = tmp_path / "tools.txt"
-    classes.write_text("\n".join(CLASS_NAMES) + "\n")
-    return KnownToolOptions(model_path=model, classes_path=classes)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +47,7 @@ def run_frames(pipeline, frame, joints, n=3):
 
 def test_dt2_places_only_what_the_detector_reports_never_the_scene_files_known_tools(tmp_path, world_frame):
     frame, joints = world_frame
-    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, RETRACTOR))
+    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, [RETRACTOR]))
     pipeline = FramePipeline(options, SCENE)
     try:
         found = run_frames(pipeline, frame, joints)
@@ -146,3 +121,11 @@ def test_a_bad_model_or_class_list_is_a_clear_error_naming_the_file(tmp_path):
     assert known_tool_options(None, None, enabled=False) == (None, None)
     options, line = known_tool_options(good, classes)
     assert line is None and options.model_path == good
+
+
+def test_without_the_shipped_model_detection_is_off_and_the_run_says_so(monkeypatch, tmp_path):
+    import dualtwin.perception.known as known
+
+    monkeypatch.setattr(known, "DEFAULT_MODEL_PATH", tmp_path / "known_tools.onnx")
+    options, line = known_tool_options(None, None)
+    assert options is None and "known-tool detection off" in line and "known_tools.onnx" in line
