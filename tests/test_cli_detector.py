@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 
-from fakes.tool_detections import detector_seeing
-from fakes.yolo_onnx import write_wrong_output_onnx, write_yolo_onnx, yolo_output
 from typer.testing import CliRunner
 
 from dualtwin.camera.simulated import SimulatedD415
@@ -15,6 +13,8 @@ from dualtwin.cli import app
 from dualtwin.sim.world import PhysicalWorld
 from dualtwin.twin.scene_file import load_scene_file
 from dualtwin.twin.tools import CLASS_NAMES
+from fakes.tool_detections import detector_seeing
+from fakes.yolo_onnx import write_wrong_output_onnx, write_yolo_onnx, yolo_output
 
 runner = CliRunner()
 SCENE_TOML = """

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from fakes.tool_detections import detector_seeing
 
 from dualtwin.camera.simulated import SimulatedD415
 from dualtwin.experiments.demo import DemoConfig
@@ -18,6 +17,7 @@ from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sim.world import PhysicalWorld
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.scene_objects import SceneObject
+from fakes.tool_detections import detector_seeing
 
 RETRACTOR = SceneObject(known=True, kind="retractor", pos_m=(0.20, -0.17, 0.019), euler_deg=(0, 0, 10))
 SCENE = SceneConfig(objects=(RETRACTOR,))

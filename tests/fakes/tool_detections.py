@@ -11,12 +11,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from fakes.yolo_onnx import write_yolo_onnx, yolo_output
 
 from dualtwin.camera.source import project_points
 from dualtwin.perception.live_known import KnownToolOptions
 from dualtwin.spatial import quat_from_euler_xyz, quat_to_matrix
 from dualtwin.twin.tools import CLASS_NAMES, tool_kind
+from fakes.yolo_onnx import write_yolo_onnx, yolo_output
 
 INPUT_PX = 320
 _SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
