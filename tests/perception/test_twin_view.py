@@ -32,3 +32,28 @@ def test_a_known_tool_is_masked_and_an_unknown_box_is_found():
                 found = detect_against_twin(detector, frame, dt2, ignore)
                 assert len(found) == 1, factor  # the box; the known capsule is masked
                 assert np.linalg.norm(found[0].centroid_m[:2] - [0.09, -0.05]) < 0.02
+
+
+def test_catalogued_tools_are_placed_through_the_tool_slots_and_masked():
+    tools = tuple(
+        SceneObject(known=True, kind=kind, pos_m=pos, euler_deg=(0, 0, yaw))
+        for kind, pos, yaw in (
+            ("scissors", (0.12, 0.16, 0.002), -20.0),
+            ("retractor", (0.20, -0.17, 0.019), 10.0),
+        )
+    )
+    unknown = SceneObject(shape="box", size_m=(0.04, 0.04, 0.04), pos_m=(0.09, -0.05, 0.02))
+    scene = SceneConfig(objects=(*tools, unknown))
+    world = PhysicalWorld(scene)
+    with SimulatedUR3(world=world) as robot, SimulatedD415(world) as camera:
+        frame = camera.read()
+        with DigitalTwin(scene, name="DT2") as dt2:
+            ignore = place_known_objects(dt2, scene)
+            assert [h.kind for h in dt2.tools.placed] == ["scissors", "retractor"]
+            assert dt2.objects.placed == []
+            assert set(dt2.tools.geom_ids().tolist()) <= set(ignore.tolist())
+            joints = robot.read_joints()
+            dt2.sync_joints(joints.position_rad, gripper=joints.gripper)
+            found = detect_against_twin(DiscrepancyDetector(DiscrepancyConfig()), frame, dt2, ignore)
+            assert len(found) == 1  # the box; both tools are where DT2 has them
+            assert np.linalg.norm(found[0].centroid_m[:2] - [0.09, -0.05]) < 0.02

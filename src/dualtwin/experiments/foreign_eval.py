@@ -9,8 +9,9 @@ camera sees only the near side). Clusters on no foreign object are false positiv
 received frame to its clouds (DT2's render included; the camera's own simulation excluded, since on
 real hardware the camera does that part).
 
-Known objects (`known = true`) are placed in DT2 as a perfect known-object detector would report them,
-so this evaluates the foreign-object pipeline alone.
+Known objects (`known = true`) are placed in DT2 as a perfect known-object detector would report them
+(catalogued tools, `kind = ...`, through DT2's tool slots, `twin.tools`, at the scene's poses, which are
+the physical world's), so this evaluates the foreign-object pipeline alone.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ One place for what the evaluation (`experiments/foreign_eval.py`) and the live p
   segmentation at 1/2 of that (the robot's and known objects' masks are dilated 8 px anyway): about
   half the cost of a full-size render on software GL;
 - known objects (`known = true` in a scene file) are placed in the twin as the known-object detector
-  would report them, and masked out with the robot.
+  would report them, and masked out with the robot: catalogued tools (`kind = ...`) through the twin's
+  tool slots (`twin.tools`), other known objects as primitive objects.
 """
 
 from __future__ import annotations
@@ -29,9 +30,12 @@ def place_known_objects(twin: DigitalTwin, scene: SceneConfig) -> np.ndarray:
     for obj in scene.objects:
         if obj.known:
             rotation = quat_from_euler_xyz(np.radians(obj.euler_deg))
-            twin.add_object(obj.shape, obj.size_m, obj.pos_m, rotation, obj.rgba)
+            if obj.kind:
+                twin.tools.add(obj.kind, obj.pos_m, rotation)
+            else:
+                twin.add_object(obj.shape, obj.size_m, obj.pos_m, rotation, obj.rgba)
     known = [handle.geom_id for handle in twin.objects.placed]
-    return np.concatenate([twin.robot_geom_ids, known]).astype(int)
+    return np.concatenate([twin.robot_geom_ids, known, twin.tools.geom_ids()]).astype(int)
 
 
 def detect_against_twin(

@@ -5,7 +5,7 @@ The simulated robot (robot/simulated.py) and camera (camera/simulated.py) attach
 world, and evaluation code (experiments/), reads its ground truth.
 """
 
-from dualtwin.sim.ground_truth import GroundTruth, PenMarks, TipRecord
+from dualtwin.sim.ground_truth import GroundTruth, PenMarks, TipRecord, ToolPose
 from dualtwin.sim.physical_file import load_physical_file, physical_variant_from_text
 from dualtwin.sim.variant import UR3_ENCODER_RESOLUTION_RAD, PhysicalVariant, nominal_base_pose
 from dualtwin.sim.world import PhysicalWorld, WorldObject
@@ -17,6 +17,7 @@ __all__ = [
     "PhysicalVariant",
     "PhysicalWorld",
     "TipRecord",
+    "ToolPose",
     "WorldObject",
     "load_physical_file",
     "nominal_base_pose",

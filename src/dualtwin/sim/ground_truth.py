@@ -1,5 +1,6 @@
 """Ground truth of the simulated physical world, for evaluation only: the true tool tip (now, and as
-recorded while the world stepped), the pen marks on the sheet, and where the scene's objects are."""
+recorded while the world stepped), the pen marks on the sheet, and where the scene's objects and the
+placed known tools are."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dualtwin.spatial import Pose, matrix_to_quat
+from dualtwin.spatial import Pose, matrix_to_quat, quat_to_matrix
+from dualtwin.twin.tool_slots import ToolSlots
 
 INITIAL_ROWS = 1024
 
@@ -35,6 +37,23 @@ class TipRecord:
     time_s: np.ndarray
     wall_time_s: np.ndarray
     position_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class ToolPose:
+    """A placed known tool's true pose: its kind, reference point (world frame, m), orientation (w x y z)
+    and yaw (rad, the tool's +x axis about world +z, in (−π, π])."""
+
+    kind: str
+    position_m: np.ndarray
+    quat: np.ndarray
+    yaw_rad: float
+
+
+def yaw_of_quat(quat: np.ndarray) -> float:
+    """Return the yaw (rad) of a frame's +x axis about world +z: atan2 of its x axis's y and x."""
+    rotation = quat_to_matrix(quat)
+    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
 
 
 class _Rows:
@@ -75,8 +94,10 @@ class GroundTruth:
         data: mujoco.MjData,
         link_mass_kg: np.ndarray,
         object_bodies: dict[str, int],
+        tools: ToolSlots | None = None,
     ) -> None:
         self._model, self._data = model, data
+        self._tools = tools
         self._tip_site = model.site("pen_tip").id
         self._base_body = model.body("base_link").id
         self._object_bodies = dict(object_bodies)
@@ -103,6 +124,18 @@ class GroundTruth:
             name: Pose(self._data.xpos[body].copy(), self._data.xquat[body].copy())
             for name, body in self._object_bodies.items()
         }
+
+    def tool_poses(self) -> list[ToolPose]:
+        """Return the true pose of every known tool placed in the world, in the order they were placed."""
+        if self._tools is None:
+            return []
+        poses = []
+        for handle in self._tools.placed:
+            position, quat = self._tools.pose(handle)
+            poses.append(
+                ToolPose(kind=handle.kind, position_m=position, quat=quat, yaw_rad=yaw_of_quat(quat))
+            )
+        return poses
 
     def marks(self) -> PenMarks:
         """Return a copy of every pen mark recorded since the start or the last clear_marks()."""

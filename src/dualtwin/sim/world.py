@@ -2,7 +2,10 @@
 
 One MuJoCo model and its state, built from the scene with a `PhysicalVariant` (link masses, joint
 friction, drive lag, base calibration offset, encoder resolution): the "real" world that the twins do not
-share. It holds the scene's objects (`[[object]]`), which the twins lack, and the ground truth.
+share. It holds the scene's objects (`[[object]]`), which the twins lack, and the ground truth. The
+scene's catalogued known tools (`known = true, kind = "..."`) are placed at build in its tool slots,
+`tools` (twin/tool_slots.py), where a dataset generator may also move them; its other objects are fixed
+bodies (`objects`).
 
 What belongs to the world, as it would to the physical cell:
 
@@ -37,9 +40,11 @@ from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.sim.ground_truth import GroundTruth
 from dualtwin.sim.variant import ARM_JOINTS, PhysicalVariant
 from dualtwin.small_vectors import OUT, VEC
+from dualtwin.spatial import quat_from_euler_xyz
 from dualtwin.twin.scene import build_scene
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.scene_objects import SceneObject
+from dualtwin.twin.tool_slots import ToolSlots
 from dualtwin.twin.ur3 import LINK_NAMES
 
 DEFAULT_TIP_RECORD_HZ = 500.0  # the servo rate of an e-Series controller: one record per servo tick
@@ -128,10 +133,16 @@ class PhysicalWorld:
                 geom_id=model.geom(f"{name}_geom").id,
             )
             for k, obj in enumerate(self.scene.objects)
+            if not obj.kind
         )
-        """The scene's extra objects (`[[object]]`), in the scene's order."""
+        """The scene's extra objects (`[[object]]`) but its catalogued tools, in the scene's order."""
+        self.tools = ToolSlots(model, data)
+        """The known tools in the world (SIMULATION: the scene's catalogued tools, placed at build)."""
+        for obj in self.scene.objects:
+            if obj.kind:
+                self.tools.add(obj.kind, obj.pos_m, quat_from_euler_xyz(np.radians(obj.euler_deg)))
         self.ground_truth = GroundTruth(
-            model, data, variant.link_mass_kg(), {o.name: o.body_id for o in self.objects}
+            model, data, variant.link_mass_kg(), {o.name: o.body_id for o in self.objects}, self.tools
         )
         """EVALUATION ONLY: see GroundTruth."""
         lag_s = variant.actuator_lag_s

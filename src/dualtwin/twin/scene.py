@@ -17,6 +17,7 @@ from dualtwin.twin.gripper import add_gripper_actuator, add_gripper_with_pen
 from dualtwin.twin.scene_config import CameraConfig, SceneConfig
 from dualtwin.twin.shapes import SHAPE_GEOM_TYPES, geom_size_from_dimensions
 from dualtwin.twin.spiral import printed_sheet_image
+from dualtwin.twin.tools import TOOL_CATALOGUE, TOOL_MATERIAL, TOOL_RGBA, TOOL_SHININESS, TOOL_SPECULAR
 from dualtwin.twin.ur3 import UR3_DH_D_M, Ur3Params, add_ur3, add_ur3_actuators
 
 WORLD_CONTYPE = 1
@@ -149,8 +150,53 @@ def _add_object_slots(spec: mujoco.MjSpec, config: SceneConfig) -> None:
             geom.contype, geom.conaffinity = 0, 0
 
 
+def tool_slot_name(kind: str, slot: int) -> str:
+    """Return the body name of a kind's tool slot; its geoms are `<body>_part_<i>`."""
+    return f"tool_{kind}_{slot}"
+
+
+def tool_slot_counts(config: SceneConfig) -> dict[str, int]:
+    """Return how many slots each catalogued kind gets: tools_per_kind, or as many as the scene places."""
+    counts = {kind.name: config.object_slots.tools_per_kind for kind in TOOL_CATALOGUE}
+    for obj in config.objects:
+        if obj.kind:
+            counts[obj.kind] = max(counts[obj.kind], sum(1 for o in config.objects if o.kind == obj.kind))
+    return counts
+
+
+def _add_tool_slots(spec: mujoco.MjSpec, config: SceneConfig) -> None:
+    # One material for every tool (steel's highlight); the geoms' own rgba is the colour, so a stale tool
+    # is recoloured by its geom_rgba alone (MuJoCo draws a geom's rgba over its material's when set).
+    material = spec.add_material()
+    material.name = TOOL_MATERIAL
+    material.rgba = list(TOOL_RGBA)
+    material.specular = TOOL_SPECULAR
+    material.shininess = TOOL_SHININESS
+    counts = tool_slot_counts(config)
+    for kind in TOOL_CATALOGUE:
+        for k in range(counts[kind.name]):
+            body = spec.worldbody.add_body()
+            body.name = tool_slot_name(kind.name, k)
+            body.mocap = True
+            body.pos = [0, 0, HIDDEN_Z_M]
+            for i, part in enumerate(kind.parts):
+                geom = body.add_geom()
+                geom.name = f"{body.name}_part_{i}"
+                geom.type = SLOT_SHAPES[part.shape]
+                geom.size = geom_size_from_dimensions(part.shape, part.size_m)
+                geom.pos = list(part.pos_m)
+                geom.quat = part.quat
+                geom.material = TOOL_MATERIAL
+                geom.rgba = list(TOOL_RGBA)
+                geom.group = HIDDEN_GEOM_GROUP
+                geom.contype, geom.conaffinity = 0, 0
+
+
 def _add_scene_objects(spec: mujoco.MjSpec, config: SceneConfig) -> None:
+    # Catalogued tools (`kind = ...`) go into the tool slots instead (the physical world places them).
     for k, obj in enumerate(config.objects):
+        if obj.kind:
+            continue
         body = spec.worldbody.add_body()
         body.name = obj.name or f"scene_object_{k}"
         body.pos = list(obj.pos_m)
@@ -241,6 +287,7 @@ def build_scene_spec(config: SceneConfig, variant: WorldVariant | None = None) -
     for cam in config.cameras:
         _add_camera(spec, cam)
     _add_object_slots(spec, config)
+    _add_tool_slots(spec, config)
     if variant.with_scene_objects:
         _add_scene_objects(spec, config)
 

@@ -108,15 +108,17 @@ def default_overview() -> CameraConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ObjectSlotsConfig:
-    """How many objects of each shape can be added while running (pre-allocated, so no recompile)."""
+    """How many objects of each shape, and known tools of each kind, can be added while running
+    (pre-allocated, so no recompile). A scene file with more tools of one kind gets that many slots."""
 
     spheres: int = 64
     boxes: int = 8
     cylinders: int = 8
     capsules: int = 4
+    tools_per_kind: int = 2  # of each kind in twin/tools.py's catalogue (twin/tool_slots.py)
 
     def __post_init__(self) -> None:
-        for name in ("spheres", "boxes", "cylinders", "capsules"):
+        for name in ("spheres", "boxes", "cylinders", "capsules", "tools_per_kind"):
             if not 0 <= getattr(self, name) <= 4096:
                 raise ConfigError(f"object_slots.{name} must be in [0, 4096], got {getattr(self, name)}")
 

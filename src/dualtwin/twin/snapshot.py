@@ -8,6 +8,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from dualtwin.errors import ConfigError
+from dualtwin.spatial import quat_from_euler_xyz
 from dualtwin.twin.scene import WorldVariant
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -53,6 +54,9 @@ def render_snapshot(
         raise ConfigError(f"snapshot output must be a .png file, got {out_path}")
     # The scene file's extra objects exist in the physical world only; with_objects shows that world's view.
     with DigitalTwin(config, variant=WorldVariant(with_scene_objects=with_objects)) as twin:
+        for obj in twin.config.objects if with_objects else ():
+            if obj.kind:  # catalogued tools live in tool slots, as the physical world places them
+                twin.tools.add(obj.kind, obj.pos_m, quat_from_euler_xyz(np.radians(obj.euler_deg)))
         if joints_rad is not None:
             twin.sync_joints(joints_rad)
         twin.render_option.sitegroup[4] = int(show_spheres)

@@ -1,7 +1,8 @@
 """DigitalTwin: one MuJoCo world of the UR3 cell that can be stepped, commanded, sensed and rendered.
 
 DT1 (operator side) steps physics so its pen can touch things and push back; DT2 (remote side) mirrors
-the measured robot with `sync_joints()`. Both add, move and remove objects while running.
+the measured robot with `sync_joints()`. Both add, move and remove objects (`objects`) and known tools
+(`tools`, twin/tool_slots.py) while running.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dualtwin.twin.objects import ObjectHandle, ObjectSlots
 from dualtwin.twin.render import RenderedFrame, SceneRenderer
 from dualtwin.twin.scene import WorldVariant, build_scene
 from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.tool_slots import ToolSlots
 from dualtwin.twin.ur3 import JOINT_NAMES
 
 N_ARM_JOINTS = 6
@@ -122,6 +124,8 @@ class DigitalTwin:
         self._pen_spring_qpos = m.jnt_qposadr[m.joint("pen_spring").id]
         self._contact_force = np.zeros(6)
         self.objects = ObjectSlots(m, self.data)
+        self.tools = ToolSlots(m, self.data)
+        """The known tools placed in this twin (catalogue kinds, twin/tools.py), e.g. from ObjectUpdates."""
         self._obstacle_spheres: list[ObjectHandle] = []
         self._renderers: dict[tuple[int, int], SceneRenderer] = {}
         self.render_option = mujoco.MjvOption()  # what renders show; sitegroup[4] = RMPflow's spheres
@@ -156,8 +160,10 @@ class DigitalTwin:
         return self._jnt_range.copy()
 
     def reset(self, q: np.ndarray | None = None) -> None:
-        """Return to the home keyframe (or to joints q), at rest, time zero."""
+        """Return to the home keyframe (or to joints q), at rest, time zero; placed tools stay put."""
+        tool_poses = self.tools.poses()
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
+        self.tools.restore_poses(tool_poses)  # the keyframe would send their mocap bodies back home
         if q is not None:
             q = _check_joints(q, "reset joints")
             self.data.qpos[self._arm_qpos] = q
