@@ -159,6 +159,49 @@ def snapshot(
 
 
 @app.command()
+def dataset(
+    images: Annotated[int, typer.Option("--images", help="How many images to write (both splits).")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out", help="Directory to write into (new or empty, or an earlier dataset: replaced)."
+        ),
+    ],
+    seed: Annotated[int, typer.Option("--seed", help="Seed: the same seed writes the same images.")] = 0,
+    val_fraction: Annotated[
+        float, typer.Option("--val-fraction", help="Share of the images held out as the validation split.")
+    ] = 0.15,
+    scene: SceneOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar on stderr.")] = False,
+) -> None:
+    """Write synthetic known-tool training images in YOLO format (ultralytics), from the simulated D415.
+
+    Each image is the physical world's D415 (with its noise model) looking at the cell dressed at random:
+    tools of the catalogue (none to eight, some cut by the image border), foreign objects and the spiral
+    sheet as distractors, lighting, table and sheet colours, the robot in view and in the way, then
+    colour jitter. Labels are the boxes of each tool's visible pixels. Writes DIR/images/{train,val},
+    DIR/labels/{train,val}, DIR/data.yaml and DIR/dataset.json (seed, counts, the command).
+    """
+    from dualtwin.perception.dataset import write_dataset
+
+    command = "dualtwin dataset " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "dualtwin dataset"
+    manifest = write_dataset(
+        out,
+        images,
+        seed,
+        val_fraction=val_fraction,
+        progress=not quiet,
+        scene=_load_scene(scene) if scene else None,
+        command=command,
+    )
+    typer.echo(
+        f"wrote {manifest.images['train']} training and {manifest.images['val']} validation images "
+        f"({manifest.instances['train']} + {manifest.instances['val']} tools) to {out}, "
+        f"{manifest.images_per_s:.1f} images/s"
+    )
+
+
+@app.command()
 def trace(
     scene: SceneOption = None,
     speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 20.0,

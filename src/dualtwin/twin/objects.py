@@ -130,3 +130,5 @@ class ObjectSlots:
         for handle in self.placed:
             if shape is None or handle.shape == shape:
                 self.remove(handle)
+        for free in self._free.values():  # slot 0 first again, whatever the order of removal
+            free.sort(key=lambda handle: -handle.slot)

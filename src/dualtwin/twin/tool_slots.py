@@ -171,6 +171,8 @@ class ToolSlots:
         for handle in self.placed:
             if kind is None or handle.kind == kind:
                 self.remove(handle)
+        for free in self._free.values():  # slot 0 first again, whatever the order of removal
+            free.sort(key=lambda handle: -handle.slot)
 
     def restore_poses(self, poses: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]) -> None:
         """Put placed tools back at poses taken with `pose()` (a data reset moves mocap bodies home)."""
