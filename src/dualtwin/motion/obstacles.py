@@ -82,9 +82,13 @@ class Obstacles:
             )
         if np.any(self.box_half_sizes_m <= 0):
             raise ConfigError(f"Obstacles.box_half_sizes_m must be positive, got {self.box_half_sizes_m!r}")
-        for k, r in enumerate(self.box_rotations):
-            if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
-                raise ConfigError(f"Obstacles.box_rotations[{k}] is not a rotation matrix: {r.tolist()}")
+        # All boxes at once (a loop of allclose took ~20 µs a box, and DT1 rebuilds these in loop 1).
+        r, eye = self.box_rotations, np.eye(3)
+        orthonormal = np.all(np.abs(r @ r.transpose(0, 2, 1) - eye) <= 1e-6 + 1e-5 * eye, axis=(1, 2))
+        bad = np.flatnonzero(~orthonormal | (np.linalg.det(r) < 0)) if n_boxes else []
+        if len(bad):
+            k = int(bad[0])
+            raise ConfigError(f"Obstacles.box_rotations[{k}] is not a rotation matrix: {r[k].tolist()}")
         if self.table_height_m is not None and not np.isfinite(self.table_height_m):
             raise ConfigError(f"Obstacles.table_height_m must be finite or None, got {self.table_height_m}")
 

@@ -46,6 +46,7 @@ from dualtwin.twin.tools import TOOL_CATALOGUE, ToolKind
 from dualtwin.twin.twin import DigitalTwin
 
 logger = logging.getLogger(__name__)
+_NO_POINTS = np.zeros((0, 3))
 
 
 @dataclass
@@ -56,6 +57,7 @@ class PlacedTool:
     handle: ToolHandle
     position_m: np.ndarray
     quat: np.ndarray  # w, x, y, z
+    rotation: np.ndarray  # its 3×3 matrix, kept for the obstacles
     stale: bool = False
 
 
@@ -134,7 +136,11 @@ class ToolPlacement:
                 self._log_once("slot", f"dropped an object update: {exc}; further ones are only counted")
                 return False
             placed = self.tools[update.object_id] = PlacedTool(
-                kind=kind, handle=handle, position_m=np.array(position), quat=quat
+                kind=kind,
+                handle=handle,
+                position_m=np.array(position),
+                quat=quat,
+                rotation=quat_to_matrix(quat),
             )
             counts.added += 1
             changed = True
@@ -142,6 +148,7 @@ class ToolPlacement:
             self.twin.tools.move(placed.handle, position, quat)
             placed.position_m[:] = position
             placed.quat[:] = quat
+            placed.rotation[:] = quat_to_matrix(quat)
             counts.moved += 1
             changed = True
         stale = not update.visible
@@ -167,11 +174,15 @@ class ToolPlacement:
 
     def obstacles(self, points_m: np.ndarray | None = None) -> Obstacles:
         """RMPflow's obstacles: each tool's bounding box, touchable, and the foreign points (N×3) if any."""
-        tools = list(self.tools.values())
+        tools = self.tools.values()
+        n = len(tools)
+        centres, half_sizes, rotations = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3, 3))
+        for k, tool in enumerate(tools):
+            centres[k], half_sizes[k], rotations[k] = tool.position_m, tool.kind.dimensions_m, tool.rotation
         return Obstacles(
-            box_centres_m=np.array([t.position_m for t in tools]).reshape(-1, 3),
-            box_half_sizes_m=np.array([t.kind.dimensions_m for t in tools]).reshape(-1, 3) / 2,
-            box_rotations=np.array([quat_to_matrix(t.quat) for t in tools]).reshape(-1, 3, 3),
-            box_pen_touchable=np.ones(len(tools), dtype=bool),
-            points_m=np.zeros((0, 3)) if points_m is None else points_m,
+            box_centres_m=centres,
+            box_half_sizes_m=half_sizes / 2,
+            box_rotations=rotations,
+            box_pen_touchable=np.ones(n, dtype=bool),
+            points_m=_NO_POINTS if points_m is None else points_m,
         )
