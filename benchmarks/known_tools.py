@@ -44,6 +44,7 @@ SCENE = Path(__file__).parents[1] / "examples" / "scenes" / "known_tools.toml"
 SERVO_S = float(os.environ.get("DUALTWIN_BENCH_SERVO_S", "14"))  # shorter only to try the script out
 RUNS = int(os.environ.get("DUALTWIN_BENCH_RUNS", "2"))
 UPDATES = 2000
+DETECTOR_FRAMES = 40
 SUMMARY_KEYS = (
     "servo_missed_ratio",
     "servo_teleop_ticks",
@@ -113,6 +114,23 @@ def loop1_update_cost_us() -> dict:
     return {"move": stats(moves), "keepalive": stats(keepalives)}
 
 
+def detector_alone_ms(known: KnownToolOptions) -> float:
+    """The detector's cost on one frame of the known-tools scene (detect, 3D), alone in this process:
+    the median of DETECTOR_FRAMES runs, ms."""
+    from dualtwin.camera.simulated import SimulatedD415
+    from dualtwin.sim.world import PhysicalWorld
+
+    detector = known.load_detector()
+    with SimulatedD415(PhysicalWorld(load_scene_file(SCENE))) as camera:
+        frame = camera.read()
+    samples = []
+    for _ in range(DETECTOR_FRAMES):
+        started = time.perf_counter()
+        detector.observe(frame, frame.camera_pose)
+        samples.append(time.perf_counter() - started)
+    return round(1000 * float(np.median(samples[3:])), 2)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--detector", type=Path, help="a YOLOv8 ONNX export (default: the shipped model)")
@@ -131,6 +149,7 @@ def main() -> None:
         without.append(teleoperated_servo(None))
         beside.append(teleoperated_servo(known))
     update_cost = loop1_update_cost_us()
+    alone_ms = detector_alone_ms(known)
 
     def mean(runs, key):
         return round(float(np.mean([r[key] for r in runs])), 5)
@@ -145,6 +164,8 @@ def main() -> None:
         "perception_fps_without_detector": mean(without, "perception_fps"),
         "perception_fps_with_detector": mean(beside, "perception_fps"),
         "detector_fps": mean(beside, "detector_fps"),
+        "detector_alone_ms": alone_ms,
+        "detector_alone_fps": round(1000 / alone_ms, 1),
         "known_objects_seen": [r["known_objects_seen"] for r in beside],
         "object_updates_sent": [r["object_updates_sent"] for r in beside],
         "loop1_object_update_us": update_cost,
@@ -179,6 +200,7 @@ def main() -> None:
                 f"{results['detector_fps']:.1f} fps",
                 "≥ 15 fps",
             ),
+            ("detector (detect + 3D) alone in a process", f"{results['detector_alone_fps']:.1f} fps", ""),
             (
                 "loop 1: an update that moves a tool, median / p99",
                 f"{update_cost['move']['median_us']:.0f} / {update_cost['move']['p99_us']:.0f} µs",
