@@ -317,7 +317,7 @@ SUMMARY_LABELS = [
     ("foreign_objects_seen", "foreign objects seen (last frame)", ""),
     ("clouds_sent", "foreign-object clouds sent (remote)", ""),
     ("clouds_received", "foreign-object clouds received (operator)", ""),
-    ("detector_fps", "known-tool detector, frames per second its cost allows", "fps"),
+    ("detector_fps", "known-tool detector (its cost per frame)", "fps"),
     ("known_objects_seen", "known tools in view (last frame)", ""),
     ("object_updates_sent", "known-tool updates sent (remote)", ""),
     ("object_updates_received", "known-tool updates received (operator)", ""),
