@@ -627,10 +627,15 @@ def _perception_options(
     return PerceptionOptions(rate_hz=rate_hz, camera=SimulatedD415Config(seed=seed), known=known)
 
 
-def _known_tools(detector: Path | None, classes: Path | None, no_detector: bool):
-    """The known-tool detector's options (None: off); says once when the shipped model is absent."""
+def _known_tools(detector: Path | None, classes: Path | None, no_detector: bool, perception_on: bool):
+    """The known-tool detector's options (None: off, or perception off); says once when the shipped
+    model is absent. It runs in the perception process, so without perception nothing is loaded."""
     from dualtwin.perception.live_known import known_tool_options
 
+    if no_detector and (detector is not None or classes is not None):
+        known_tool_options(detector, classes, enabled=False)  # the error: one or the other
+    if not perception_on:
+        return None
     options, line = known_tool_options(detector, classes, enabled=not no_detector)
     if line is not None:
         typer.echo(line)
@@ -804,7 +809,12 @@ def demo(
             scene_config,
             perception_rate_hz,
             seed,
-            known=_known_tools(detector, classes, no_detector) if perception is not False else None,
+            known=_known_tools(
+                detector,
+                classes,
+                no_detector,
+                perception if perception is not None else _has_objects(scene_config),
+            ),
             known_given=detector is not None,
         ),
         pin_cores=pin,
@@ -1066,7 +1076,8 @@ def remote(
                 "calibrated pose and intrinsics). Use --camera none"
             )
         camera = "none"  # auto
-    known = _known_tools(detector, classes, no_detector) if camera != "none" else None
+    looking = camera == "sim" or (camera == "auto" and _has_objects(scene_config))
+    known = _known_tools(detector, classes, no_detector, looking)
     perception = _camera_perception(
         camera, scene_config, perception_rate_hz, known=known, known_given=detector is not None
     )
