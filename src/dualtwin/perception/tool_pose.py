@@ -1,0 +1,344 @@
+"""A known tool's pose on the table from the depth inside its detected box.
+
+The camera sees the top and the near sides of a tool lying on the table. Inside the detector's box:
+
+1. The depth is smoothed (a 3×3 mean over valid pixels: the D415's σ_Z of ~1.5 mm at 0.85 m falls to
+   ~0.5 mm) only to decide which pixels are the tool; the points themselves keep the raw depth.
+2. The support under the tool: the median height of the box's pixels near the table plane (its lower
+   part, so the tool's own pixels do not lift it), the table plane where too few are left.
+3. The tool's pixels: higher than the support by more than the kind's threshold (0.4 of its height,
+   1–4 mm), lower than the support plus twice its height (the robot's arm over it is not the tool);
+   the largest connected region and those at least a quarter of its size (a neighbour cut by the box
+   is usually smaller).
+4. Their raw depth, deprojected with the intrinsics and the camera's extrinsics, gives world points,
+   each weighted by depth² (the table area one pixel covers grows with Z²).
+5. In the table plane: the points' principal axes, and the centre of their extents along them (the 2nd
+   and 98th weighted percentiles, robust to stray pixels). The same is computed once per kind from its
+   catalogue parts (`ToolFootprint`: the top view of the parts tall enough to pass step 3), so the
+   reference point is found even when part of the tool is too thin to rise out of the depth noise:
+   the rotation is the one taking the kind's principal axes onto the measured ones, the translation
+   the one taking the kind's extents centre onto the measured one.
+6. Yaw ambiguity: principal axes have no sign. For a kind with no symmetry (360°) whose visible mass
+   is off its extents' centre (a scalpel's handle, a suction tip's grip), the sign is the one that
+   puts the measured points' mean on the same side of the extents' centre as the kind's (skew). A
+   kind symmetric under a half turn (180°) needs no sign; a 360° kind with too little skew is reported
+   with the sign the eigenvector solver gives (then the yaw may be off by 180°: the evaluation shows
+   it).
+7. Height: the reference point is half the kind's height above the support (the contract's point: the
+   bounding-box centre of a tool lying flat); for a kind outside the catalogue, half the 95th percentile
+   of the points' height.
+
+Frames: the camera pose is the optical frame in the world (camera/source.py); the table plane is world
+z = `table_z_m` (the table frame's origin is the table-top centre, so 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from dualtwin.errors import ConfigError
+from dualtwin.spatial import Pose, quat_from_euler_xyz, quat_to_matrix
+
+_FOOTPRINT_CELL_M = 0.001  # the top view of a kind is rasterised on this grid
+
+
+class ToolPartLike(Protocol):
+    """One primitive of a kind in its tool frame (twin/tools.py's ToolPart)."""
+
+    shape: str
+    size_m: tuple[float, ...]
+    pos_m: tuple[float, float, float]
+    euler_deg: tuple[float, float, float]
+
+
+class ToolKindLike(Protocol):
+    """What this module needs of a catalogue kind (twin/tools.py's ToolKind)."""
+
+    name: str
+    parts: Sequence[ToolPartLike]
+    dimensions_m: tuple[float, float, float]
+    yaw_symmetry_deg: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class ToolPoseConfig:
+    """Tuning of the pose from depth; defaults fit a D415 at 0.4–1 m over the table (module doc)."""
+
+    table_z_m: float = 0.0
+    support_band_m: float = 0.01  # pixels within this of the table plane may be the support
+    smoothing_px: int = 3
+    min_threshold_m: float = 0.001  # the tool's pixels rise above the support by 0.4·height, clipped to these
+    max_threshold_m: float = 0.004
+    threshold_fraction: float = 0.4
+    min_points: int = 30  # fewer tool pixels than this: no pose (the box is reported without one)
+    extent_percentile: float = 2.0
+    component_fraction: float = 0.25
+    min_skew_m: float = 0.003  # a kind's visible mean this far off its extents' centre decides the sign
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.smoothing_px, int) and self.smoothing_px >= 1 and self.smoothing_px % 2):
+            raise ConfigError(
+                f"ToolPoseConfig.smoothing_px must be an odd integer ≥ 1, got {self.smoothing_px}"
+            )
+        if not 0 < self.min_threshold_m <= self.max_threshold_m:
+            raise ConfigError(
+                "ToolPoseConfig: need 0 < min_threshold_m ≤ max_threshold_m, got "
+                f"{self.min_threshold_m}, {self.max_threshold_m}"
+            )
+        if not 0 <= self.extent_percentile < 50:
+            raise ConfigError(
+                f"ToolPoseConfig.extent_percentile must be in [0, 50), got {self.extent_percentile}"
+            )
+        if self.min_points < 3:
+            raise ConfigError(f"ToolPoseConfig.min_points must be ≥ 3, got {self.min_points}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ToolFootprint:
+    """What depth sees of one kind lying flat, in its tool frame (x along the tool, z up; module doc).
+
+    `centre_m`: the centre of the visible top view's extents along its principal axes; `axis_angle_rad`:
+    the major principal axis's angle from the tool's +x; `skew_m`: how far the visible mean lies from
+    that centre along the major axis (signed). `height_m` is None for a kind outside the catalogue.
+    """
+
+    name: str
+    height_m: float | None
+    size_m: tuple[float, float, float]
+    yaw_symmetry_deg: float
+    threshold_m: float
+    centre_m: np.ndarray
+    axis_angle_rad: float
+    skew_m: float
+
+    @property
+    def directional(self) -> bool:
+        """Whether the yaw's sign is decided by the points' skew (no symmetry and enough skew)."""
+        return self.yaw_symmetry_deg >= 360.0 and abs(self.skew_m) > 0.0
+
+
+def _part_volume_points(shape: str, size_m: Sequence[float]) -> np.ndarray:
+    """Return points filling a primitive (part frame, metres) on a ≤1 mm lattice (odd counts: centre kept)."""
+    size = np.asarray(size_m, float)
+    if shape == "box":
+        half = size / 2
+    elif shape == "sphere":
+        half = np.full(3, size[0] / 2)
+    elif shape == "cylinder":
+        half = np.array([size[0] / 2, size[0] / 2, size[1] / 2])
+    elif shape == "capsule":
+        half = np.array([size[0] / 2, size[0] / 2, size[1] / 2 + size[0] / 2])
+    else:
+        raise ConfigError(f"unknown tool part shape {shape!r}; use box, cylinder, capsule or sphere")
+    axes = []
+    for h in half:
+        n = int(math.ceil(2 * h / _FOOTPRINT_CELL_M / 2)) * 2 + 1
+        axes.append(np.linspace(-h, h, max(n, 3)))
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    if shape == "sphere":
+        grid = grid[np.linalg.norm(grid, axis=1) <= half[0] + 1e-12]
+    elif shape == "cylinder":
+        grid = grid[np.hypot(grid[:, 0], grid[:, 1]) <= half[0] + 1e-12]
+    elif shape == "capsule":
+        along = np.clip(grid[:, 2], -size[1] / 2, size[1] / 2)
+        grid = grid[np.hypot(np.hypot(grid[:, 0], grid[:, 1]), grid[:, 2] - along) <= half[0] + 1e-12]
+    return grid
+
+
+def _weighted_percentile(values: np.ndarray, weights: np.ndarray, percent: float) -> float:
+    order = np.argsort(values, kind="stable")
+    cumulative = np.cumsum(weights[order])
+    target = percent / 100.0 * cumulative[-1]
+    return float(values[order][min(int(np.searchsorted(cumulative, target)), len(values) - 1)])
+
+
+def _principal_frame(
+    xy: np.ndarray, weights: np.ndarray, percentile: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (weighted mean, 2×2 principal axes as columns [major, major⊥], extents centre in them)."""
+    w = weights / weights.sum()
+    mean = w @ xy
+    d = xy - mean
+    cov = (d * w[:, None]).T @ d
+    _, vectors = np.linalg.eigh(cov)
+    major = vectors[:, 1]
+    axes = np.column_stack([major, [-major[1], major[0]]])
+    coords = d @ axes
+    centre = np.array(
+        [
+            (
+                _weighted_percentile(coords[:, k], w, percentile)
+                + _weighted_percentile(coords[:, k], w, 100 - percentile)
+            )
+            / 2
+            for k in range(2)
+        ]
+    )
+    return mean, axes, centre
+
+
+def kind_threshold_m(height_m: float, config: ToolPoseConfig) -> float:
+    """Return how far above the support a pixel must be to count as the tool, for a kind this tall."""
+    return float(
+        np.clip(config.threshold_fraction * height_m, config.min_threshold_m, config.max_threshold_m)
+    )
+
+
+def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> ToolFootprint:
+    """Return what depth sees of a catalogue kind lying flat (module doc, step 5)."""
+    config = config or ToolPoseConfig()
+    height = float(kind.dimensions_m[2])
+    threshold = kind_threshold_m(height, config)
+    points = []
+    for part in kind.parts:
+        local = _part_volume_points(part.shape, part.size_m)
+        rotation = quat_to_matrix(quat_from_euler_xyz(np.radians(part.euler_deg)))
+        points.append(local @ rotation.T + np.asarray(part.pos_m, float))
+    cloud = np.concatenate(points)
+    above_table = cloud[:, 2] + height / 2
+    cells = np.floor(cloud[:, :2] / _FOOTPRINT_CELL_M).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    top = np.full(len(keys), -np.inf)
+    np.maximum.at(top, inverse.reshape(-1), above_table)
+    visible = keys[top >= threshold]
+    if len(visible) < 3:
+        visible = keys  # a kind too thin for depth everywhere: its whole outline, for what it is worth
+    xy = (visible + 0.5) * _FOOTPRINT_CELL_M
+    mean, axes, centre = _principal_frame(xy, np.ones(len(xy)), config.extent_percentile)
+    if axes[0, 0] < 0:  # the eigenvector's sign is arbitrary: make the major axis point along +x
+        axes, centre = -axes, -centre
+    return ToolFootprint(
+        name=kind.name,
+        height_m=height,
+        size_m=tuple(float(d) for d in kind.dimensions_m),
+        yaw_symmetry_deg=float(kind.yaw_symmetry_deg),
+        threshold_m=threshold,
+        centre_m=mean + axes @ centre,
+        axis_angle_rad=float(math.atan2(axes[1, 0], axes[0, 0])),
+        skew_m=float(-centre[0]) if abs(centre[0]) >= config.min_skew_m else 0.0,
+    )
+
+
+def generic_footprint(name: str, config: ToolPoseConfig | None = None) -> ToolFootprint:
+    """Return the footprint of a class outside the catalogue: no template, the smallest threshold."""
+    config = config or ToolPoseConfig()
+    return ToolFootprint(
+        name=name,
+        height_m=None,
+        size_m=(0.0, 0.0, 0.0),
+        yaw_symmetry_deg=360.0,
+        threshold_m=config.min_threshold_m,
+        centre_m=np.zeros(2),
+        axis_angle_rad=0.0,
+        skew_m=0.0,
+    )
+
+
+def wrap_yaw(yaw_rad: float, symmetry_deg: float) -> float:
+    """Return yaw wrapped into [−period/2, period/2) for a kind with this symmetry period."""
+    period = math.radians(symmetry_deg)
+    return float((yaw_rad + period / 2) % period - period / 2)
+
+
+def yaw_error_rad(yaw_rad: float, true_yaw_rad: float, symmetry_deg: float) -> float:
+    """Return |yaw − true| modulo the kind's symmetry period, in [0, period/2]."""
+    period = math.radians(symmetry_deg)
+    diff = (yaw_rad - true_yaw_rad) % period
+    return float(min(diff, period - diff))
+
+
+@dataclass(frozen=True)
+class ToolPoseEstimate:
+    """A tool's reference point (world, m), yaw (rad), and the world points it was measured from."""
+
+    position_m: np.ndarray
+    yaw_rad: float
+    points_m: np.ndarray
+
+
+def locate_tool(
+    depth_m: np.ndarray,
+    intrinsics,
+    camera_pose: Pose,
+    box_xyxy_px: np.ndarray,
+    footprint: ToolFootprint,
+    config: ToolPoseConfig | None = None,
+) -> ToolPoseEstimate | None:
+    """Return the tool's pose from the depth inside its box (module doc), or None with too few tool pixels."""
+    config = config or ToolPoseConfig()
+    height, width = depth_m.shape
+    x1, y1, x2, y2 = np.asarray(box_xyxy_px, float)
+    u0, v0 = max(int(math.floor(x1)), 0), max(int(math.floor(y1)), 0)
+    u1, v1 = min(int(math.ceil(x2)), width), min(int(math.ceil(y2)), height)
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        return None
+    depth = depth_m[v0:v1, u0:u1].astype(np.float32)
+    valid = (depth > 0).astype(np.float32)
+    k = (config.smoothing_px, config.smoothing_px)
+    total = cv2.boxFilter(depth * valid, -1, k, normalize=False, borderType=cv2.BORDER_REPLICATE)
+    count = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_REPLICATE)
+    enough = count >= max(1, config.smoothing_px**2 // 3)
+    smooth = np.where(enough, total / np.maximum(count, 1), 0.0)
+    u = np.arange(u0, u1, dtype=np.float64)
+    v = np.arange(v0, v1, dtype=np.float64)
+    xn = ((u - intrinsics.cx) / intrinsics.fx)[None, :]
+    yn = ((v - intrinsics.cy) / intrinsics.fy)[:, None]
+    rotation, origin = camera_pose.rotation, camera_pose.position
+    # World height of a pixel at depth Z: origin_z + Z·(R[2]·ray), ray = (xn, yn, 1).
+    rise = rotation[2, 0] * xn + rotation[2, 1] * yn + rotation[2, 2]
+    z_smooth = np.where(smooth > 0, origin[2] + smooth * rise, np.nan)
+    has = np.isfinite(z_smooth)
+
+    near_table = has & (np.abs(z_smooth - config.table_z_m) < config.support_band_m)
+    support = config.table_z_m
+    if near_table.sum() >= 20:
+        lower = np.percentile(z_smooth[near_table], 20)
+        band = near_table & (np.abs(z_smooth - lower) < max(footprint.threshold_m, 0.001))
+        if band.sum() >= 10:
+            support = float(np.median(z_smooth[band]))
+
+    tool_height = footprint.height_m if footprint.height_m is not None else 0.03
+    with np.errstate(invalid="ignore"):
+        mask = has & (z_smooth > support + footprint.threshold_m)
+        mask &= z_smooth < support + 2 * tool_height + 0.01
+    mask &= depth > 0
+    if mask.sum() < config.min_points:
+        return None
+    labels_count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if labels_count > 2:
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        keep = np.nonzero(areas >= config.component_fraction * areas.max())[0] + 1
+        mask = np.isin(labels, keep)
+    rows, cols = np.nonzero(mask)
+    if len(rows) < config.min_points:
+        return None
+    z = depth[rows, cols].astype(np.float64)
+    optical = np.stack([xn[0, cols] * z, yn[rows, 0] * z, z], axis=1)
+    points = optical @ rotation.T + origin
+    weights = z * z
+
+    mean, axes, centre = _principal_frame(points[:, :2], weights, config.extent_percentile)
+    if footprint.directional:
+        measured_skew = -centre[0]
+        if abs(measured_skew) > 0 and np.sign(measured_skew) != np.sign(footprint.skew_m):
+            axes, centre = -axes, -centre
+    angle = math.atan2(axes[1, 0], axes[0, 0])
+    yaw = angle - footprint.axis_angle_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    turn = np.array([[c, -s], [s, c]])
+    reference_xy = mean + axes @ centre - turn @ footprint.centre_m
+    if footprint.height_m is not None:
+        reference_z = support + footprint.height_m / 2
+    else:
+        reference_z = support + (float(np.percentile(points[:, 2], 95)) - support) / 2
+    return ToolPoseEstimate(
+        position_m=np.array([reference_xy[0], reference_xy[1], reference_z]),
+        yaw_rad=wrap_yaw(yaw, footprint.yaw_symmetry_deg),
+        points_m=points,
+    )
