@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
@@ -80,6 +80,8 @@ class ToolPoseConfig:
     extent_percentile: float = 2.0
     component_fraction: float = 0.25
     min_skew_m: float = 0.003  # a kind's visible mean this far off its extents' centre decides the sign
+    # The yaw's sign: the pose whose projected outline fits the detected box better, if by more than this.
+    box_overlap_margin: float = 0.02
 
     def __post_init__(self) -> None:
         if not (isinstance(self.smoothing_px, int) and self.smoothing_px >= 1 and self.smoothing_px % 2):
@@ -116,11 +118,15 @@ class ToolFootprint:
     centre_m: np.ndarray
     axis_angle_rad: float
     skew_m: float
+    outline_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def directional(self) -> bool:
-        """Whether the yaw's sign is decided by the points' skew (no symmetry and enough skew)."""
-        return self.yaw_symmetry_deg >= 360.0 and abs(self.skew_m) > 0.0
+        """Whether the yaw's sign can be decided: no symmetry, and a skew or an off-centre visible part."""
+        return self.yaw_symmetry_deg >= 360.0 and (
+            abs(self.skew_m) > 0.0
+            or (len(self.outline_m) > 0 and float(np.linalg.norm(self.centre_m)) > 0.003)
+        )
 
 
 def _part_volume_points(shape: str, size_m: Sequence[float]) -> np.ndarray:
@@ -206,6 +212,19 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
     keys, inverse = np.unique(cells, axis=0, return_inverse=True)
     top = np.full(len(keys), -np.inf)
     np.maximum.at(top, inverse.reshape(-1), above_table)
+    bottom = np.full(len(keys), np.inf)
+    np.minimum.at(bottom, inverse.reshape(-1), above_table)
+    coarse = {}
+    for key, high, low in zip(keys // 2, top, bottom, strict=True):  # 2 mm cells: enough for a box
+        old = coarse.get((int(key[0]), int(key[1])))
+        coarse[(int(key[0]), int(key[1]))] = (max(high, old[0]), min(low, old[1])) if old else (high, low)
+    outline = np.array(
+        [
+            ((kx + 0.5) * 2 * _FOOTPRINT_CELL_M, (ky + 0.5) * 2 * _FOOTPRINT_CELL_M, z - height / 2)
+            for (kx, ky), (high, low) in coarse.items()
+            for z in (high, low)
+        ]
+    )
     visible = keys[top >= threshold]
     if len(visible) < 3:
         visible = keys  # a kind too thin for depth everywhere: its whole outline, for what it is worth
@@ -222,6 +241,7 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
         centre_m=mean + axes @ centre,
         axis_angle_rad=float(math.atan2(axes[1, 0], axes[0, 0])),
         skew_m=float(-centre[0]) if abs(centre[0]) >= config.min_skew_m else 0.0,
+        outline_m=outline,
     )
 
 
@@ -260,6 +280,59 @@ class ToolPoseEstimate:
     position_m: np.ndarray
     yaw_rad: float
     points_m: np.ndarray
+
+
+def _pose_from_axes(
+    mean: np.ndarray, axes: np.ndarray, centre: np.ndarray, footprint: ToolFootprint
+) -> tuple[float, np.ndarray]:
+    """Return (yaw, reference xy) taking the kind's principal frame and extents centre onto the measured."""
+    yaw = math.atan2(axes[1, 0], axes[0, 0]) - footprint.axis_angle_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    return yaw, mean + axes @ centre - np.array([[c, -s], [s, c]]) @ footprint.centre_m
+
+
+def _box_overlap(
+    footprint: ToolFootprint,
+    reference_xy: np.ndarray,
+    reference_z: float,
+    yaw: float,
+    intrinsics,
+    camera_pose: Pose,
+    box_xyxy_px: np.ndarray,
+) -> float:
+    """Return the IoU of the detected box with the box of the kind's outline projected at this pose."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    outline = footprint.outline_m
+    world = np.column_stack(
+        [
+            reference_xy[0] + c * outline[:, 0] - s * outline[:, 1],
+            reference_xy[1] + s * outline[:, 0] + c * outline[:, 1],
+            reference_z + outline[:, 2],
+        ]
+    )
+    optical = camera_pose.inverse().apply(world)
+    z = np.maximum(optical[:, 2], 1e-6)
+    u = intrinsics.fx * optical[:, 0] / z + intrinsics.cx
+    v = intrinsics.fy * optical[:, 1] / z + intrinsics.cy
+    width, height = intrinsics.width, intrinsics.height
+    projected = np.array(
+        [
+            np.clip(u.min(), 0, width),
+            np.clip(v.min(), 0, height),
+            np.clip(u.max(), 0, width),
+            np.clip(v.max(), 0, height),
+        ]
+    )
+    box = np.asarray(box_xyxy_px, float)
+    inter_w = max(0.0, min(box[2], projected[2]) - max(box[0], projected[0]))
+    inter_h = max(0.0, min(box[3], projected[3]) - max(box[1], projected[1]))
+    inter = inter_w * inter_h
+    union = (
+        (box[2] - box[0]) * (box[3] - box[1])
+        + (projected[2] - projected[0]) * (projected[3] - projected[1])
+        - inter
+    )
+    return inter / union if union > 0 else 0.0
 
 
 def locate_tool(
@@ -324,19 +397,25 @@ def locate_tool(
     weights = z * z
 
     mean, axes, centre = _principal_frame(points[:, :2], weights, config.extent_percentile)
-    if footprint.directional:
-        measured_skew = -centre[0]
-        if abs(measured_skew) > 0 and np.sign(measured_skew) != np.sign(footprint.skew_m):
-            axes, centre = -axes, -centre
-    angle = math.atan2(axes[1, 0], axes[0, 0])
-    yaw = angle - footprint.axis_angle_rad
-    c, s = math.cos(yaw), math.sin(yaw)
-    turn = np.array([[c, -s], [s, c]])
-    reference_xy = mean + axes @ centre - turn @ footprint.centre_m
     if footprint.height_m is not None:
         reference_z = support + footprint.height_m / 2
     else:
         reference_z = support + (float(np.percentile(points[:, 2], 95)) - support) / 2
+    yaw, reference_xy = _pose_from_axes(mean, axes, centre, footprint)
+    if footprint.directional:
+        flipped_yaw, flipped_xy = _pose_from_axes(mean, -axes, -centre, footprint)
+        overlap = _box_overlap(
+            footprint, reference_xy, reference_z, yaw, intrinsics, camera_pose, box_xyxy_px
+        )
+        flipped = _box_overlap(
+            footprint, flipped_xy, reference_z, flipped_yaw, intrinsics, camera_pose, box_xyxy_px
+        )
+        if abs(flipped - overlap) > config.box_overlap_margin:
+            use_flipped = flipped > overlap
+        else:  # the box cannot tell (a tool seen end-on): where the visible mass lies
+            use_flipped = footprint.skew_m != 0 and np.sign(-centre[0]) != np.sign(footprint.skew_m)
+        if use_flipped:
+            yaw, reference_xy = flipped_yaw, flipped_xy
     return ToolPoseEstimate(
         position_m=np.array([reference_xy[0], reference_xy[1], reference_z]),
         yaw_rad=wrap_yaw(yaw, footprint.yaw_symmetry_deg),
