@@ -6,10 +6,10 @@ The camera sees the top and the near sides of a tool lying on the table. Inside 
    ~0.5 mm) only to decide which pixels are the tool; the points themselves keep the raw depth.
 2. The support under the tool: the median height of the box's pixels near the table plane (its lower
    part, so the tool's own pixels do not lift it), the table plane where too few are left.
-3. The tool's pixels: higher than the support by more than the kind's threshold (0.4 of its height,
-   1–4 mm), lower than the support plus twice its height (the robot's arm over it is not the tool);
-   the largest connected region and those at least a quarter of its size (a neighbour cut by the box
-   is usually smaller).
+3. The tool's pixels: higher than the support by more than the kind's threshold (0.4 of the height
+   most of its top view has, 1–4 mm), lower than the support plus twice its height (the robot's arm
+   over it is not the tool); the largest connected region and those at least a quarter of its size (a
+   neighbour cut by the box is usually smaller).
 4. Their raw depth, deprojected with the intrinsics and the camera's extrinsics, gives world points,
    each weighted by depth² (the table area one pixel covers grows with Z²).
 5. In the table plane: the points' principal axes, and the centre of their extents along them (the 2nd
@@ -200,7 +200,6 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
     """Return what depth sees of a catalogue kind lying flat (module doc, step 5)."""
     config = config or ToolPoseConfig()
     height = float(kind.dimensions_m[2])
-    threshold = kind_threshold_m(height, config)
     points = []
     for part in kind.parts:
         local = _part_volume_points(part.shape, part.size_m)
@@ -212,6 +211,9 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
     keys, inverse = np.unique(cells, axis=0, return_inverse=True)
     top = np.full(len(keys), -np.inf)
     np.maximum.at(top, inverse.reshape(-1), above_table)
+    # The threshold follows the height most of the top view has, not the tallest part: a retractor's
+    # 38 mm blades must not hide its 2.5 mm band.
+    threshold = kind_threshold_m(float(np.median(top)), config)
     bottom = np.full(len(keys), np.inf)
     np.minimum.at(bottom, inverse.reshape(-1), above_table)
     coarse = {}
