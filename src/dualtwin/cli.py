@@ -1051,6 +1051,61 @@ def eval_foreign(
         typer.echo(f"wrote {json_out}")
 
 
+@eval_app.command("known")
+def eval_known(
+    images: Annotated[
+        int, typer.Option("--images", help="Frames to render, each with tools placed afresh.")
+    ] = 200,
+    seed: Annotated[
+        int,
+        typer.Option("--seed", help="Seed of the placements and the camera noise (not the training set's)."),
+    ] = 7001,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
+    detector_path: Annotated[
+        Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
+    ] = None,
+    classes_path: Annotated[
+        Path | None,
+        typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
+    ] = None,
+    scene: Annotated[
+        Path | None, typer.Option("--scene", help="Scene file (default: the built-in scene).", dir_okay=False)
+    ] = None,
+    perfect_boxes: Annotated[
+        bool,
+        typer.Option(
+            "--perfect-boxes", help="Use the true boxes instead of the model's: score the 3D pose alone."
+        ),
+    ] = False,
+    log_level: LogLevel = "warning",
+    log_file: LogFile = None,
+) -> None:
+    """Score the known-tool detector on freshly rendered frames of randomly placed catalogue tools.
+
+    Writes map50, map50_95, ap50_per_class, position_error_mm_median, position_error_mm_p95,
+    yaw_error_deg_median, fps and update_bytes_per_s.
+    """
+    _start_logging(log_level, log_file)
+    import json
+
+    from dualtwin.experiments.known_eval import KnownEvalConfig, run_known_eval
+    from dualtwin.perception.known import KnownToolDetector
+
+    detector = KnownToolDetector.from_files(detector_path, classes_path)
+    config = KnownEvalConfig(images=images, seed=seed, perfect_boxes=perfect_boxes)
+    report = run_known_eval(
+        _load_scene(scene), detector, config, physical=_load_physical(scene), progress=typer.echo
+    )
+    figures = report.to_json()
+    typer.echo(f"{report.images} images, {report.truth_boxes} true boxes, {report.matched} matched at ≥ 0.9")
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        typer.echo(f"  {key:<{width}}  {value}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
 @eval_app.command("faults")
 def eval_faults(
     json_out: Annotated[Path, typer.Option("--json", help="Write the figures as JSON here.", dir_okay=False)],
