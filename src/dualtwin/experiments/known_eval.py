@@ -136,7 +136,9 @@ def _rectangles_overlap(a: tuple, b: tuple) -> bool:
     return True
 
 
-def _place_tools(world: PhysicalWorld, camera: SimulatedD415, kinds, rng, config: KnownEvalConfig) -> None:
+def place_random_tools(
+    world: PhysicalWorld, camera: SimulatedD415, kinds, rng, config: KnownEvalConfig
+) -> None:
     """Fill the world's tool slots afresh: random kinds, yaws and places, in view, in range, apart."""
     world.tools.clear()
     table_x, table_y = world.scene.table.size_m
@@ -186,7 +188,7 @@ def _place_tools(world: PhysicalWorld, camera: SimulatedD415, kinds, rng, config
             break
 
 
-def _true_boxes(segmentation: np.ndarray, world: PhysicalWorld, class_ids: dict[str, int], min_px: int):
+def true_tool_boxes(segmentation: np.ndarray, world: PhysicalWorld, class_ids: dict[str, int], min_px: int):
     """Yield (index in world.tools.placed, class id, box) of each placed tool visible enough to count."""
     for index, handle in enumerate(world.tools.placed):
         v, u = np.nonzero(np.isin(segmentation, handle.geom_ids))
@@ -198,7 +200,7 @@ def _truth(world: PhysicalWorld, camera: SimulatedD415, class_ids: dict[str, int
     """Return this frame's true boxes and, for each, the tool's true pose (evaluation only)."""
     segmentation = camera.ground_truth_view().segmentation
     poses = world.ground_truth.tool_poses()
-    found = list(_true_boxes(segmentation, world, class_ids, config.min_visible_px))
+    found = list(true_tool_boxes(segmentation, world, class_ids, config.min_visible_px))
     return [TruthBox(image_id, c, box) for _, c, box in found], [poses[i] for i, _, _ in found]
 
 
@@ -233,7 +235,7 @@ def run_known_eval(
     position_errors, yaw_errors, path_s = [], [], []
     try:
         for image_id in range(config.images):
-            _place_tools(world, camera, kinds, rng, config)
+            place_random_tools(world, camera, kinds, rng, config)
             frame = camera.read()
             truth_boxes, truth_poses = _truth(world, camera, class_ids, image_id, config)
             all_truths += truth_boxes
@@ -319,7 +321,7 @@ def _static_update_bytes(
         frame = camera.read()
         if config.perfect_boxes:
             segmentation = camera.ground_truth_view().segmentation
-            found = _true_boxes(segmentation, camera.world, class_ids, config.min_visible_px)
+            found = true_tool_boxes(segmentation, camera.world, class_ids, config.min_visible_px)
             detections = [Detection(c, 1.0, box) for _, c, box in found]
         else:
             detections = detector.detect(frame.rgb)
