@@ -12,6 +12,7 @@ from dualtwin.perception.known import (
     KnownToolDetector,
     load_class_names,
 )
+from fakes.box_tools import BAR, frame_and_box, placed
 from fakes.yolo_onnx import write_wrong_output_onnx, write_yolo_onnx, yolo_output
 
 NAMES = ("scalpel", "forceps", "scissors", "needle_driver", "retractor", "suction_tip")
@@ -142,3 +143,38 @@ def test_a_missing_class_list_and_no_metadata_says_pass_classes(tmp_path, model)
         KnownToolDetector.from_files(model)
     with pytest.raises(ConfigError, match=r"nope\.txt: the class list does not exist"):
         KnownToolDetector.from_files(model, tmp_path / "nope.txt")
+
+
+def test_observe_turns_a_box_into_the_tools_world_pose(tmp_path):
+    reference = (0.10, 0.07, 0.003)
+    frame, box = frame_and_box(placed(BAR, reference, 30.0))
+    x1, y1, x2, y2 = box / 2 + [0, 40, 0, 40]  # the image box in the 320 px input
+    cut = (x2 - 2, (y1 + y2) / 2, 4, y2 - y1)  # a second box: the same tool's right edge only
+    output = yolo_output(
+        [((x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1), cut], [0, 0], [0.97, 0.5], num_classes=1
+    )
+    classes = tmp_path / "bar.txt"
+    classes.write_text("test_bar\n")
+    model = write_yolo_onnx(tmp_path / "bar.onnx", output)
+    detector = KnownToolDetector.from_files(model, classes, kinds={"test_bar": BAR})
+    observations = detector.observe(frame)
+    best = observations[0]
+    assert (best.class_id, best.kind, best.at_border) == (0, "test_bar", False)
+    assert best.confidence == pytest.approx(0.97)
+    assert best.box_xyxy_px.tolist() == pytest.approx(box.tolist())
+    assert np.linalg.norm(best.position_m - reference) < 0.003
+    assert best.size_m == BAR.dimensions_m and best.yaw_symmetry_deg == 180.0
+
+
+def test_a_box_touching_the_image_edge_is_at_border(tmp_path):
+    frame, box = frame_and_box(placed(BAR, (0.10, 0.07, 0.003), 30.0))
+    x1, y1, x2, y2 = box / 2 + [0, 40, 0, 40]
+    widened = (x2 / 2, (y1 + y2) / 2, x2, y2 - y1)  # stretched to the image's left edge (x = 0)
+    output = yolo_output([widened], [0], [0.97], num_classes=1)
+    classes = tmp_path / "bar.txt"
+    classes.write_text("test_bar\n")
+    detector = KnownToolDetector.from_files(
+        write_yolo_onnx(tmp_path / "b.onnx", output), classes, kinds={"test_bar": BAR}
+    )
+    (seen,) = detector.observe(frame)
+    assert seen.at_border and seen.box_xyxy_px[0] == 0.0

@@ -1,17 +1,15 @@
 """A tool's reference point and yaw from the simulated D415's depth inside its box (perception/tool_pose.py).
 
-The tools here are made of scene objects (boxes) laid out as a kind's parts, so the test does not depend
-on the catalogue's shapes; the box given to `locate_tool` is the tool's true image box (what a perfect
-detector would return), from the ground-truth segmentation.
+The tools here are made of scene objects (boxes) laid out as a kind's parts (tests/fakes/box_tools.py),
+so the test does not depend on the catalogue's shapes; the box given to `locate_tool` is the tool's true
+image box (what a perfect detector would return), from the ground-truth segmentation.
 """
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from dualtwin.camera.simulated import SimulatedD415
 from dualtwin.perception.tool_pose import (
     footprint_of,
     generic_footprint,
@@ -19,60 +17,7 @@ from dualtwin.perception.tool_pose import (
     wrap_yaw,
     yaw_error_rad,
 )
-from dualtwin.sim.world import PhysicalWorld
-from dualtwin.twin.scene_config import SceneConfig
-from dualtwin.twin.scene_objects import SceneObject
-
-
-@dataclass(frozen=True)
-class Part:
-    shape: str
-    size_m: tuple
-    pos_m: tuple
-    euler_deg: tuple = (0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class Kind:
-    name: str
-    parts: tuple
-    dimensions_m: tuple
-    yaw_symmetry_deg: float
-
-
-# A scalpel-like kind: an 8 mm handle and a 1 mm blade, too thin to rise out of the depth noise.
-SCALPEL = Kind(
-    "test_scalpel",
-    (
-        Part("box", (0.08, 0.012, 0.008), (-0.02, 0.0, 0.0)),
-        Part("box", (0.04, 0.008, 0.001), (0.04, 0.0, -0.0035)),
-    ),
-    (0.12, 0.012, 0.008),
-    360.0,
-)
-# A forceps-like bar, the same under a half turn.
-BAR = Kind("test_bar", (Part("box", (0.14, 0.012, 0.006), (0.0, 0.0, 0.0)),), (0.14, 0.012, 0.006), 180.0)
-
-
-def _placed(kind: Kind, reference_m, yaw_deg: float) -> list[SceneObject]:
-    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-    objects = []
-    for part in kind.parts:
-        x, y, z = part.pos_m
-        pos = (reference_m[0] + c * x - s * y, reference_m[1] + s * x + c * y, reference_m[2] + z)
-        objects.append(
-            SceneObject(shape=part.shape, size_m=part.size_m, pos_m=pos, euler_deg=(0, 0, yaw_deg))
-        )
-    return objects
-
-
-def _frame_and_box(objects):
-    world = PhysicalWorld(SceneConfig(objects=tuple(objects)))
-    with SimulatedD415(world) as camera:
-        frame = camera.read()
-        truth = camera.ground_truth_view()
-    v, u = np.nonzero(np.isin(truth.segmentation, [o.geom_id for o in world.objects]))
-    return frame, np.array([u.min(), v.min(), u.max() + 1, v.max() + 1], float)
+from fakes.box_tools import BAR, SCALPEL, frame_and_box, placed
 
 
 def test_the_scalpels_footprint_is_its_handle_off_centre():
@@ -87,7 +32,7 @@ def test_the_scalpels_footprint_is_its_handle_off_centre():
 @pytest.mark.parametrize("yaw_deg", [0.0, 40.0, 100.0, -150.0])
 def test_a_tool_is_located_within_3_mm_and_its_direction_found(yaw_deg):
     reference = (0.06, -0.12, 0.004)
-    frame, box = _frame_and_box(_placed(SCALPEL, reference, yaw_deg))
+    frame, box = frame_and_box(placed(SCALPEL, reference, yaw_deg))
     estimate = locate_tool(frame.depth_m, frame.intrinsics, frame.camera_pose, box, footprint_of(SCALPEL))
     assert estimate is not None
     assert np.linalg.norm(estimate.position_m - reference) < 0.003
@@ -96,7 +41,7 @@ def test_a_tool_is_located_within_3_mm_and_its_direction_found(yaw_deg):
 
 def test_a_symmetric_tool_gets_its_yaw_modulo_a_half_turn():
     reference = (0.10, 0.07, 0.003)
-    frame, box = _frame_and_box(_placed(BAR, reference, 120.0))
+    frame, box = frame_and_box(placed(BAR, reference, 120.0))
     estimate = locate_tool(frame.depth_m, frame.intrinsics, frame.camera_pose, box, footprint_of(BAR))
     assert estimate is not None
     assert np.linalg.norm(estimate.position_m - reference) < 0.003
@@ -106,7 +51,7 @@ def test_a_symmetric_tool_gets_its_yaw_modulo_a_half_turn():
 
 def test_a_class_outside_the_catalogue_is_located_from_its_points_alone():
     reference = (0.10, 0.07, 0.003)
-    frame, box = _frame_and_box(_placed(BAR, reference, 30.0))
+    frame, box = frame_and_box(placed(BAR, reference, 30.0))
     estimate = locate_tool(
         frame.depth_m, frame.intrinsics, frame.camera_pose, box, generic_footprint("probe")
     )
@@ -116,7 +61,7 @@ def test_a_class_outside_the_catalogue_is_located_from_its_points_alone():
 
 
 def test_a_box_on_the_bare_table_gives_no_pose():
-    frame, _ = _frame_and_box(_placed(BAR, (0.10, 0.07, 0.003), 30.0))
+    frame, _ = frame_and_box(placed(BAR, (0.10, 0.07, 0.003), 30.0))
     empty = np.array([400.0, 300.0, 460.0, 340.0])  # the table's near corner, nothing on it
     assert locate_tool(frame.depth_m, frame.intrinsics, frame.camera_pose, empty, footprint_of(BAR)) is None
 
