@@ -8,7 +8,8 @@ The camera sees the top and the near sides of a tool lying on the table. Inside 
    part, so the tool's own pixels do not lift it), the table plane where too few are left.
 3. The tool's pixels: higher than the support by more than the kind's threshold (0.4 of the height
    most of its top view has, 1–4 mm), lower than the support plus twice its height (the robot's arm
-   over it is not the tool); the largest connected region and those at least a quarter of its size (a
+   over it is not the tool); grouped after a 5×5 closing (the stereo edge band cuts a retractor's blade
+   facing the camera off its band), the largest group and those at least a quarter of its size (a
    neighbour cut by the box is usually smaller).
 4. Their raw depth, deprojected with the intrinsics and the camera's extrinsics, gives world points,
    each weighted by depth² (the table area one pixel covers grows with Z²).
@@ -18,12 +19,13 @@ The camera sees the top and the near sides of a tool lying on the table. Inside 
    reference point is found even when part of the tool is too thin to rise out of the depth noise:
    the rotation is the one taking the kind's principal axes onto the measured ones, the translation
    the one taking the kind's extents centre onto the measured one.
-6. Yaw ambiguity: principal axes have no sign. For a kind with no symmetry (360°) whose visible mass
-   is off its extents' centre (a scalpel's handle, a suction tip's grip), the sign is the one that
-   puts the measured points' mean on the same side of the extents' centre as the kind's (skew). A
-   kind symmetric under a half turn (180°) needs no sign; a 360° kind with too little skew is reported
-   with the sign the eigenvector solver gives (then the yaw may be off by 180°: the evaluation shows
-   it).
+6. Yaw ambiguity: principal axes have no sign. For a kind with no symmetry (360°), three signed cues
+   about the extents' centre say which end is which: where the bulk lies (height-weighted mean: a
+   scalpel's handle, a retractor's tall blade), where the area lies (scissors' rings), and towards
+   which end it widens (forceps' open tips). The sign is the one whose measured cues agree with the
+   kind's (their dot product is positive). A kind whose cues are all under 2 mm is turned the way whose
+   projected outline fits the detected box better (the box sees thin parts the depth misses). A kind
+   symmetric under a half turn (180°) needs no sign: its yaw is reported in [−90°, 90°).
 7. Height: the reference point is half the kind's height above the support (the contract's point: the
    bounding-box centre of a tool lying flat); for a kind outside the catalogue, half the 95th percentile
    of the points' height.
@@ -78,8 +80,11 @@ class ToolPoseConfig:
     threshold_fraction: float = 0.4
     min_points: int = 30  # fewer tool pixels than this: no pose (the box is reported without one)
     extent_percentile: float = 2.0
+    # Regions of the tool's pixels kept: those at least this fraction of the largest, after a closing of
+    # this size joins parts the stereo edge band cuts apart (a retractor's blade facing the camera).
     component_fraction: float = 0.25
-    min_skew_m: float = 0.003  # a kind's visible mean this far off its extents' centre decides the sign
+    closing_px: int = 5
+    min_cue_m: float = 0.002  # a kind whose direction cues (below) reach this decides the sign by them
     # The yaw's sign: the pose whose projected outline fits the detected box better, if by more than this.
     box_overlap_margin: float = 0.02
 
@@ -106,8 +111,9 @@ class ToolFootprint:
     """What depth sees of one kind lying flat, in its tool frame (x along the tool, z up; module doc).
 
     `centre_m`: the centre of the visible top view's extents along its principal axes; `axis_angle_rad`:
-    the major principal axis's angle from the tool's +x; `skew_m`: how far the visible mean lies from
-    that centre along the major axis (signed). `height_m` is None for a kind outside the catalogue.
+    the major principal axis's angle from the tool's +x; `cues_m`: the direction cues (bulk, area,
+    widening; module doc, step 6) in that frame; `outline_m`: points of the whole kind's outline (tool
+    frame) for the box check. `height_m` is None for a kind outside the catalogue.
     """
 
     name: str
@@ -117,16 +123,13 @@ class ToolFootprint:
     threshold_m: float
     centre_m: np.ndarray
     axis_angle_rad: float
-    skew_m: float
+    cues_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     outline_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def directional(self) -> bool:
-        """Whether the yaw's sign can be decided: no symmetry, and a skew or an off-centre visible part."""
-        return self.yaw_symmetry_deg >= 360.0 and (
-            abs(self.skew_m) > 0.0
-            or (len(self.outline_m) > 0 and float(np.linalg.norm(self.centre_m)) > 0.003)
-        )
+        """Whether the yaw's sign is worth deciding: a kind with no symmetry and an outline to check."""
+        return self.yaw_symmetry_deg >= 360.0 and len(self.outline_m) > 0
 
 
 def _part_volume_points(shape: str, size_m: Sequence[float]) -> np.ndarray:
@@ -189,6 +192,26 @@ def _principal_frame(
     return mean, axes, centre
 
 
+def _direction_cues(
+    along_m: np.ndarray, across_m: np.ndarray, weights: np.ndarray, heights_m: np.ndarray, mid: np.ndarray
+) -> np.ndarray:
+    """Return three signed cues (m) of which end of the major axis is which, about the extents' centre.
+
+    Where the bulk lies (the height-weighted mean), where the area lies (the mean), and towards which
+    end the tool widens (the covariance of the along-axis position with the distance from the axis,
+    over the along-axis spread). A half turn flips the sign of all three.
+    """
+    w = weights / weights.sum()
+    mass = weights * heights_m
+    bulk = float(mass @ along_m / mass.sum()) - mid[0] if mass.sum() > 0 else 0.0
+    mean_along = float(w @ along_m)
+    offset = along_m - mean_along
+    spread = float(np.sqrt(w @ offset**2))
+    width = np.abs(across_m - mid[1])
+    widening = float(w @ (offset * (width - w @ width))) / spread if spread > 0 else 0.0
+    return np.array([bulk, mean_along - mid[0], widening])
+
+
 def kind_threshold_m(height_m: float, config: ToolPoseConfig) -> float:
     """Return how far above the support a pixel must be to count as the tool, for a kind this tall."""
     return float(
@@ -227,13 +250,15 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
             for z in (high, low)
         ]
     )
-    visible = keys[top >= threshold]
-    if len(visible) < 3:
-        visible = keys  # a kind too thin for depth everywhere: its whole outline, for what it is worth
-    xy = (visible + 0.5) * _FOOTPRINT_CELL_M
+    seen = top >= threshold
+    if seen.sum() < 3:
+        seen[:] = True  # a kind too thin for depth everywhere: its whole outline, for what it is worth
+    xy = (keys[seen] + 0.5) * _FOOTPRINT_CELL_M
     mean, axes, centre = _principal_frame(xy, np.ones(len(xy)), config.extent_percentile)
     if axes[0, 0] < 0:  # the eigenvector's sign is arbitrary: make the major axis point along +x
         axes, centre = -axes, -centre
+    local = (xy - mean) @ axes
+    cues = _direction_cues(local[:, 0], local[:, 1], np.ones(len(xy)), top[seen], centre)
     return ToolFootprint(
         name=kind.name,
         height_m=height,
@@ -242,7 +267,7 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
         threshold_m=threshold,
         centre_m=mean + axes @ centre,
         axis_angle_rad=float(math.atan2(axes[1, 0], axes[0, 0])),
-        skew_m=float(-centre[0]) if abs(centre[0]) >= config.min_skew_m else 0.0,
+        cues_m=cues,
         outline_m=outline,
     )
 
@@ -258,7 +283,6 @@ def generic_footprint(name: str, config: ToolPoseConfig | None = None) -> ToolFo
         threshold_m=config.min_threshold_m,
         centre_m=np.zeros(2),
         axis_angle_rad=0.0,
-        skew_m=0.0,
     )
 
 
@@ -385,11 +409,13 @@ def locate_tool(
     mask &= depth > 0
     if mask.sum() < config.min_points:
         return None
-    labels_count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    closing = np.ones((config.closing_px, config.closing_px), np.uint8)
+    grouped = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, closing)
+    labels_count, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
     if labels_count > 2:
         areas = stats[1:, cv2.CC_STAT_AREA]
         keep = np.nonzero(areas >= config.component_fraction * areas.max())[0] + 1
-        mask = np.isin(labels, keep)
+        mask &= np.isin(labels, keep)
     rows, cols = np.nonzero(mask)
     if len(rows) < config.min_points:
         return None
@@ -406,16 +432,16 @@ def locate_tool(
     yaw, reference_xy = _pose_from_axes(mean, axes, centre, footprint)
     if footprint.directional:
         flipped_yaw, flipped_xy = _pose_from_axes(mean, -axes, -centre, footprint)
-        overlap = _box_overlap(
-            footprint, reference_xy, reference_z, yaw, intrinsics, camera_pose, box_xyxy_px
-        )
-        flipped = _box_overlap(
-            footprint, flipped_xy, reference_z, flipped_yaw, intrinsics, camera_pose, box_xyxy_px
-        )
-        if abs(flipped - overlap) > config.box_overlap_margin:
-            use_flipped = flipped > overlap
-        else:  # the box cannot tell (a tool seen end-on): where the visible mass lies
-            use_flipped = footprint.skew_m != 0 and np.sign(-centre[0]) != np.sign(footprint.skew_m)
+        if float(np.linalg.norm(footprint.cues_m)) >= config.min_cue_m:
+            local = (points[:, :2] - mean) @ axes
+            heights = np.clip(points[:, 2] - support, 0.0, None)
+            cues = _direction_cues(local[:, 0], local[:, 1], weights, heights, centre)
+            use_flipped = float(cues @ footprint.cues_m) < 0.0  # the kind's cues, measured the other way
+        else:  # a tool alike end to end in depth: the box, which sees the parts the depth misses
+            view = (intrinsics, camera_pose, box_xyxy_px)
+            overlap = _box_overlap(footprint, reference_xy, reference_z, yaw, *view)
+            flipped = _box_overlap(footprint, flipped_xy, reference_z, flipped_yaw, *view)
+            use_flipped = flipped > overlap + config.box_overlap_margin
         if use_flipped:
             yaw, reference_xy = flipped_yaw, flipped_xy
     return ToolPoseEstimate(
