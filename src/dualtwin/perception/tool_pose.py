@@ -85,6 +85,8 @@ class ToolPoseConfig:
     component_fraction: float = 0.25
     closing_px: int = 5
     min_cue_m: float = 0.002  # a kind whose direction cues (below) reach this decides the sign by them
+    # ... when the measured cues project onto the kind's by at least this fraction of their length²
+    min_cue_agreement: float = 0.3
     # The yaw's sign: the pose whose projected outline fits the detected box better, if by more than this.
     box_overlap_margin: float = 0.02
 
@@ -436,12 +438,19 @@ def locate_tool(
             local = (points[:, :2] - mean) @ axes
             heights = np.clip(points[:, 2] - support, 0.0, None)
             cues = _direction_cues(local[:, 0], local[:, 1], weights, heights, centre)
-            use_flipped = float(cues @ footprint.cues_m) < 0.0  # the kind's cues, measured the other way
-        else:  # a tool alike end to end in depth: the box, which sees the parts the depth misses
+            agreement = float(cues @ footprint.cues_m) / float(footprint.cues_m @ footprint.cues_m)
+        else:
+            agreement = 0.0
+        if abs(agreement) >= config.min_cue_agreement:
+            use_flipped = agreement < 0.0  # the kind's cues, measured the other way round
+        else:  # the depth cannot tell the ends apart (seen from the side, or alike): ask the box
             view = (intrinsics, camera_pose, box_xyxy_px)
             overlap = _box_overlap(footprint, reference_xy, reference_z, yaw, *view)
             flipped = _box_overlap(footprint, flipped_xy, reference_z, flipped_yaw, *view)
-            use_flipped = flipped > overlap + config.box_overlap_margin
+            if abs(flipped - overlap) > config.box_overlap_margin:
+                use_flipped = flipped > overlap
+            else:
+                use_flipped = agreement < 0.0
         if use_flipped:
             yaw, reference_xy = flipped_yaw, flipped_xy
     return ToolPoseEstimate(
