@@ -162,11 +162,15 @@ def _part_volume_points(shape: str, size_m: Sequence[float]) -> np.ndarray:
     return grid
 
 
-def _weighted_percentile(values: np.ndarray, weights: np.ndarray, percent: float) -> float:
-    order = np.argsort(values, kind="stable")
+def _weighted_midrange(values: np.ndarray, weights: np.ndarray, percent: float) -> float:
+    """Return the midpoint of the weighted percent-th and (100 − percent)-th percentiles of values."""
+    order = np.argsort(values)
     cumulative = np.cumsum(weights[order])
-    target = percent / 100.0 * cumulative[-1]
-    return float(values[order][min(int(np.searchsorted(cumulative, target)), len(values) - 1)])
+    ranks = np.searchsorted(
+        cumulative, [percent / 100.0 * cumulative[-1], (1 - percent / 100.0) * cumulative[-1]]
+    )
+    low, high = values[order][np.minimum(ranks, len(values) - 1)]
+    return float(low + high) / 2
 
 
 def _principal_frame(
@@ -181,16 +185,7 @@ def _principal_frame(
     major = vectors[:, 1]
     axes = np.column_stack([major, [-major[1], major[0]]])
     coords = d @ axes
-    centre = np.array(
-        [
-            (
-                _weighted_percentile(coords[:, k], w, percentile)
-                + _weighted_percentile(coords[:, k], w, 100 - percentile)
-            )
-            / 2
-            for k in range(2)
-        ]
-    )
+    centre = np.array([_weighted_midrange(coords[:, k], w, percentile) for k in range(2)])
     return mean, axes, centre
 
 
@@ -396,13 +391,15 @@ def locate_tool(
     z_smooth = np.where(smooth > 0, origin[2] + smooth * rise, np.nan)
     has = np.isfinite(z_smooth)
 
-    near_table = has & (np.abs(z_smooth - config.table_z_m) < config.support_band_m)
+    # The support from every other pixel both ways: a quarter of the work, plenty of pixels still.
+    sample = z_smooth[::2, ::2][has[::2, ::2]]
+    near_table = sample[np.abs(sample - config.table_z_m) < config.support_band_m]
     support = config.table_z_m
-    if near_table.sum() >= 20:
-        lower = np.percentile(z_smooth[near_table], 20)
-        band = near_table & (np.abs(z_smooth - lower) < max(footprint.threshold_m, 0.001))
-        if band.sum() >= 10:
-            support = float(np.median(z_smooth[band]))
+    if len(near_table) >= 20:
+        lower = np.percentile(near_table, 20)
+        band = near_table[np.abs(near_table - lower) < max(footprint.threshold_m, 0.001)]
+        if len(band) >= 10:
+            support = float(np.median(band))
 
     tool_height = footprint.height_m if footprint.height_m is not None else 0.03
     with np.errstate(invalid="ignore"):
@@ -416,8 +413,9 @@ def locate_tool(
     labels_count, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
     if labels_count > 2:
         areas = stats[1:, cv2.CC_STAT_AREA]
-        keep = np.nonzero(areas >= config.component_fraction * areas.max())[0] + 1
-        mask &= np.isin(labels, keep)
+        kept = np.zeros(labels_count, bool)
+        kept[1:] = areas >= config.component_fraction * areas.max()
+        mask &= kept[labels]
     rows, cols = np.nonzero(mask)
     if len(rows) < config.min_points:
         return None
