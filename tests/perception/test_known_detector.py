@@ -8,6 +8,7 @@ import pytest
 from dualtwin.errors import ConfigError
 from dualtwin.perception.known import (
     DEFAULT_MODEL_PATH,
+    FOREIGN_CLASS_ID_BASE,
     KnownDetectorConfig,
     KnownToolDetector,
     load_class_names,
@@ -159,7 +160,7 @@ def test_observe_turns_a_box_into_the_tools_world_pose(tmp_path):
     detector = KnownToolDetector.from_files(model, classes, kinds={"test_bar": BAR})
     observations = detector.observe(frame)
     best = observations[0]
-    assert (best.class_id, best.kind, best.at_border) == (0, "test_bar", False)
+    assert (best.class_id, best.kind, best.at_border) == (FOREIGN_CLASS_ID_BASE, "test_bar", False)
     assert best.confidence == pytest.approx(0.97)
     assert best.box_xyxy_px.tolist() == pytest.approx(box.tolist())
     assert np.linalg.norm(best.position_m - reference) < 0.003
@@ -178,3 +179,11 @@ def test_a_box_touching_the_image_edge_is_at_border(tmp_path):
     )
     (seen,) = detector.observe(frame)
     assert seen.at_border and seen.box_xyxy_px[0] == 0.0
+
+
+def test_observations_carry_the_catalogues_class_ids_whatever_the_models_order(tmp_path):
+    reordered = tmp_path / "reordered.txt"
+    reordered.write_text("\n".join([*reversed(NAMES), "probe"]))
+    model = write_yolo_onnx(tmp_path / "seven.onnx", yolo_output([], [], [], num_classes=7))
+    detector = KnownToolDetector.from_files(model, reordered)
+    assert detector.link_class_ids == (5, 4, 3, 2, 1, 0, FOREIGN_CLASS_ID_BASE + 6)

@@ -266,7 +266,7 @@ def run_known_eval(
             )
             all_detections += [ScoredBox(image_id, d.class_id, d.confidence, d.box_xyxy_px) for d in scored]
             for box, pose in zip(truth_boxes, truth_poses, strict=True):
-                match = _best_match(box, observations)
+                match = _best_match(box, pose.kind, observations)
                 if match is None:
                     continue
                 position_errors.append(1000 * float(np.linalg.norm(match.position_m - pose.position_m)))
@@ -297,9 +297,9 @@ def run_known_eval(
     )
 
 
-def _best_match(truth: TruthBox, observations: list[ToolObservation]) -> ToolObservation | None:
-    """Return the observation of the truth's class overlapping its box most (IoU ≥ 0.5), not at the border."""
-    candidates = [o for o in observations if o.class_id == truth.class_id and not o.at_border]
+def _best_match(truth: TruthBox, kind: str, observations: list[ToolObservation]) -> ToolObservation | None:
+    """Return the observation of the truth's kind overlapping its box most (IoU ≥ 0.5), not at the border."""
+    candidates = [o for o in observations if o.kind == kind and not o.at_border]
     if not candidates:
         return None
     ious = box_iou(truth.box_xyxy, np.array([o.box_xyxy_px for o in candidates]))

@@ -15,7 +15,9 @@ Class list: a `.json` model card with `"classes": [...]` (what `dualtwin train-d
 the model), or a `.txt` with one name per line. Without one, the model card beside the model
 (`<model>.json`), else the `names` ultralytics stores in the model's metadata. Class names that are
 in the catalogue (twin/tools.py) get its geometry (height, symmetry, the parts' top view); others are
-located without it (tool_pose.py's generic footprint) and reported with a zero size.
+located without it (tool_pose.py's generic footprint) and reported with a zero size. Observations carry
+the catalogue's class ids, so a model trained with its classes in another order still shows DT1 the
+right tools.
 
 The tracker that turns observations into the link's ObjectUpdates is `KnownToolTracker`
 (perception/known_tracker.py, re-exported here).
@@ -49,10 +51,14 @@ DETECTOR_ASSETS = Path(__file__).resolve().parent.parent / "assets" / "detector"
 DEFAULT_MODEL_PATH = DETECTOR_ASSETS / "known_tools.onnx"
 DEFAULT_CLASSES_PATH = DETECTOR_ASSETS / "known_tools.json"
 DEFAULT_INPUT_SIZE_PX = 320  # for a model exported with a dynamic input size and no imgsz in its card
+FOREIGN_CLASS_ID_BASE = 256
+"""A class outside the catalogue is sent as this + its index in the model's class list (catalogue ids
+are 0..5), so no user class is ever taken for a catalogue tool."""
 
 __all__ = [
     "DEFAULT_CLASSES_PATH",
     "DEFAULT_MODEL_PATH",
+    "FOREIGN_CLASS_ID_BASE",
     "Detection",
     "KnownDetectorConfig",
     "KnownToolDetector",
@@ -107,6 +113,8 @@ class KnownDetectorConfig:
 class ToolObservation:
     """One detected known tool in the world frame: its reference point (m) and yaw about +z (rad).
 
+    `class_id` is the catalogue's (twin/tools.py: what DT1 renders by), whatever the model's own order
+    of classes; a class outside the catalogue gets FOREIGN_CLASS_ID_BASE + its index in the model's list.
     `box_xyxy_px` is the detector's box in the camera image; `at_border`: the box touches the image
     border, so the tool may be cut and its pose is unreliable. `size_m` is the kind's bounding box
     (zeros for a class outside the catalogue).
@@ -227,6 +235,13 @@ class KnownToolDetector:
             footprint_of(kinds[name], pose_config) if name in kinds else generic_footprint(name, pose_config)
             for name in self.class_names
         )
+        # What the link carries: the catalogue's class id (DT1 renders by it), whatever the model's order.
+        self.link_class_ids: tuple[int, ...] = tuple(
+            int(kinds[name].class_id)
+            if name in kinds and getattr(kinds[name], "class_id", None) is not None
+            else FOREIGN_CLASS_ID_BASE + index
+            for index, name in enumerate(self.class_names)
+        )
 
     @classmethod
     def from_files(
@@ -344,7 +359,7 @@ class KnownToolDetector:
             at_border = bool(x1 <= margin or y1 <= margin or x2 >= width - margin or y2 >= height - margin)
             observations.append(
                 ToolObservation(
-                    class_id=detection.class_id,
+                    class_id=self.link_class_ids[detection.class_id],
                     kind=self.class_names[detection.class_id],
                     confidence=detection.confidence,
                     position_m=estimate.position_m,
