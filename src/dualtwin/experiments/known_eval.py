@@ -229,7 +229,7 @@ def run_known_eval(
     camera = SimulatedD415(world, SimulatedD415Config(seed=config.seed))
     camera.connect()
     runtime_conf = detector.config.conf_threshold
-    min_confidence = KnownToolTracker().config.min_confidence
+    min_confidence = detector.config.locate_min_confidence
     all_detections: list[ScoredBox] = []
     all_truths: list[TruthBox] = []
     position_errors, yaw_errors, path_s = [], [], []
@@ -323,9 +323,9 @@ def _static_update_bytes(
             segmentation = camera.ground_truth_view().segmentation
             found = true_tool_boxes(segmentation, camera.world, class_ids, config.min_visible_px)
             detections = [Detection(c, 1.0, box) for _, c, box in found]
+            observations = detector.locate(frame, detections)
         else:
-            detections = detector.detect(frame.rgb)
-        observations = detector.locate(frame, detections)
+            observations = detector.observe(frame)
         updates = tracker.update(observations, k / config.camera_fps, could_see=camera_could_see(frame))
         sent += sum(len(encode(update)) + LINK_OVERHEAD_BYTES for update in updates)
     return sent / (frames / config.camera_fps)

@@ -7,9 +7,11 @@ remote side refuses to start rather than start blind.
 
 - `detect(rgb)`: letterbox, onnxruntime, decode and class-wise NMS (perception/yolo.py): boxes in the
   camera image's pixels.
-- `observe(frame, camera_pose)`: `detect`, then per box the tool's reference point and yaw from the
-  frame's depth (perception/tool_pose.py), as `ToolObservation`s in the world frame. A box with too
-  few tool pixels in the depth (a far or mostly hidden tool) gives no observation.
+- `observe(frame, camera_pose)`: `detect`, then per box of confidence ≥ `locate_min_confidence` (0.9,
+  the tracker's threshold) the tool's reference point and yaw from the frame's depth
+  (perception/tool_pose.py), as `ToolObservation`s in the world frame. A box with too few tool pixels
+  in the depth (a far or mostly hidden tool) gives no observation. `locate(frame, detections)` does the
+  3D part for any detections.
 
 Class list: a `.json` model card with `"classes": [...]` (what `dualtwin train-detector` writes beside
 the model), or a `.txt` with one name per line. Without one, the model card beside the model
@@ -85,6 +87,9 @@ class KnownDetectorConfig:
 
     conf_threshold: float = 0.25
     iou_threshold: float = 0.7  # ultralytics' predict default
+    # observe() locates in 3D only boxes this confident: lower ones are the discrepancy path's business
+    # (the tracker's threshold), and the 3D pose is the path's costliest part after the model.
+    locate_min_confidence: float = 0.9
     agnostic_nms: bool = False
     threads: int = 1
     border_margin_px: float = 2.0  # a box this close to the image edge is `at_border`
@@ -94,6 +99,11 @@ class KnownDetectorConfig:
         if not 0.0 <= self.conf_threshold <= 1.0:
             raise ConfigError(
                 f"KnownDetectorConfig.conf_threshold must be in [0, 1], got {self.conf_threshold}"
+            )
+        if not 0.0 <= self.locate_min_confidence <= 1.0:
+            raise ConfigError(
+                "KnownDetectorConfig.locate_min_confidence must be in [0, 1], "
+                f"got {self.locate_min_confidence}"
             )
         if not 0.0 <= self.iou_threshold <= 1.0:
             raise ConfigError(
@@ -338,7 +348,8 @@ class KnownToolDetector:
 
     def observe(self, frame: RgbdFrame, camera_pose: Pose | None = None) -> list[ToolObservation]:
         """Return the tools in an RGB-D frame with their world poses (camera_pose: else the frame's)."""
-        return self.locate(frame, self.detect(frame.rgb), camera_pose)
+        confident = [d for d in self.detect(frame.rgb) if d.confidence >= self.config.locate_min_confidence]
+        return self.locate(frame, confident, camera_pose)
 
     def locate(
         self, frame: RgbdFrame, detections: Sequence[Detection], camera_pose: Pose | None = None
