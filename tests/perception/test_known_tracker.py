@@ -151,3 +151,44 @@ def test_camera_could_see_a_point_in_view_and_not_one_hidden_or_out_of_frame():
         size_m = (0.12, 0.02, 0.008)
 
     assert not camera_could_see(frame)(Far)
+
+
+def test_on_rendered_frames_a_tool_taken_away_is_removed_and_the_other_kept_alive(tmp_path):
+    """The whole loop on the simulated D415: true boxes → locate → tracker, with camera_could_see."""
+    from dualtwin.camera.simulated import SimulatedD415
+    from dualtwin.experiments.known_eval import true_tool_boxes
+    from dualtwin.perception.known import KnownToolDetector
+    from dualtwin.perception.yolo import Detection
+    from dualtwin.sim.world import PhysicalWorld
+    from dualtwin.twin.scene_config import SceneConfig
+    from dualtwin.twin.tools import CLASS_NAMES
+    from fakes.yolo_onnx import write_yolo_onnx, yolo_output
+
+    model = write_yolo_onnx(tmp_path / "m.onnx", yolo_output([], [], [], num_classes=6), names=CLASS_NAMES)
+    detector = KnownToolDetector.from_files(model)
+    ids = {name: k for k, name in enumerate(CLASS_NAMES)}
+    world = PhysicalWorld(SceneConfig())
+    forceps = world.tools.add("forceps", (0.12, -0.10, 0.003), quat_from_euler_xyz((0.0, 0.0, 0.5)))
+    world.tools.add("scissors", (0.05, 0.12, 0.002), quat_from_euler_xyz((0.0, 0.0, -0.3)))
+    tracker = KnownToolTracker()
+    sent = []
+    with SimulatedD415(world) as camera:
+
+        def step(now_s):
+            frame = camera.read()
+            found = true_tool_boxes(camera.ground_truth_view().segmentation, world, ids, 40)
+            observations = detector.locate(frame, [Detection(c, 1.0, box) for _, c, box in found])
+            updates = tracker.update(observations, now_s, could_see=camera_could_see(frame))
+            sent.extend((now_s, u) for u in updates)
+            return updates
+
+        assert [u.class_id for u in step(0.0)] == [1, 2]
+        assert step(0.5) == []  # still: nothing to say
+        world.tools.remove(forceps)
+        assert step(0.75) == []  # missing since 0.75 s, where the camera sees the bare table
+        assert [(u.object_id, u.visible) for u in step(1.0)] == [(1, True), (2, True)]  # keepalives
+        (removed,) = step(1.75)  # 1 s missing where it could be seen
+        (keepalive,) = step(2.0)
+    assert (removed.object_id, removed.removed) == (1, True)
+    assert (keepalive.object_id, keepalive.removed, keepalive.visible) == (2, False, True)
+    assert [t.kind for t in tracker.tracks] == ["scissors"]
