@@ -87,7 +87,9 @@ class ToolPoseConfig:
     min_cue_m: float = 0.002  # a kind whose direction cues (below) reach this decides the sign by them
     # ... when the measured cues project onto the kind's by at least this fraction of their length²
     min_cue_agreement: float = 0.3
-    # The yaw's sign: the pose whose projected outline fits the detected box better, if by more than this.
+    # The yaw's sign: the pose whose projected outline fits the detected box better by more than the
+    # decisive margin (in IoU), else the depth's cues, else the box by more than the small margin.
+    box_decisive_margin: float = 0.15
     box_overlap_margin: float = 0.02
 
     def __post_init__(self) -> None:
@@ -439,16 +441,17 @@ def locate_tool(
             agreement = float(cues @ footprint.cues_m) / float(footprint.cues_m @ footprint.cues_m)
         else:
             agreement = 0.0
-        if abs(agreement) >= config.min_cue_agreement:
+        view = (intrinsics, camera_pose, box_xyxy_px)
+        overlap = _box_overlap(footprint, reference_xy, reference_z, yaw, *view)
+        flipped = _box_overlap(footprint, flipped_xy, reference_z, flipped_yaw, *view)
+        if abs(flipped - overlap) > config.box_decisive_margin:
+            use_flipped = flipped > overlap  # the outline fits the box clearly better one way round
+        elif abs(agreement) >= config.min_cue_agreement:
             use_flipped = agreement < 0.0  # the kind's cues, measured the other way round
-        else:  # the depth cannot tell the ends apart (seen from the side, or alike): ask the box
-            view = (intrinsics, camera_pose, box_xyxy_px)
-            overlap = _box_overlap(footprint, reference_xy, reference_z, yaw, *view)
-            flipped = _box_overlap(footprint, flipped_xy, reference_z, flipped_yaw, *view)
-            if abs(flipped - overlap) > config.box_overlap_margin:
-                use_flipped = flipped > overlap
-            else:
-                use_flipped = agreement < 0.0
+        elif abs(flipped - overlap) > config.box_overlap_margin:
+            use_flipped = flipped > overlap  # the depth cannot tell (seen from the side, or alike)
+        else:
+            use_flipped = agreement < 0.0
         if use_flipped:
             yaw, reference_xy = flipped_yaw, flipped_xy
     return ToolPoseEstimate(
