@@ -97,6 +97,7 @@ def main() -> None:
     parser.add_argument("--classes", default=None, help="its class list (.json model card or .txt)")
     args = parser.parse_args()
     results: dict = {"frames": FRAMES, "rounds": ROUNDS, "input_px": None, "model": None}
+    results["load_average_1min_before"] = round(os.getloadavg()[0], 2)  # others' work on the same cores
     frames = None
     for threads in (1, 2):
         detector = KnownToolDetector.from_files(
