@@ -1,6 +1,7 @@
 """A known tool's pose on the table from the depth inside its detected box.
 
-The camera sees the top and the near sides of a tool lying on the table. Inside the detector's box:
+The camera sees the top and the near sides of a tool lying on the table. Inside the detector's box,
+grown by 2 px (a detector's box may cut a tool's end):
 
 1. The depth is smoothed (a 3×3 mean over valid pixels: the D415's σ_Z of ~1.5 mm at 0.85 m falls to
    ~0.5 mm) only to decide which pixels are the tool; the points themselves keep the raw depth.
@@ -23,9 +24,14 @@ The camera sees the top and the near sides of a tool lying on the table. Inside 
    about the extents' centre say which end is which: where the bulk lies (height-weighted mean: a
    scalpel's handle, a retractor's tall blade), where the area lies (scissors' rings), and towards
    which end it widens (forceps' open tips). The sign is the one whose measured cues agree with the
-   kind's (their dot product is positive). A kind whose cues are all under 2 mm is turned the way whose
-   projected outline fits the detected box better (the box sees thin parts the depth misses). A kind
+   kind's (their projection on the kind's is at least 0.3 of its length², either way); where they
+   barely agree either way, the pose whose projected outline fits the detected box better. A kind
    symmetric under a half turn (180°) needs no sign: its yaw is reported in [−90°, 90°).
+6b. The box check: the kind's outline (the convex hull of its top view, at its parts' heights) is
+   projected at the depth's pose, both ways round and moved along the tool's axis by up to a quarter of
+   its length; a pose that fits the detected box better by more than 0.15 IoU replaces the depth's.
+   The box sees what the depth can miss (a thin blade, the end facing the camera); the depth places
+   the rest finer. With true boxes, about 2 % of the tools still come out turned half a turn.
 7. Height: the reference point is half the kind's height above the support (the contract's point: the
    bounding-box centre of a tool lying flat); for a kind outside the catalogue, half the 95th percentile
    of the points' height.
@@ -45,6 +51,7 @@ import cv2
 import numpy as np
 
 from dualtwin.errors import ConfigError
+from dualtwin.perception.yolo import box_iou
 from dualtwin.spatial import Pose, quat_from_euler_xyz, quat_to_matrix
 
 _FOOTPRINT_CELL_M = 0.001  # the top view of a kind is rasterised on this grid
@@ -87,10 +94,15 @@ class ToolPoseConfig:
     min_cue_m: float = 0.002  # a kind whose direction cues (below) reach this decides the sign by them
     # ... when the measured cues project onto the kind's by at least this fraction of their length²
     min_cue_agreement: float = 0.3
-    # The yaw's sign: the pose whose projected outline fits the detected box better by more than the
-    # decisive margin (in IoU), else the depth's cues, else the box by more than the small margin.
-    box_decisive_margin: float = 0.15
+    # Where the depth's cues do not tell the ends apart: the pose whose outline fits the box better by
+    # more than this (IoU).
     box_overlap_margin: float = 0.02
+    # The box check: the depth's pose, both ways round, moved along its axis by up to this fraction of
+    # the kind's length in this many steps each way; taken when it fits the box better by this (IoU).
+    box_fit_shift_fraction: float = 0.25
+    box_fit_steps: int = 20
+    box_fit_gain: float = 0.15
+    box_margin_px: float = 2.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.smoothing_px, int) and self.smoothing_px >= 1 and self.smoothing_px % 2):
@@ -191,6 +203,18 @@ def _principal_frame(
     return mean, axes, centre
 
 
+def _outline_hull(xy_m: np.ndarray, top_m: np.ndarray, bottom_m: np.ndarray, height_m: float) -> np.ndarray:
+    """Return the outline's extreme points (tool frame): the top view's convex hull, each corner at the
+    top and the bottom of the parts within 3 mm of it. Its projection's box is the tool's image box."""
+    hull = cv2.convexHull(xy_m.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    points = []
+    for corner in hull:
+        near = np.linalg.norm(xy_m - corner, axis=1) <= 0.003
+        for z in (float(top_m[near].max()), float(bottom_m[near].min())):
+            points.append((corner[0], corner[1], z - height_m / 2))
+    return np.array(points)
+
+
 def _direction_cues(
     along_m: np.ndarray, across_m: np.ndarray, weights: np.ndarray, heights_m: np.ndarray, mid: np.ndarray
 ) -> np.ndarray:
@@ -238,17 +262,7 @@ def footprint_of(kind: ToolKindLike, config: ToolPoseConfig | None = None) -> To
     threshold = kind_threshold_m(float(np.median(top)), config)
     bottom = np.full(len(keys), np.inf)
     np.minimum.at(bottom, inverse.reshape(-1), above_table)
-    coarse = {}
-    for key, high, low in zip(keys // 2, top, bottom, strict=True):  # 2 mm cells: enough for a box
-        old = coarse.get((int(key[0]), int(key[1])))
-        coarse[(int(key[0]), int(key[1]))] = (max(high, old[0]), min(low, old[1])) if old else (high, low)
-    outline = np.array(
-        [
-            ((kx + 0.5) * 2 * _FOOTPRINT_CELL_M, (ky + 0.5) * 2 * _FOOTPRINT_CELL_M, z - height / 2)
-            for (kx, ky), (high, low) in coarse.items()
-            for z in (high, low)
-        ]
-    )
+    outline = _outline_hull((keys + 0.5) * _FOOTPRINT_CELL_M, top, bottom, height)
     seen = top >= threshold
     if seen.sum() < 3:
         seen[:] = True  # a kind too thin for depth everywhere: its whole outline, for what it is worth
@@ -316,48 +330,63 @@ def _pose_from_axes(
     return yaw, mean + axes @ centre - np.array([[c, -s], [s, c]]) @ footprint.centre_m
 
 
-def _box_overlap(
+def _outline_boxes(
     footprint: ToolFootprint,
-    reference_xy: np.ndarray,
+    references_xy: np.ndarray,
     reference_z: float,
-    yaw: float,
+    yaws: np.ndarray,
     intrinsics,
     camera_pose: Pose,
-    box_xyxy_px: np.ndarray,
-) -> float:
-    """Return the IoU of the detected box with the box of the kind's outline projected at this pose."""
-    c, s = math.cos(yaw), math.sin(yaw)
+) -> np.ndarray:
+    """Return the image boxes (K×4, xyxy px, clipped to the image) of the kind's outline at K poses."""
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     outline = footprint.outline_m
-    world = np.column_stack(
+    world = np.stack(
         [
-            reference_xy[0] + c * outline[:, 0] - s * outline[:, 1],
-            reference_xy[1] + s * outline[:, 0] + c * outline[:, 1],
-            reference_z + outline[:, 2],
-        ]
+            references_xy[:, :1] + c * outline[:, 0] - s * outline[:, 1],
+            references_xy[:, 1:] + s * outline[:, 0] + c * outline[:, 1],
+            np.broadcast_to(reference_z + outline[:, 2], (len(yaws), len(outline))),
+        ],
+        axis=-1,
     )
-    optical = camera_pose.inverse().apply(world)
-    z = np.maximum(optical[:, 2], 1e-6)
-    u = intrinsics.fx * optical[:, 0] / z + intrinsics.cx
-    v = intrinsics.fy * optical[:, 1] / z + intrinsics.cy
-    width, height = intrinsics.width, intrinsics.height
-    projected = np.array(
+    optical = (world - camera_pose.position) @ camera_pose.rotation  # world → optical frame
+    z = np.maximum(optical[..., 2], 1e-6)
+    u = intrinsics.fx * optical[..., 0] / z + intrinsics.cx
+    v = intrinsics.fy * optical[..., 1] / z + intrinsics.cy
+    return np.stack(
         [
-            np.clip(u.min(), 0, width),
-            np.clip(v.min(), 0, height),
-            np.clip(u.max(), 0, width),
-            np.clip(v.max(), 0, height),
-        ]
+            u.min(axis=1).clip(0, intrinsics.width),
+            v.min(axis=1).clip(0, intrinsics.height),
+            u.max(axis=1).clip(0, intrinsics.width),
+            v.max(axis=1).clip(0, intrinsics.height),
+        ],
+        axis=1,
     )
-    box = np.asarray(box_xyxy_px, float)
-    inter_w = max(0.0, min(box[2], projected[2]) - max(box[0], projected[0]))
-    inter_h = max(0.0, min(box[3], projected[3]) - max(box[1], projected[1]))
-    inter = inter_w * inter_h
-    union = (
-        (box[2] - box[0]) * (box[3] - box[1])
-        + (projected[2] - projected[0]) * (projected[3] - projected[1])
-        - inter
-    )
-    return inter / union if union > 0 else 0.0
+
+
+def _fit_to_box(
+    footprint: ToolFootprint,
+    poses: list[tuple[float, np.ndarray]],
+    reference_z: float,
+    box: np.ndarray,
+    view: tuple,
+    config: ToolPoseConfig,
+) -> tuple[float, np.ndarray]:
+    """Return the pose the depth gave (poses[0]), unless one of the poses moved along its axis fits the
+    detected box better by more than `box_fit_gain` (IoU): then that one. The box sees what the depth
+    can miss (a scalpel's blade, whichever end faces the camera); the depth places the rest finer."""
+    reach = config.box_fit_shift_fraction * footprint.size_m[0]
+    shifts = np.linspace(-reach, reach, 2 * config.box_fit_steps + 1)
+    yaws = np.repeat([p[0] for p in poses], len(shifts))
+    along = np.tile(shifts, len(poses))
+    starts = np.repeat(np.array([p[1] for p in poses]), len(shifts), axis=0)
+    references = starts + along[:, None] * np.column_stack([np.cos(yaws), np.sin(yaws)])
+    fits = box_iou(box, _outline_boxes(footprint, references, reference_z, yaws, *view))
+    depth_pose = config.box_fit_steps  # poses[0], unshifted
+    best = int(np.argmax(fits))
+    if fits[best] - fits[depth_pose] > config.box_fit_gain:
+        return float(yaws[best]), references[best]
+    return poses[0]
 
 
 def locate_tool(
@@ -371,7 +400,8 @@ def locate_tool(
     """Return the tool's pose from the depth inside its box (module doc), or None with too few tool pixels."""
     config = config or ToolPoseConfig()
     height, width = depth_m.shape
-    x1, y1, x2, y2 = np.asarray(box_xyxy_px, float)
+    # The pixels looked at: the box grown by a margin, since a detector's box may cut a tool's end.
+    x1, y1, x2, y2 = np.asarray(box_xyxy_px, float) + config.box_margin_px * np.array([-1, -1, 1, 1])
     u0, v0 = max(int(math.floor(x1)), 0), max(int(math.floor(y1)), 0)
     u1, v1 = min(int(math.ceil(x2)), width), min(int(math.ceil(y2)), height)
     if u1 - u0 < 3 or v1 - v0 < 3:
@@ -432,8 +462,11 @@ def locate_tool(
     else:
         reference_z = support + (float(np.percentile(points[:, 2], 95)) - support) / 2
     yaw, reference_xy = _pose_from_axes(mean, axes, centre, footprint)
+    box = np.asarray(box_xyxy_px, float)
+    view = (intrinsics, camera_pose)
+    poses = [(yaw, reference_xy)]
     if footprint.directional:
-        flipped_yaw, flipped_xy = _pose_from_axes(mean, -axes, -centre, footprint)
+        flipped = _pose_from_axes(mean, -axes, -centre, footprint)
         if float(np.linalg.norm(footprint.cues_m)) >= config.min_cue_m:
             local = (points[:, :2] - mean) @ axes
             heights = np.clip(points[:, 2] - support, 0.0, None)
@@ -441,19 +474,27 @@ def locate_tool(
             agreement = float(cues @ footprint.cues_m) / float(footprint.cues_m @ footprint.cues_m)
         else:
             agreement = 0.0
-        view = (intrinsics, camera_pose, box_xyxy_px)
-        overlap = _box_overlap(footprint, reference_xy, reference_z, yaw, *view)
-        flipped = _box_overlap(footprint, flipped_xy, reference_z, flipped_yaw, *view)
-        if abs(flipped - overlap) > config.box_decisive_margin:
-            use_flipped = flipped > overlap  # the outline fits the box clearly better one way round
-        elif abs(agreement) >= config.min_cue_agreement:
+        fits = box_iou(
+            box,
+            _outline_boxes(
+                footprint,
+                np.array([reference_xy, flipped[1]]),
+                reference_z,
+                np.array([yaw, flipped[0]]),
+                *view,
+            ),
+        )
+        if abs(agreement) >= config.min_cue_agreement:
             use_flipped = agreement < 0.0  # the kind's cues, measured the other way round
-        elif abs(flipped - overlap) > config.box_overlap_margin:
-            use_flipped = flipped > overlap  # the depth cannot tell (seen from the side, or alike)
+        elif abs(fits[1] - fits[0]) > config.box_overlap_margin:
+            use_flipped = bool(fits[1] > fits[0])  # the depth cannot tell (seen from the side, or alike)
         else:
             use_flipped = agreement < 0.0
-        if use_flipped:
-            yaw, reference_xy = flipped_yaw, flipped_xy
+        poses = [flipped, poses[0]] if use_flipped else [poses[0], flipped]
+    if len(footprint.outline_m) and footprint.height_m is not None:
+        yaw, reference_xy = _fit_to_box(footprint, poses, reference_z, box, view, config)
+    else:
+        yaw, reference_xy = poses[0]
     return ToolPoseEstimate(
         position_m=np.array([reference_xy[0], reference_xy[1], reference_z]),
         yaw_rad=wrap_yaw(yaw, footprint.yaw_symmetry_deg),
