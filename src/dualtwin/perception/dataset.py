@@ -32,7 +32,7 @@ import math
 import shutil
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TextIO
 
@@ -73,7 +73,6 @@ class DatasetManifest:
     images_per_s: float
     command: str
     generator: str = "dualtwin.perception.dataset"
-    notes: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> str:
         """Return the manifest as indented JSON."""
