@@ -25,3 +25,19 @@ def test_a_static_scene_with_camera_noise_and_the_robot_moving_gives_no_cluster_
     figures = run_foreign_eval(SceneConfig(), ForeignEvalConfig(frames=300, seed=2))
     assert figures["foreign_objects"] == 0
     assert figures["false_positive_clusters"] == 0, figures
+
+
+def test_catalogued_known_tools_are_placed_in_dt2_and_give_no_clusters():
+    import dataclasses
+
+    from dualtwin.twin.scene_objects import SceneObject
+
+    tools = load_scene_file(EXAMPLE.with_name("known_tools.toml"))
+    box = SceneObject(
+        shape="box", size_m=(0.04, 0.04, 0.04), pos_m=(0.09, -0.05, 0.02), rgba=(0.8, 0.2, 0.2, 1)
+    )
+    scene = dataclasses.replace(tools, objects=(*tools.objects, box))
+    figures = run_foreign_eval(scene, ForeignEvalConfig(frames=6, seed=3))
+    assert figures["foreign_objects"] == 1
+    assert figures["false_positive_clusters"] == 0, figures  # six tools, each where DT2 has it
+    assert figures["mask_iou_min"] >= 0.8, figures
