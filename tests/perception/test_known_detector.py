@@ -187,3 +187,10 @@ def test_observations_carry_the_catalogues_class_ids_whatever_the_models_order(t
     model = write_yolo_onnx(tmp_path / "seven.onnx", yolo_output([], [], [], num_classes=7))
     detector = KnownToolDetector.from_files(model, reordered)
     assert detector.link_class_ids == (5, 4, 3, 2, 1, 0, FOREIGN_CLASS_ID_BASE + 6)
+
+
+def test_a_directory_given_for_a_file_says_so(tmp_path, model):
+    with pytest.raises(ConfigError, match="is a directory, not an ONNX model"):
+        KnownToolDetector.from_files(tmp_path, tmp_path / "x.txt")
+    with pytest.raises(ConfigError, match="is a directory, not a class list"):
+        KnownToolDetector.from_files(model, tmp_path)

@@ -150,10 +150,13 @@ def load_class_names(path: str | Path) -> tuple[str, ...]:
     path = Path(path)
     todo = 'give a .json model card with "classes": [...] or a .txt with one class name per line'
     if not path.is_file():
-        raise _problem(path, "the class list does not exist", todo)
+        what = "is a directory, not a class list" if path.is_dir() else "the class list does not exist"
+        raise _problem(path, what, todo)
     if path.suffix.lower() == ".json":
         try:
             card = json.loads(path.read_text(encoding="utf-8"))
+        except OSError as error:
+            raise _problem(path, f"cannot be read ({error.strerror})", todo) from None
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise _problem(path, f"is not valid JSON ({error})", todo) from None
         names = card.get("classes") if isinstance(card, dict) else None
@@ -163,6 +166,8 @@ def load_class_names(path: str | Path) -> tuple[str, ...]:
     elif path.suffix.lower() == ".txt":
         try:
             text = path.read_text(encoding="utf-8")
+        except OSError as error:
+            raise _problem(path, f"cannot be read ({error.strerror})", todo) from None
         except UnicodeDecodeError as error:
             raise _problem(path, f"is not UTF-8 text ({error})", todo) from None
         names = [line.strip() for line in text.splitlines() if line.strip()]
@@ -278,7 +283,10 @@ class KnownToolDetector:
                 if shipped
                 else "check the path, or train one with `dualtwin train-detector`"
             )
-            raise _problem(model, "the detector model does not exist", todo)
+            what = (
+                "is a directory, not an ONNX model" if model.is_dir() else "the detector model does not exist"
+            )
+            raise _problem(model, what, todo)
         try:
             import onnxruntime
         except ImportError as error:  # a dependency; missing only in a broken environment
