@@ -154,3 +154,39 @@ def test_fence_and_keep_out_boxes_are_drawn_as_their_edges(scene):
     # Each edge runs along one axis, the whole side of the box.
     lengths = np.sort(np.abs(np.diff(box_edges(lower, upper), axis=1)).reshape(12, 3).max(axis=1))
     np.testing.assert_allclose(lengths, np.sort(np.repeat(upper - lower, 4)))
+
+
+def test_a_tool_slot_is_hidden_until_dt1_places_a_tool_then_drawn_at_its_pose_and_stale_in_amber(scene):
+    from dualtwin.sides.console_feed import ConsoleTools
+    from dualtwin.twin.scene import tool_slot_name
+    from dualtwin.twin.tool_slots import STALE_TOOL_RGBA, ToolSlots
+
+    model = scene.model
+    names = {name for name, _ in scene.tool_frames.values()}
+    assert names == {model.body(b).name for b in range(model.nbody) if model.body(b).name.startswith("tool_")}
+    assert all(not frame.visible for _, frame in scene.tool_frames.values())
+    slot_body = model.body(tool_slot_name("scalpel", 0)).id
+    assert not drawn_geoms(model, slot_body)  # it waits hidden: not one of the drawn bodies
+    # Its meshes are the kind's geoms in the slot body's frame, all of them.
+    vertices = np.concatenate([m.vertices for m in body_meshes(model, slot_body, any_group=True)])
+    meshes = scene._tool_meshes[slot_body]
+    np.testing.assert_allclose(np.concatenate([m.vertices for m in meshes]), vertices, atol=1e-6)
+    slots = ToolSlots(model, mujoco.MjData(model))  # as DT1's own: same model, same slot bodies
+    scalpel = slots.add("scalpel", (0.08, 0.02, 0.003), (0.9659258, 0.0, 0.0, 0.2588190))
+    pos, quat = slots.pose(scalpel)
+
+    def tools(version: int, stale: bool = False) -> ConsoleTools:
+        return ConsoleTools(version, (scalpel.body_id,), (stale,), pos[None], quat[None])
+
+    scene.show_tools(tools(1))
+    name, frame = scene.tool_frames[scalpel.body_id]
+    assert name == tool_slot_name("scalpel", 0) and frame.visible
+    np.testing.assert_array_equal(frame.position, pos)
+    np.testing.assert_allclose(frame.wxyz, quat)
+    assert sum(frame.visible for _, frame in scene.tool_frames.values()) == 1
+    assert scalpel.body_id == slot_body
+    scene.show_tools(tools(2, stale=True))
+    stale_rgb = tuple(round(255 * c) for c in STALE_TOOL_RGBA[:3])
+    assert all(tuple(m.color) == stale_rgb and m.opacity == STALE_TOOL_RGBA[3] for m in meshes)
+    scene.show_tools(ConsoleTools(3, (), (), np.zeros((0, 3)), np.zeros((0, 4))))
+    assert not frame.visible

@@ -70,9 +70,13 @@ def scene(**overrides) -> SceneSnapshot:
 def test_nothing_written_reads_none_on_every_record(feeds):
     _, reader = feeds
     assert reader.nq == NQ
-    assert (reader.read_scene(), reader.read_cloud(), reader.read_limits(), reader.read_video()) == (
-        None,
-    ) * 4
+    assert (
+        reader.read_scene(),
+        reader.read_cloud(),
+        reader.read_limits(),
+        reader.read_tools(),
+        reader.read_video(),
+    ) == (None,) * 5
 
 
 def test_a_scene_round_trips_field_for_field(feeds):
@@ -166,3 +170,22 @@ def test_channels_name_both_segments():
     assert channels == ConsoleChannels(feed_name="feed", input_name="input")
     with pytest.raises(ConfigError, match="input_name"):
         ConsoleChannels("feed", "")
+
+
+def test_known_tools_round_trip_with_a_version_per_write(feeds):
+    writer, reader = feeds
+    writer.write_tools(
+        [
+            (40, False, (0.1, -0.05, 0.004), (1.0, 0.0, 0.0, 0.0)),
+            (41, True, (0.0, 0.1, 0.01), (0.0, 0.0, 0.0, 1.0)),
+        ]
+    )
+    tools = reader.read_tools()
+    assert (tools.version, tools.body_ids, tools.stale) == (1, (40, 41), (False, True))
+    np.testing.assert_array_equal(tools.positions_m, [[0.1, -0.05, 0.004], [0.0, 0.1, 0.01]])
+    np.testing.assert_array_equal(tools.quats[1], [0.0, 0.0, 0.0, 1.0])
+    assert reader.read_tools() is tools  # unchanged: the same object, no copy
+    writer.write_tools([])
+    assert (reader.read_tools().version, reader.read_tools().body_ids) == (2, ())
+    with pytest.raises(ConfigError, match="at most 24"):
+        writer.write_tools([(1, False, (0, 0, 0), (1, 0, 0, 0))] * 25)

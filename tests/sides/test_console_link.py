@@ -293,3 +293,29 @@ def test_the_remotes_force_rule_acting_is_a_force_limit_event(rig):
     assert scene.events & EVENT_FORCE_LIMIT
     np.testing.assert_allclose(scene.robot_joints_rad, joints, atol=1e-6)  # float32 on the wire
     assert scene.robot_state_age_s == 0.0 and np.isfinite(scene.robot_tip_m).all()
+
+
+def test_dt1s_known_tools_reach_the_feed_with_the_next_scene_when_they_change(rig):
+    tools = rig.side.twin.tools
+    reader = ConsoleFeed.attach(rig.feed.name)
+    try:
+        rig.run(1)  # tick 0: a scene, and DT1's tools (none) with it
+        assert reader.read_tools().body_ids == ()
+        forceps = tools.add("forceps", (0.05, -0.04, 0.004), (0.9238795, 0.0, 0.0, 0.3826834))
+        rig.run(33)  # ticks 1..33: no scene
+        assert reader.read_tools().version == 1
+        rig.run(1)  # tick 34
+        got = reader.read_tools()
+        assert (got.version, got.body_ids, got.stale) == (2, (forceps.body_id,), (False,))
+        np.testing.assert_array_equal(got.positions_m[0], tools.pose(forceps)[0])
+        np.testing.assert_array_equal(got.quats[0], tools.pose(forceps)[1])
+        rig.run(34)  # nothing changed: not written again
+        assert reader.read_tools().version == 2
+        tools.set_stale(forceps, True)
+        rig.run(34)
+        assert reader.read_tools().stale == (True,)
+        tools.remove(forceps)
+        rig.run(34)
+        assert reader.read_tools().body_ids == () and reader.read_tools().version == 4
+    finally:
+        reader.close()

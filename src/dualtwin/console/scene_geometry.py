@@ -72,25 +72,30 @@ def _in_body_frame(model: mujoco.MjModel, geom_id: int, mesh: trimesh.Trimesh) -
     return mesh.vertices @ rotation.T + model.geom_pos[geom_id]
 
 
-def drawn_geoms(model: mujoco.MjModel, body_id: int) -> list[int]:
-    """Return the ids of the body's geoms the console draws (visible groups, not transparent)."""
+def drawn_geoms(model: mujoco.MjModel, body_id: int, any_group: bool = False) -> list[int]:
+    """Return the ids of the body's geoms the console draws (visible groups, or with any_group those
+    waiting hidden too: a tool slot's; not transparent)."""
     return [
         g
         for g in range(model.ngeom)
         if model.geom_bodyid[g] == body_id
-        and model.geom_group[g] in VISIBLE_GROUPS
+        and (any_group or model.geom_group[g] in VISIBLE_GROUPS)
         and geom_rgba(model, g)[3] > 0
         and model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE
     ]
 
 
 def body_meshes(
-    model: mujoco.MjModel, body_id: int, merge_colours: bool = False, exclude: tuple[str, ...] = ()
+    model: mujoco.MjModel,
+    body_id: int,
+    merge_colours: bool = False,
+    exclude: tuple[str, ...] = (),
+    any_group: bool = False,
 ) -> list[BodyMesh]:
-    """Return the body's drawn geoms (but those named in `exclude`) as meshes in its frame, one a colour
-    (one in all with merge_colours, in the first geom's colour: the ghost)."""
+    """Return the body's drawn geoms (but those named in `exclude`; of any group with any_group) as meshes
+    in its frame, one a colour (one in all with merge_colours, in the first geom's colour: the ghost)."""
     groups: dict[tuple, list[tuple[np.ndarray, np.ndarray]]] = {}
-    geoms = [g for g in drawn_geoms(model, body_id) if model.geom(g).name not in exclude]
+    geoms = [g for g in drawn_geoms(model, body_id, any_group) if model.geom(g).name not in exclude]
     for geom_id in geoms:
         mesh = geom_primitive(model, geom_id)
         if mesh is None:

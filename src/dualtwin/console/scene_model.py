@@ -7,6 +7,9 @@ Node names (viser's scene tree; a test and the browser tests find them by name):
 - `/ghost/<body>`: the robot's measured pose (`robot_joints_rad`), translucent blue; orange and labelled
   STALE when the newest robot state is older than `STALE_AFTER_S`; hidden before any robot state;
 - `/cell/...`: the table, the sheet and the printed spiral (its centre line, at the printed width);
+- `/tools/tool_<kind>_<k>`: one frame per tool slot of DT1's model, hidden until DT1 places a known tool
+  there (an ObjectUpdate from the remote's detector), at its pose; in steel, or amber and translucent
+  when the tool is stale (the camera lost it; DT1 keeps its last pose);
 - `/target`: the green sphere (the mapped target); `/cloud`: the foreign points; `/limits/...`: the
   geofence (green) and keep-out boxes (red), wireframe.
 """
@@ -19,9 +22,11 @@ import mujoco
 import numpy as np
 
 from dualtwin.console.scene_geometry import BodyMesh, body_meshes, body_poses, drawn_geoms, robot_bodies
-from dualtwin.twin.scene import build_scene
+from dualtwin.twin.scene import build_scene, tool_slot_name
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.spiral import spiral_points
+from dualtwin.twin.tool_slots import STALE_TOOL_RGBA
+from dualtwin.twin.tools import CLASS_NAMES, TOOL_RGBA
 from dualtwin.twin.ur3 import JOINT_NAMES
 
 STALE_AFTER_S = 0.3  # robot states come at 500 Hz: 0.3 s without one is a link that stopped
@@ -36,6 +41,8 @@ CLOUD_RGB = (255, 90, 40)
 FENCE_RGB = (60, 200, 90)
 KEEP_OUT_RGB = (230, 60, 60)
 MAX_KEEP_OUT_BOXES = 8
+TOOL_RGB = tuple(round(255 * c) for c in TOOL_RGBA[:3])
+STALE_TOOL_RGB = tuple(round(255 * c) for c in STALE_TOOL_RGBA[:3])
 
 
 class ConsoleScene:
@@ -63,10 +70,12 @@ class ConsoleScene:
         self._limit_nodes = []
         self.cloud_version: int | None = None
         self.limits_version: int | None = None
+        self.tools_version: int | None = None
         self._cloud = None
         self._build_cell()
         self._build_bodies()
         self._build_ghost()
+        self._build_tools()
         self.target = self.api.add_icosphere(
             "/target", radius=TARGET_RADIUS_M, color=TARGET_RGB, subdivisions=2, visible=False
         )
@@ -138,6 +147,26 @@ class ConsoleScene:
                     )
                 )
             self.ghost_frames[name] = frame
+
+    def _build_tools(self) -> None:
+        self.tool_frames: dict[int, tuple[str, object]] = {}  # slot body id → (name, frame)
+        self._tool_meshes: dict[int, list] = {}
+        self._tool_stale: dict[int, bool] = {}
+        for kind in CLASS_NAMES:
+            k = 0
+            while (
+                body_id := mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, tool_slot_name(kind, k))
+            ) >= 0:
+                name = tool_slot_name(kind, k)
+                frame = self.api.add_frame(f"/tools/{name}", show_axes=False, visible=False)
+                meshes = body_meshes(self.model, body_id, merge_colours=True, any_group=True)
+                self._tool_meshes[body_id] = [
+                    self._add_mesh(f"/tools/{name}/mesh_{i}", mesh, color=TOOL_RGB)
+                    for i, mesh in enumerate(meshes)
+                ]
+                self.tool_frames[body_id] = (name, frame)
+                self._tool_stale[body_id] = False
+                k += 1
 
     # -- updating ------------------------------------------------------------------------------------
 
@@ -213,6 +242,26 @@ class ConsoleScene:
         self._cloud = self.api.add_point_cloud(
             "/cloud", points, CLOUD_RGB, point_size=0.004, point_shape="circle", precision="float32"
         )
+
+    def show_tools(self, tools) -> None:
+        """Show DT1's placed known tools of a `ConsoleTools` (the rest of the slots hidden)."""
+        if tools.version == self.tools_version:
+            return
+        self.tools_version = tools.version
+        index = {body_id: i for i, body_id in enumerate(tools.body_ids)}
+        for body_id, (name, frame) in self.tool_frames.items():
+            i = index.get(body_id)
+            if frame.visible != (i is not None):
+                frame.visible = i is not None
+            if i is None:
+                continue
+            self._set_pose(f"tools/{name}", frame, tools.positions_m[i], tools.quats[i])
+            stale = tools.stale[i]
+            if stale != self._tool_stale[body_id]:
+                for mesh in self._tool_meshes[body_id]:
+                    mesh.color = STALE_TOOL_RGB if stale else TOOL_RGB
+                    mesh.opacity = STALE_TOOL_RGBA[3] if stale else None
+                self._tool_stale[body_id] = stale
 
     def show_limits(self, limits) -> None:
         """Show the geofence and the keep-out boxes of a `ConsoleLimits` (wireframe)."""

@@ -199,6 +199,7 @@ class ConsoleServer:
                 self.snapshot, fresh = snapshot, True
         cloud = feed.read_cloud()
         limits = feed.read_limits()
+        tools = feed.read_tools()
         # Without video_panel the panel still appears with the first frame (a remote with --video-feedback).
         video = feed.read_video() if self.options.video_panel or feed.video_seq() > 0 else None
         with self.viser.atomic():
@@ -213,6 +214,8 @@ class ConsoleServer:
                 self.scene.show_cloud(*cloud)
             if limits is not None:
                 self.scene.show_limits(limits)
+            if tools is not None:
+                self.scene.show_tools(tools)
             if video is not None:
                 self._show_video(*video)
         if fresh:

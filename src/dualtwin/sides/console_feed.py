@@ -11,9 +11,11 @@ Layout (little-endian, fixed; `LAYOUT_VERSION` changes with it), each record on 
     scene    seq u8 and SceneSnapshot's fields (`_SCENE_DTYPE`; dt1_qpos MAX_NQ×f8)  ≈ 900
     cloud    seq u8, count u4, points MAX_CLOUD_POINTS×3×f4                          ≈ 48 KiB
     limits   seq u8, fence lower/upper 3×f8 each, box count u4, boxes 8×2×3×f8     ≈ 450
+    tools    seq u8, count u4, MAX_TOOLS × (slot body id i4, stale u1, pos 3×f8,     ≈ 1.5 KiB
+             quat 4×f8): DT1's placed known tools (`twin.tools`), when they change
     video    seq u8, wall_time_s f8, length u4, JPEG MAX_VIDEO_BYTES×u1              512 KiB
 
-The cloud, limits and video records' version is their write count (seq // 2): a reader redraws when it
+The cloud, limits, tools and video records' version is their write count (seq // 2): a reader redraws when it
 changed. Points are f4: a display needs no more, and the cloud record halves.
 """
 
@@ -31,10 +33,11 @@ from dualtwin.haptics.console_stylus import DEFAULT_HEARTBEAT_TIMEOUT_S
 from dualtwin.runtime.shm import DEFAULT_MAX_RETRIES, SeqlockRecord, SharedSegment, attach_untracked
 
 MAGIC = 0x46435444  # b"DTCF" read as a little-endian u4
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2  # 2: the tools record
 MAX_NQ = 64  # DT1's data.qpos entries the scene holds at most (the UR3 with its gripper and objects)
 MAX_CLOUD_POINTS = 4096  # more are subsampled evenly
 MAX_KEEP_OUT_BOXES = 8
+MAX_TOOLS = 24  # DT1's tool slots the console shows at most (6 kinds × tools_per_kind 2 by default)
 MAX_VIDEO_BYTES = 512 * 1024
 _ALIGN = 64
 
@@ -105,6 +108,16 @@ _LIMITS_DTYPE = np.dtype(
         ("boxes_m", "<f8", (MAX_KEEP_OUT_BOXES, 2, 3)),
     ]
 )
+_TOOLS_DTYPE = np.dtype(
+    [
+        ("seq", "<u8"),
+        ("count", "<u4"),
+        ("body_id", "<i4", (MAX_TOOLS,)),
+        ("stale", "u1", (MAX_TOOLS,)),
+        ("pos_m", "<f8", (MAX_TOOLS, 3)),
+        ("quat", "<f8", (MAX_TOOLS, 4)),
+    ]
+)
 _VIDEO_DTYPE = np.dtype(
     [("seq", "<u8"), ("wall_time_s", "<f8"), ("length", "<u4"), ("jpeg", "u1", (MAX_VIDEO_BYTES,))]
 )
@@ -121,6 +134,7 @@ def _layout() -> tuple[dict[str, int], int]:
         ("scene", _SCENE_DTYPE),
         ("cloud", _CLOUD_DTYPE),
         ("limits", _LIMITS_DTYPE),
+        ("tools", _TOOLS_DTYPE),
         ("video", _VIDEO_DTYPE),
     ):
         offsets[name] = at
@@ -240,6 +254,21 @@ class ConsoleLimits:
     keep_out_boxes_m: tuple[tuple[np.ndarray, np.ndarray], ...]  # (lower (3,), upper (3,)) each
 
 
+@dataclass(frozen=True)
+class ConsoleTools:
+    """DT1's placed known tools as the console draws them, and the record's version.
+
+    A tool is named by its slot body's id in DT1's model (the console builds its scene from that model,
+    so the ids agree); its pose is the body's (reference point, table frame, m; quaternion w x y z).
+    """
+
+    version: int  # the tools record's write count: redraw when it changes
+    body_ids: tuple[int, ...]
+    stale: tuple[bool, ...]  # shown at a remembered pose (the camera lost it)
+    positions_m: np.ndarray  # (n, 3)
+    quats: np.ndarray  # (n, 4)
+
+
 class ConsoleFeed(SharedSegment):
     """A handle on the console's feed segment (layout in the module docstring).
 
@@ -258,6 +287,7 @@ class ConsoleFeed(SharedSegment):
         self._scene = SeqlockRecord(buffer, OFFSETS["scene"], _SCENE_DTYPE, max_retries)
         self._cloud = SeqlockRecord(buffer, OFFSETS["cloud"], _CLOUD_DTYPE, max_retries)
         self._limits = SeqlockRecord(buffer, OFFSETS["limits"], _LIMITS_DTYPE, max_retries)
+        self._tools = SeqlockRecord(buffer, OFFSETS["tools"], _TOOLS_DTYPE, max_retries)
         self._video = SeqlockRecord(buffer, OFFSETS["video"], _VIDEO_DTYPE, max_retries)
         self._qpos_view = self._scene.fields["dt1_qpos"][:nq]  # the writer's slice, made once
         scene_fields = self._scene.fields
@@ -440,6 +470,40 @@ class ConsoleFeed(SharedSegment):
             )
             self._last["limits"] = (seq, limits)
         last = self._last.get("limits")
+        return None if last is None else last[1]  # type: ignore[return-value]
+
+    # --- the known tools: loop 1 → console, when DT1's placed tools change -----------------------
+
+    def write_tools(self, tools: Sequence[tuple[int, bool, Sequence[float], Sequence[float]]]) -> None:
+        """Publish DT1's placed tools, each (slot body id, stale, position (3,) m, quaternion (4,))."""
+        if len(tools) > MAX_TOOLS:
+            raise ConfigError(f"the console shows at most {MAX_TOOLS} known tools, got {len(tools)}")
+        record = self._tools
+        f = record.fields
+        record.begin_write()
+        for i, (body_id, stale, pos_m, quat) in enumerate(tools):
+            f["body_id"][i] = body_id
+            f["stale"][i] = bool(stale)
+            f["pos_m"][i] = pos_m
+            f["quat"][i] = quat
+        f["count"][...] = len(tools)
+        record.end_write()
+
+    def read_tools(self) -> ConsoleTools | None:
+        """Return DT1's newest placed tools; None before the first write."""
+        seq, fresh = self._fresh("tools", self._tools)
+        if fresh:
+            s = self._tools.scratch
+            n = min(int(s["count"]), MAX_TOOLS)
+            tools = ConsoleTools(
+                version=seq // 2,
+                body_ids=tuple(int(b) for b in s["body_id"][:n]),
+                stale=tuple(bool(x) for x in s["stale"][:n]),
+                positions_m=np.array(s["pos_m"][:n]),
+                quats=np.array(s["quat"][:n]),
+            )
+            self._last["tools"] = (seq, tools)
+        last = self._last.get("tools")
         return None if last is None else last[1]  # type: ignore[return-value]
 
     # --- video feedback: loop 1 → console, per reassembled frame ----------------------------------

@@ -8,9 +8,9 @@ so the remote holds the robot, until resume; a stop and a resume read in one rec
 page's buttons, OR'd into the stylus's (a Touch deadman button among them is dropped).
 
 After the tick, `after_tick` publishes the scene every `ceil(loop_rate_hz / update_rate_hz)` ticks (≤ 30
-Hz), and with it the foreign cloud and the fence when new ones came. The readouts over the last second
-(bytes per second each way, the downlink's loss from robot-state seq gaps) come from a ring of the
-counters at each scene write: a few subtractions per scene, nothing per tick.
+Hz), and with it the foreign cloud, the fence and DT1's known tools when they changed. The readouts
+over the last second (bytes per second each way, the downlink's loss from robot-state seq gaps) come
+from a ring of the counters at each scene write: a few subtractions per scene, nothing per tick.
 
 The console process reads what is written here and writes what is read: loop 1 never waits on it, and
 with no console (`OperatorSide.console is None`) none of this runs.
@@ -38,6 +38,7 @@ from dualtwin.sides.console_feed import (
     EVENT_REMOTE_HOLDING,
     EVENT_STOPPED,
     EVENT_STYLUS_LOST,
+    MAX_TOOLS,
     ConsoleChannels,
     ConsoleFeed,
     SceneSnapshot,
@@ -105,6 +106,7 @@ class ConsoleLink:
         self._row = np.zeros(6)  # a snapshot's counters that are not recorded
         self._clouds_seen = 0
         self._limits_seen: object = None
+        self._tools_seen = -1  # DT1's tools' version last written
         self._clamped_seen = 0
         self._wall_seen = 0
 
@@ -195,7 +197,7 @@ class ConsoleLink:
         self.publish(side)
 
     def publish(self, side: OperatorSide) -> None:
-        """Write the scene now, and the cloud and the fence if new ones came since the last write."""
+        """Write the scene now, and the cloud, the fence and the tools if they changed since the last one."""
         if side is not self._side:
             self._bind(side)
         feed, stats = self.feed, side.stats
@@ -207,6 +209,11 @@ class ConsoleLink:
             self._limits_seen = limits
             b = limits.fence_box_m
             feed.write_limits(b[0::2], b[1::2], [(box[0::2], box[1::2]) for box in limits.keep_out_boxes_m])
+        tools = side.twin.tools
+        if tools.version != self._tools_seen:  # an ObjectUpdate placed, moved, staled or removed one
+            self._tools_seen = tools.version
+            placed = tools.placed[:MAX_TOOLS]
+            feed.write_tools([(h.body_id, tools.is_stale(h), *tools.pose(h)) for h in placed])
         # Unchecked, on live arrays: write_scene copies them at once, and nothing keeps the snapshot.
         feed.write_scene(self._snapshot(side, True, SceneSnapshot.trusted))
         self.scenes_written += 1

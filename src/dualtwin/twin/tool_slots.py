@@ -66,6 +66,8 @@ class ToolSlots:
         self._model, self._data = model, data
         self._free: dict[str, list[ToolHandle]] = {}
         self._used: dict[tuple[str, int], ToolHandle] = {}
+        self.version = 0
+        """Counts the changes (add, move, stale, remove, restore): a reader compares it, not the poses."""
         for kind in CLASS_NAMES:
             handles = []
             k = 0
@@ -113,6 +115,7 @@ class ToolSlots:
         self._data.mocap_pos[handle.mocap_id] = pos
         self._data.mocap_quat[handle.mocap_id] = q
         mujoco.mj_kinematics(m, self._data)
+        self.version += 1
         return handle
 
     def _require_placed(self, handle: ToolHandle) -> None:
@@ -134,6 +137,7 @@ class ToolSlots:
         if quat is not None:
             self._data.mocap_quat[handle.mocap_id] = _check_quat(quat)
         mujoco.mj_kinematics(self._model, self._data)
+        self.version += 1
 
     def set_stale(self, handle: ToolHandle, stale: bool) -> None:
         """Show a placed tool in STALE_TOOL_RGBA (a remembered pose) or back in the catalogue's steel."""
@@ -141,6 +145,7 @@ class ToolSlots:
         rgba = STALE_TOOL_RGBA if stale else TOOL_RGBA
         for g in handle.geom_ids:
             self._model.geom_rgba[g] = rgba
+        self.version += 1
 
     def is_stale(self, handle: ToolHandle) -> bool:
         """Whether a placed tool is shown as stale."""
@@ -165,6 +170,7 @@ class ToolSlots:
         self._data.mocap_quat[handle.mocap_id] = (1.0, 0.0, 0.0, 0.0)
         self._free[handle.kind].append(handle)
         mujoco.mj_kinematics(m, self._data)
+        self.version += 1
 
     def clear(self, kind: str | None = None) -> None:
         """Remove every placed tool (of one kind, if given)."""
@@ -182,6 +188,7 @@ class ToolSlots:
                 self._data.mocap_pos[handle.mocap_id] = pos
                 self._data.mocap_quat[handle.mocap_id] = quat
         mujoco.mj_kinematics(self._model, self._data)
+        self.version += 1
 
     def poses(self) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
         """Return every placed tool's (reference point, orientation), by (kind, slot)."""
