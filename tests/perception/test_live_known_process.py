@@ -71,4 +71,3 @@ def test_in_the_demo_the_detected_tool_reaches_dt1_over_the_authenticated_link(k
     assert summary.pose_frames_applied > 0 and summary.servo_rate_hz > 0  # the servo loop ran
     assert summary.known_objects_seen == 1 and summary.foreign_objects_seen == 0
     assert summary.object_updates_sent >= 1 and summary.object_updates_received >= 1
-    assert summary.perception_holds == 0

@@ -113,3 +113,24 @@ def test_old_and_bad_updates_are_dropped_and_counted_and_loop_1_goes_on(rig):
     hold(side, channel, [0, 0, 0], ticks=2)
     assert side.twin.tools.placed == [] and len(side.rmp.obstacles.box_centres_m) == 0
     assert side.stats.ticks == 9
+
+
+def test_a_tool_no_update_came_for_goes_stale_where_it_was_and_is_seen_again_with_the_next(rig):
+    from dualtwin.runtime.clock import SimulatedClock
+    from dualtwin.sides.operator import KNOWN_TOOL_SILENT_S
+
+    side, channel, remote = rig
+    clock = side.clock = SimulatedClock(start_s=100.0)
+    remote.send(tool_update(1, (0.05, 0.05, 0.006)))
+    hold(side, channel, [0, 0, 0], ticks=1)
+    (handle,) = side.twin.tools.placed
+    clock.advance(KNOWN_TOOL_SILENT_S - 0.01)
+    hold(side, channel, [0, 0, 0], ticks=100)
+    assert not side.twin.tools.is_stale(handle)
+    clock.advance(0.02)
+    hold(side, channel, [0, 0, 0], ticks=100)  # the check runs every 100 ticks
+    assert side.twin.tools.is_stale(handle) and side.known_tools.counts.marked_stale_unheard == 1
+    assert len(side.rmp.obstacles.box_centres_m) == 1  # still an obstacle, where it was
+    remote.send(tool_update(2, (0.05, 0.05, 0.006)))
+    hold(side, channel, [0, 0, 0], ticks=1)
+    assert not side.twin.tools.is_stale(handle)

@@ -59,6 +59,7 @@ class PlacedTool:
     quat: np.ndarray  # w, x, y, z
     rotation: np.ndarray  # its 3×3 matrix, kept for the obstacles
     stale: bool = False
+    heard_s: float = 0.0  # when its last update came (the caller's clock; `mark_unheard_stale`)
 
 
 @dataclass
@@ -74,6 +75,7 @@ class ToolPlacementCounts:
     dropped_bad_pose: int = 0
     dropped_no_slot: int = 0
     removals_of_unknown_objects: int = 0  # a removal for an id not placed (lost add, or repeated)
+    marked_stale_unheard: int = 0  # tools marked stale because no update came for them (mark_unheard_stale)
 
     @property
     def dropped(self) -> int:
@@ -94,10 +96,11 @@ class ToolPlacement:
         self.counts = ToolPlacementCounts()
         self._logged: set[str] = set()
 
-    def apply(self, update: ObjectUpdate) -> bool:
+    def apply(self, update: ObjectUpdate, now_s: float = 0.0) -> bool:
         """Apply one update; return whether the twin's geometry changed (a tool added, moved or removed).
 
-        A stale mark alone changes no geometry: the tool stays where it was, an obstacle still.
+        A stale mark alone changes no geometry: the tool stays where it was, an obstacle still. now_s:
+        when it came, on the caller's clock (for `mark_unheard_stale`).
         """
         counts = self.counts
         counts.updates += 1
@@ -151,12 +154,23 @@ class ToolPlacement:
             placed.rotation[:] = quat_to_matrix(quat)
             counts.moved += 1
             changed = True
+        placed.heard_s = now_s
         stale = not update.visible
         if stale != placed.stale:
             self.twin.tools.set_stale(placed.handle, stale)
             placed.stale = stale
             counts.marked_stale += stale
         return changed
+
+    def mark_unheard_stale(self, now_s: float, silent_s: float) -> None:
+        """Mark stale every tool no update came for in silent_s (its keepalives lost, or the remote's
+        perception gone): it stays where it was last reported, an obstacle still; its next visible update
+        clears the mark."""
+        for placed in self.tools.values():
+            if not placed.stale and now_s - placed.heard_s > silent_s:
+                self.twin.tools.set_stale(placed.handle, True)
+                placed.stale = True
+                self.counts.marked_stale_unheard += 1
 
     def _remove(self, object_id: int, placed: PlacedTool) -> None:
         self.twin.tools.remove(placed.handle)

@@ -90,6 +90,8 @@ DISPLAY_VOXEL_M = 0.01  # DT1 shows the foreign cloud as spheres of this size
 # chunks, heartbeats), and a flood costs a 1 kHz tick a bounded time (the kernel drops the rest).
 MAX_DATAGRAMS_PER_TICK = 32
 LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
+# No update for a known tool this long (its 1 Hz keepalive missed three times): DT1 shows it stale.
+KNOWN_TOOL_SILENT_S = 3.0
 FAULT_FRAME_COPIES = 3  # a fault is sent this many times: one lost datagram must not hide it
 _TIP_RING_TICKS = 4096  # DT1's tips kept for the drift monitor: 4 s at 1 kHz, more than any lag it takes
 _SEQ_RING = 1024  # pose seq → the tick that sent it, for the last 10 s at 100 Hz
@@ -542,6 +544,8 @@ class OperatorSide:
         return frame
 
     def _receive(self) -> None:
+        if self.known_tools.tools and self.stats.ticks % 100 == 0:  # ~10 Hz, whether datagrams come or not
+            self.known_tools.mark_unheard_stale(self.clock.now(), KNOWN_TOOL_SILENT_S)
         for _ in range(MAX_DATAGRAMS_PER_TICK):
             data = self.transport.recv(0.0)
             if data is None:
@@ -662,7 +666,7 @@ class OperatorSide:
             return
         self._object_seq[update.object_id] = update.seq
         tools = self.known_tools
-        if tools.apply(update):
+        if tools.apply(update, self.clock.now()):
             self.rmp.set_obstacles(tools.obstacles(self.foreign_cloud_m))
         stats.object_updates_dropped = tools.counts.dropped + (
             stats.object_updates_received - tools.counts.updates
