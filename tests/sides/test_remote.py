@@ -176,6 +176,26 @@ def test_a_simulated_robots_time_keeps_to_the_loops_clock_when_servo_ticks_are_m
     assert abs(robot_elapsed_s - (side.clock.now() - start_s)) <= SERVO_TICK_S + 1e-9
 
 
+def test_a_stall_longer_than_a_servo_target_may_stand_is_time_the_simulated_robot_lets_pass(unsynced_link):
+    from dualtwin.robot.driver import MAX_SERVO_DT_S
+
+    side, _ = unsynced_link
+    robot = side.robot
+    stalled = []
+
+    def stall(s):  # one tick takes 25 s (a suspended process): more than one target may stand
+        if not stalled:
+            side.clock.advance(25.0)
+            stalled.append(s.stats.ticks)
+
+    robot_start_s = robot.time_s
+    stats = side.run(26.0, on_tick=stall)
+    assert 25.0 > 2 * MAX_SERVO_DT_S  # three catch-up steps
+    assert not side.faulted and stats.missed_ticks == 12498  # 25 s of 2 ms periods, less the tick's own
+    robot_elapsed_s = robot.time_s - robot_start_s
+    assert robot_elapsed_s == pytest.approx((stats.ticks + stats.missed_ticks) * SERVO_TICK_S, abs=1e-6)
+
+
 def test_releasing_the_deadman_holds_at_once_and_engaging_needs_the_pen_axis_within_5_degrees(link):
     side, op = link
     loop = DeadlineLoop(500.0, side.clock)

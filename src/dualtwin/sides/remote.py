@@ -82,7 +82,7 @@ from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.motion.safety import SafetyFilter
 from dualtwin.motion.safety_config import FenceBox, SafetyConfig
 from dualtwin.perception.tool_placement import ToolPlacement
-from dualtwin.robot.driver import JointState, RobotDriver
+from dualtwin.robot.driver import MAX_SERVO_DT_S, JointState, RobotDriver
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
@@ -865,7 +865,12 @@ class RemoteSide:
                 missed = loop.missed
                 loop.wait()
                 if catch_up is not None and loop.missed > missed:
-                    catch_up((loop.missed - missed) * self._dt_s)
+                    # In steps a servo target may stand for: a stall of seconds (a suspended or starved
+                    # process) is time the world lets pass, not a bad argument that kills the side.
+                    lag_s = (loop.missed - missed) * self._dt_s
+                    while lag_s > 0.0:
+                        catch_up(min(lag_s, MAX_SERVO_DT_S))
+                        lag_s -= MAX_SERVO_DT_S
                 self.tick()
                 if start is None and self.stats.pose_frames_applied:
                     start = (clock.now(), loop.ticks, loop.missed)
