@@ -190,7 +190,7 @@ def test_a_stall_longer_than_a_servo_target_may_stand_is_time_the_simulated_robo
 
     robot_start_s = robot.time_s
     stats = side.run(26.0, on_tick=stall)
-    assert 25.0 > 2 * MAX_SERVO_DT_S  # three catch-up steps
+    assert 2 * MAX_SERVO_DT_S < 25.0  # three catch-up steps
     assert not side.faulted and stats.missed_ticks == 12498  # 25 s of 2 ms periods, less the tick's own
     robot_elapsed_s = robot.time_s - robot_start_s
     assert robot_elapsed_s == pytest.approx((stats.ticks + stats.missed_ticks) * SERVO_TICK_S, abs=1e-6)
