@@ -21,7 +21,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         {"errors", "small_vectors"},  # small_vectors: numba helpers any tick may use
         {"config", "spatial", "runtime"},
         {"link", "twin"},
-        {"sim"},
+        {"sim", "record"},  # record: the session recording's ring, writer and reader (on link/ only)
         {"motion", "haptics", "robot", "camera"},
         {"perception"},
         {"sides"},

@@ -15,6 +15,7 @@ import numpy as np
 
 from dualtwin.camera.video_feedback import VideoFeedbackConfig
 from dualtwin.errors import ConfigError, DualTwinError
+from dualtwin.experiments.demo_recording import demo_recorder
 from dualtwin.experiments.demo_summary import DemoSummary, summarise
 from dualtwin.experiments.stylus_choice import stylus_device
 from dualtwin.link.udp import UdpConfig
@@ -25,6 +26,7 @@ from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK, OffsetClock
 from dualtwin.sides.console_feed import ConsoleChannels
 from dualtwin.sides.operator import OperatorConfig
+from dualtwin.sides.recording import RecordTo
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.runner import LinkOptions, LinkSecurity, run_operator, run_remote
 from dualtwin.sim.variant import PhysicalVariant
@@ -58,6 +60,7 @@ class DemoConfig:
     duration_s: float | None = None  # None: the whole scripted spiral (or recording)
     device: str = "spiral"  # spiral, touch, replay:FILE or console (the browser console's gizmo)
     record_stylus: str | None = None  # write the stylus stream loop 1 used here
+    record: str | None = None  # --record: both sides' session into this MCAP file (demo_recording.py)
     perception: PerceptionOptions | None = None  # foreign-object perception beside the servo loop; None: off
     # Each side on a core of its own where the machine has two or more, as two machines would run them;
     # the device loop shares the operator's, perception the remote's (started from it, it inherits it).
@@ -91,7 +94,9 @@ def _pin(side: str, cores: tuple[int, ...] | None, out) -> None:
         out.put(("pinned", (side, list(pin_process(cores)))))
 
 
-def _remote_process(config: DemoConfig, cores: tuple[int, ...] | None, duration_s: float, out, stop) -> None:
+def _remote_process(
+    config: DemoConfig, cores: tuple[int, ...] | None, duration_s: float, out, stop, record_ring=None
+) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this through `stop`
     try:
         _pin("remote", cores, out)
@@ -106,6 +111,7 @@ def _remote_process(config: DemoConfig, cores: tuple[int, ...] | None, duration_
             ready=lambda address: out.put(("ready", address)),
             perception=config.perception,
             physical=config.physical,
+            record=None if record_ring is None else RecordTo(ring_name=record_ring),
         )
         out.put(("remote", report))
     except BaseException as exc:  # to the parent, which logs its traceback and fails with its line
@@ -120,6 +126,7 @@ def _operator_process(
     out,
     stop,
     stop_remote,
+    record_ring=None,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops this through `stop`
     try:
@@ -143,6 +150,7 @@ def _operator_process(
             loop_done=stop_remote.set,
             clock=OffsetClock(REAL_CLOCK, config.operator_clock_offset_s),
             console=config.console,
+            record=None if record_ring is None else RecordTo(ring_name=record_ring),
         )
         out.put(("operator", report))
     except BaseException as exc:
@@ -196,8 +204,10 @@ def run_demo(
     out = context.Queue()
     stop = stop if stop is not None else threading.Event()
     stop_remote, stop_operator = context.Event(), context.Event()
+    recorder = demo_recorder(config) if config.record is not None else None  # --record: one file
+    rings = {side: recorder.ring_name(side) if recorder else None for side in ("operator", "remote")}
     target, args = logged_target(
-        _remote_process, config, cores and cores.remote, duration_s + 60.0, out, stop_remote
+        _remote_process, config, cores and cores.remote, duration_s + 60.0, out, stop_remote, rings["remote"]
     )
     remote = context.Process(
         target=target,
@@ -234,6 +244,7 @@ def run_demo(
                     out,
                     stop_operator,
                     stop_remote,
+                    rings["operator"],
                 )
                 operator = context.Process(
                     target=target,
@@ -264,6 +275,8 @@ def run_demo(
                 process.join(timeout=10.0)
                 if process.is_alive():
                     process.terminate()
+        if recorder is not None:
+            recorder.close()
     pinned_cores = dict(sorted(pinned.items())) or None
     summary = summarise(config, results["operator"], results["remote"], pinned_cores=pinned_cores)
     return summary, results["remote"].ink_xy_m

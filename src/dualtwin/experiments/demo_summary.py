@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -158,6 +159,14 @@ def _tracking(
         return best_lag_tracking(op.time_s, leader_tip_m, follower_t, follower_tip, max_lag_s=MAX_LAG_S), None
     except ConfigError as exc:  # too little overlap after the settling time to judge a lag
         return None, f"{exc} after the {SETTLE_S:g} s settling time"
+
+
+def leader_tracking(
+    leader_time_s: np.ndarray, leader_tip_m: np.ndarray, follower_time_s: np.ndarray, follower_m: np.ndarray
+) -> tuple[TrackingResult | None, str | None]:
+    """Return the summary's tracking of a follower against DT1 (leader) on DT1's time axis, or None and why
+    (the same settling, overlap and lag search as `summarise`; `dualtwin report` uses it on a recording)."""
+    return _tracking(types.SimpleNamespace(time_s=leader_time_s), leader_tip_m, follower_time_s, follower_m)
 
 
 def summarise(

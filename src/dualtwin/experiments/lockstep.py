@@ -46,6 +46,7 @@ import numpy as np
 from dualtwin.camera.video_feedback import VideoFeedbackConfig, encode_jpeg
 from dualtwin.errors import ConfigError
 from dualtwin.experiments.demo import DemoConfig
+from dualtwin.experiments.demo_recording import lockstep_recording
 from dualtwin.experiments.demo_summary import DemoSummary, summarise
 from dualtwin.experiments.stylus_choice import stylus_device
 from dualtwin.haptics.device_loop import DeviceLoop, DeviceLoopConfig
@@ -60,6 +61,7 @@ from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import OffsetClock, SimulatedClock
 from dualtwin.runtime.gc_pauses import no_gc_pauses
 from dualtwin.sides.operator import SAMPLE_READ_OFFSET_S, OperatorSide
+from dualtwin.sides.recording import operator_end_metadata, remote_end_metadata
 from dualtwin.sides.remote import RemoteSide
 from dualtwin.sides.reports import operator_report
 from dualtwin.sides.runner import RemoteLog, build_remote_report
@@ -306,6 +308,11 @@ def run_lockstep(
             return hooks.transport("remote", secure)
 
         remote_transport = new_remote_transport()
+        recording = None
+        if config.record is not None:  # --record: both sides into one file (experiments/demo_recording.py)
+            recording = resources.enter_context(lockstep_recording(config, clock, operator_clock))
+            operator_transport = recording[0].transport(operator_transport)
+            remote_transport = recording[1].transport(remote_transport)
         world = PhysicalWorld(config.remote.scene, config.physical, wall_time=clock.wall_time)
         world.reserve_tip_record(duration_s)
         robot = resources.enter_context(SimulatedUR3(config.robot, world))
@@ -314,6 +321,8 @@ def run_lockstep(
         channel = resources.enter_context(HapticChannel.create(clock=clock))
         operator = OperatorSide(config.operator, operator_transport, channel, clock=operator_clock)
         resources.callback(operator.close)
+        if recording is not None:
+            operator.recording, remote.recording = recording
         if config.record_stylus is not None:
             capacity = int(duration_s * config.operator.loop_rate_hz) + 2
             operator.recorder = StylusRecorder(config.record_stylus, capacity=capacity)
@@ -444,4 +453,8 @@ def run_lockstep(
         rem_report = build_remote_report(remote, run.remote_transport, ran_s, log, world)
         if perception is not None:
             rem_report.perception = perception.finish(ran_s)
+        if recording is not None:
+            recording[0].finish(operator_end_metadata(operator))
+            recording[1].truth(rem_report.time_s, rem_report.physical_tip_m)  # EVALUATION ONLY
+            recording[1].finish(remote_end_metadata(remote))
     return summarise(config, op_report, rem_report), rem_report.ink_xy_m

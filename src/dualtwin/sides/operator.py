@@ -101,6 +101,7 @@ _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, 
 
 if TYPE_CHECKING:
     from dualtwin.sides.console_link import ConsoleLink
+    from dualtwin.sides.recording import SideRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -282,6 +283,7 @@ class OperatorSide:
         self._deadline_loop: DeadlineLoop | None = None  # run()'s, for its live missed-tick count
         # The browser console's end in loop 1 (sides/console_link.py), or None: then none of it runs.
         self.console: ConsoleLink | None = None
+        self.recording: SideRecorder | None = None  # --record (sides/recording.py): a row per tick
 
     def calibrate(self, timeout_s: float = 10.0) -> HapticState:
         """Wait for the first stylus sample and anchor it to DT1's tool home (the paper's pose correction)."""
@@ -405,6 +407,9 @@ class OperatorSide:
             self.log_dt1_rest_tip_m[i] = rest_tip
             self.log_latency_s[i] = latency_s
             self.log_count += 1
+        if self.recording is not None:
+            in_contact = contact.in_contact
+            self.recording.loop1_tick(self, state, now_s, latency_s, stylus_force, in_contact, rest_tip)
         if console is not None:
             console.after_tick(self)  # the scene at ≤ 30 Hz
         stats.ticks += 1

@@ -52,6 +52,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -101,6 +102,9 @@ SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's st
 # this much late at most (beyond, a lasting change of the link the floor has not caught up with yet).
 TRANSIT_FLOOR_CREEP = 0.005
 MAX_LATENESS_S = 0.02
+
+if TYPE_CHECKING:
+    from dualtwin.sides.recording import SideRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -290,6 +294,8 @@ class RemoteSide:
         # Pose in → servo out, per applied pose (s): from the tick that took the pose to its servo call.
         self.pose_to_servo_s = np.zeros(200_000)
         self.pose_to_servo_count = 0
+        self.tick_started_s = math.nan  # the clock's time at the last tick's start
+        self.recording: SideRecorder | None = None  # --record (sides/recording.py): a row per tick
 
     def start(self) -> None:
         """Connect the robot and start from where it is: DT2 and RMPflow take its measured joints."""
@@ -456,9 +462,12 @@ class RemoteSide:
             self._tick()
         except Exception as exc:
             self.fault(f"{type(exc).__name__} in the servo tick: {exc}")
+        if self.recording is not None:
+            self.recording.servo_tick(self)
 
     def _tick(self) -> None:
         now_s = self.clock.now()
+        self.tick_started_s = now_s
         self._receive(now_s)
         if self.faulted:  # the operator side reported a fault
             return

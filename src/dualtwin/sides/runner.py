@@ -34,6 +34,14 @@ from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.sides.console_feed import ConsoleChannels
 from dualtwin.sides.console_link import ConsoleLink
 from dualtwin.sides.operator import OperatorConfig, OperatorSide
+from dualtwin.sides.recording import (
+    RecordTo,
+    SideRecorder,
+    operator_end_metadata,
+    recording_session,
+    remote_end_metadata,
+    start_metadata,
+)
 from dualtwin.sides.remote import RemoteConfig, RemoteSide
 from dualtwin.sides.reports import OperatorReport, RemoteReport, operator_report, remote_report
 from dualtwin.sim.variant import PhysicalVariant
@@ -170,6 +178,7 @@ def run_operator(
     loop_done: Callable[[], None] | None = None,
     clock: Clock = REAL_CLOCK,
     console: ConsoleChannels | None = None,
+    record: RecordTo | None = None,
 ) -> OperatorReport:
     """Run the operator side for duration_s: device loop process, loop 1, the link; return its report.
 
@@ -180,20 +189,31 @@ def run_operator(
     With record_stylus, the stylus stream that loop 1 used is written there (haptics/replay.py's format).
     A set `stop` event ends the run early, with the report of what ran. `loop_done` is called as soon as
     loop 1 (and so the pose stream) ends, before the device process and the report are wound up.
+    With `record` (`--record`), the side's session goes into an MCAP file (sides/recording.py).
     """
     if duration_s <= 0:
         raise ConfigError(f"duration must be positive, got {duration_s} s")
-    with open_transport(udp, link, security) as transport, HapticChannel.create() as channel:
+    with (
+        open_transport(udp, link, security) as transport,
+        HapticChannel.create() as channel,
+        recording_session(record, "operator", clock) as recorder,
+    ):
         # DT1 (and its first compile) is built before the device starts, so a scripted or replayed
         # stylus, whose time starts at connect(), is not already seconds into its motion at calibration.
         side = OperatorSide(config, transport, channel, clock)
+        if recorder is not None:
+            recorder.metadata("operator", start_metadata(config, security))
+            side.transport, side.recording = recorder.transport(transport), recorder
         if record_stylus is not None:
             side.recorder = StylusRecorder(record_stylus, capacity=int(duration_s * config.loop_rate_hz) + 2)
         try:
             if console is not None:
                 side.console = ConsoleLink.attach(console)
             with DeviceProcess(device_factory, channel.name):
-                return _run_operator_side(side, transport, duration_s, progress, stop, loop_done)
+                report = _run_operator_side(side, transport, duration_s, progress, stop, loop_done)
+            if recorder is not None:
+                recorder.finish(operator_end_metadata(side))
+            return report
         finally:
             side.close()
             if side.console is not None:
@@ -235,6 +255,7 @@ def run_remote(
     physical: PhysicalVariant | None = None,
     robot_process: str | None = None,
     real_robot: RtdeURConfig | None = None,
+    record: RecordTo | None = None,
 ) -> RemoteReport:
     """Run the remote side with the simulated UR3 (or `real_robot`) until duration_s passes or stop is set.
 
@@ -257,14 +278,49 @@ def run_remote(
     With `real_robot`, the robot is a real UR through ur_rtde (robot/rtde.py `RtdeUR`), served at its
     controller's rate; robot_config and physical (the simulated world's) do not apply, and the report has
     no ground truth.
+
+    With `record` (`--record`), the side's session goes into an MCAP file (sides/recording.py).
     """
+    with recording_session(record, "remote", REAL_CLOCK) as recorder:
+        if recorder is not None:
+            recorder.metadata("remote", start_metadata(config, security))
+        args = (config, robot_config, udp, link, security, duration_s, stop, ready, perception, physical)
+        return _run_remote_recorded(*args, robot_process, real_robot, recorder)
+
+
+def _run_remote_recorded(
+    config: RemoteConfig,
+    robot_config: SimulatedUR3Config,
+    udp: UdpConfig,
+    link: LinkOptions,
+    security: LinkSecurity,
+    duration_s: float,
+    stop,
+    ready: Callable[[tuple[str, int]], None] | None,
+    perception: PerceptionOptions | None,
+    physical: PhysicalVariant | None,
+    robot_process: str | None,
+    real_robot: RtdeURConfig | None,
+    recorder: SideRecorder | None,
+) -> RemoteReport:
+    """run_remote's body, with its recorder (None: not recording)."""
     if real_robot is not None:
         return _run_remote_on_rtde(
-            config, udp, link, security, duration_s, stop, ready, perception, real_robot
+            config, udp, link, security, duration_s, stop, ready, perception, real_robot, recorder=recorder
         )
     if robot_process is not None:
         return _run_remote_on_robot_process(
-            config, udp, link, security, duration_s, stop, ready, perception, physical, robot_process
+            config,
+            udp,
+            link,
+            security,
+            duration_s,
+            stop,
+            ready,
+            perception,
+            physical,
+            robot_process,
+            recorder,
         )
     with contextlib.ExitStack() as resources:
         transport = resources.enter_context(open_transport(udp, link, security))
@@ -286,7 +342,7 @@ def run_remote(
             state_record.publish(side.last_joints, world.data.qpos, world.time_s)  # its first frame's pose
             perception_process.wait_ready()
         report = _run_remote_side(
-            side, transport, world, duration_s, stop, ready, state_record, perception_process
+            side, transport, world, duration_s, stop, ready, state_record, perception_process, recorder
         )
         if perception_process is not None:
             camera_report = perception_process.stop()
@@ -315,6 +371,7 @@ def _run_remote_on_robot_process(
     perception: PerceptionOptions | None,
     physical: PhysicalVariant | None,
     robot_process: str,
+    recorder: SideRecorder | None = None,
 ) -> RemoteReport:
     """run_remote with the robot in its own process (robot/sim_process.py), attached by channel name."""
     if config.video is not None:
@@ -338,7 +395,7 @@ def _run_remote_on_robot_process(
         robot = resources.enter_context(ShmRobotDriver(robot_process))
         side = RemoteSide(config, transport, robot)
         side.start()
-        report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None)
+        report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None, recorder)
         if not side.faulted:  # a fault stopped it already (or its driver failed: the watchdog is left)
             robot.stop()  # a run that ends well leaves the arm stopped on purpose, not to its watchdog
         return report
@@ -354,6 +411,7 @@ def _run_remote_on_rtde(
     ready: Callable[[tuple[str, int]], None] | None,
     perception: PerceptionOptions | None,
     real_robot: RtdeURConfig,
+    recorder: SideRecorder | None = None,
 ) -> RemoteReport:
     """run_remote on a real UR: connected first, so that the servo loop runs at its controller's rate."""
     if perception is not None:
@@ -375,7 +433,7 @@ def _run_remote_on_rtde(
         config = dataclasses.replace(config, servo_rate_hz=rate_hz, state_rate_hz=state_rate_hz)
         side = RemoteSide(config, transport, robot)
         side.start()
-        report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None)
+        report = _run_remote_side(side, transport, None, duration_s, stop, ready, None, None, recorder)
         if not side.faulted:
             robot.stop()  # a run that ends well leaves the arm stopped on purpose (close() stops the script)
         return report
@@ -404,11 +462,15 @@ def _run_remote_side(
     ready: Callable[[tuple[str, int]], None] | None,
     state_record: RobotStateRecord | None,
     perception: PerceptionProcess | None,
+    recorder: SideRecorder | None = None,
 ) -> RemoteReport:
     """Run the servo loop for duration_s, logging the measured-joint tool tip; return the report.
 
-    The true tip is the world's own record, copied into the report at the end: the loop never reads it.
+    The true tip is the world's own record, copied into the report at the end: the loop never reads it
+    (nor does the recording, which gets it from the report: evaluation only).
     """
+    if recorder is not None:
+        side.transport, side.recording = recorder.transport(side.transport), recorder
     log = RemoteLog(int(duration_s * side.config.servo_rate_hz) + 1, side)
     world_state = world.data if world is not None else None  # SIMULATION ONLY: for the perception camera
 
@@ -436,7 +498,12 @@ def _run_remote_side(
         ready(udp.local_address)
     t0 = side.clock.now()
     side.run(duration_s, stop=stop, on_tick=record)
-    return build_remote_report(side, transport, side.clock.now() - t0, log, world)
+    report = build_remote_report(side, transport, side.clock.now() - t0, log, world)
+    if recorder is not None:
+        if world is not None:
+            recorder.truth(report.time_s, report.physical_tip_m)  # EVALUATION ONLY
+        recorder.finish(remote_end_metadata(side))
+    return report
 
 
 def build_remote_report(
