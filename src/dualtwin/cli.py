@@ -296,6 +296,17 @@ RecordStylus = Annotated[
         "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
     ),
 ]
+RecordOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--record",
+        help="Record the session into this MCAP file: every message sent and received (with receive "
+        "times), the stylus stream, safety events, the tool poses (Foxglove and Lichtblick open it; "
+        "`dualtwin report FILE` gives its figures). Written by a process of its own, at a loop's cost "
+        "of nothing.",
+        dir_okay=False,
+    ),
+]
 ConsoleFlag = Annotated[
     bool | None,
     typer.Option(
@@ -451,6 +462,21 @@ LogOut = Annotated[
 ]
 
 
+def _mcap_path(path: Path) -> Path:
+    if path.suffix != ".mcap":
+        raise ConfigError(f"--record writes an MCAP file: name it FILE.mcap, not {path}")
+    return path
+
+
+def _record_to(path: Path | None):
+    """The side's --record: its own recorder on that file (sides/recording.py), or None."""
+    if path is None:
+        return None
+    from dualtwin.sides.recording import RecordTo
+
+    return RecordTo(path=str(_mcap_path(path)))
+
+
 def _write_report(report, json_out: Path | None, log_out: Path | None) -> None:
     """Write a side's report: its `to_json()` to json_out, its `log_arrays()` to log_out (.npz)."""
     import json
@@ -603,6 +629,7 @@ def demo(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     lockstep: Annotated[
         bool,
         typer.Option(
@@ -697,6 +724,7 @@ def demo(
         duration_s=duration_s,
         device=device,
         record_stylus=None if record_stylus is None else str(record_stylus),
+        record=None if record is None else str(_mcap_path(record)),
         perception=_perception_options(perception, scene_config, perception_rate_hz, seed),
         pin_cores=pin,
     )
@@ -752,6 +780,8 @@ def demo(
     typer.echo(format_summary(summary))
     if record_stylus is not None:
         typer.echo(f"wrote {record_stylus}: the stylus stream (replay: --device replay:{record_stylus})")
+    if record is not None:
+        typer.echo(f"wrote {record}: the session (its figures: dualtwin report {record})")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
@@ -783,6 +813,7 @@ def operator(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -864,6 +895,7 @@ def operator(
                 record_stylus=record_stylus,
                 stop=stop,
                 console=channels,
+                record=_record_to(record),
             )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
@@ -896,6 +928,7 @@ def remote(
     burst_rate: BurstRate = 0.01,
     seed: Seed = 0,
     duration_s: Annotated[float, typer.Option("--duration", help="Seconds to run.")] = 600.0,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -982,6 +1015,7 @@ def remote(
             perception=perception,
             physical=physical,
             real_robot=real_robot,
+            record=_record_to(record),
         )
     if stop.is_set():
         typer.echo("stopped: writing what was measured")
@@ -1000,6 +1034,50 @@ def remote(
     if stats.fault:
         typer.secho(f"fault: {stats.fault}; the robot was stopped", fg=typer.colors.RED, err=True)
         raise typer.Exit(3)
+
+
+@app.command()
+def report(
+    recording: Annotated[
+        Path, typer.Argument(help="A session recording (--record FILE.mcap).", exists=True, dir_okay=False)
+    ],
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the figures as JSON (the demo summary's keys).")
+    ] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option("--plot", help="Where the PNG of the plots goes (default: beside the file, .png)."),
+    ] = None,
+    no_plot: Annotated[bool, typer.Option("--no-plot", help="Only the figures, no PNG.")] = False,
+) -> None:
+    """A recorded session's figures (latency, loss, tracking, bytes), recomputed from its messages, and plots.
+
+    A file cut short (its recorder killed) is read as far as it goes, and the report says what is missing.
+    """
+    import json
+
+    from dualtwin.experiments.session_report import format_session_report, plot_session, session_report
+    from dualtwin.record.reader import read_recording
+
+    recorded = read_recording(recording)
+    figures = session_report(recorded)
+    typer.echo(format_session_report(figures))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(figures.to_json(), indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if no_plot:
+        return
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        message = "the plots need matplotlib: pip install 'dualtwin[report]'"
+        if plot is not None:
+            raise ConfigError(message) from None
+        typer.echo(f"no plot: {message}")
+        return
+    out = plot_session(recorded, figures, plot if plot is not None else recording.with_suffix(".png"))
+    typer.echo(f"wrote {out}")
 
 
 eval_app = typer.Typer(
