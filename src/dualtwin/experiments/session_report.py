@@ -8,9 +8,12 @@ test_session_report.py). Where they differ a little, by design:
 - `uplink_bytes_per_s` and `uplink_wire_bytes_per_s` count the messages the operator sent (sealed size
   where the link is authenticated); the live figure counts at the socket, the secure link's handshake
   datagrams included, which are below the messages and not recorded: a few hundred bytes a session.
-- `loop1_missed_ticks`, `servo_missed_ratio`: a gap of k periods between two ticks' starts counts k − 1
-  missed ticks; the loops count against their deadline grid. They agree while a tick's wake-up jitter
-  stays under half a period.
+- `duration_s` runs from loop 1's first tick to its last; the live one from just before its loop
+  started (its garbage collection first): some 0.1 s longer in real time, so the per-second rates are
+  as much lower there. On simulated time both are the same.
+- `loop1_missed_ticks`, `servo_missed_ratio`: the deadline slots between the first and the last tick's
+  start less the ticks that ran (`_missed`); the loops count each skip as it happens. They agree but
+  for the slot of the two end ticks (±1 tick).
 - positions are recorded to 0.1 µm, times to 1 µs: the millimetre figures agree to their third decimal
   but for rounding, and the best lag may move by its 1 ms step where two lags were all but tied.
 
@@ -66,11 +69,15 @@ def _r(value: float | None, digits: int) -> float | None:
     return None if value is None or not math.isfinite(value) else round(float(value), digits)
 
 
-def _missed(tick_s: np.ndarray, period_s: float) -> int:
-    """Ticks missed between recorded tick starts: a gap of k periods is k − 1 missed."""
+def _missed(tick_s: np.ndarray, period_s: float, origin_s: float | None = None) -> int:
+    """Ticks missed between the first and the last recorded tick: the deadline slots they span (on the
+    loop's grid from origin_s, or from the first tick) less the ticks that ran. A tick starts within its
+    slot (the deadline loop skips ahead past a whole period late), so only the two ends' slots matter."""
     if len(tick_s) < 2:
         return 0
-    return int(np.sum(np.maximum(np.rint(np.diff(tick_s) / period_s) - 1, 0)))
+    origin = tick_s[0] if origin_s is None or not math.isfinite(origin_s) else origin_s
+    first, last = np.floor((tick_s[[0, -1]] - origin) / period_s + 1e-6)
+    return max(int(last - first) + 1 - len(tick_s), 0)
 
 
 def _sent_bytes(messages: list, overhead: int) -> tuple[int, int]:
@@ -129,7 +136,8 @@ class _Figures:
         f["loop1_rate_hz"] = round(len(rows) / duration, 1)
         f["loop1_p50_ms"] = _r(np.percentile(latency_ms, 50), 3)
         f["loop1_p99_ms"] = _r(np.percentile(latency_ms, 99), 3)
-        f["loop1_missed_ticks"] = _missed(tick, 1.0 / rate_hz)
+        origin = float(self.rec.metadata.get("operator_end", {}).get("loop1_origin_s", "nan"))
+        f["loop1_missed_ticks"] = _missed(tick, 1.0 / rate_hz, origin)
         f["stylus_force_max_n"] = round(float(force.max(initial=0.0)), 4)
         f["stylus_force_mean_n"] = round(float(force[contact].sum()) / max(int(contact.sum()), 1), 4)
         f["contact_time_s"] = round(int(contact.sum()) / rate_hz, 3)

@@ -70,13 +70,20 @@ class Recording:
     def batch(self, name: str) -> np.ndarray:
         """Return a sample batch's rows (n, columns), in SI units, in log-time order."""
         columns = schemas.BATCHES[name]
+        index = schemas.column_index(columns)
         parts = []
         for message in self.messages(schemas.BATCH_TOPICS[name]):
             value = message.value
-            counts = np.array(
-                [np.cumsum(np.asarray(value["columns"][c.name], dtype=np.int64)) for c in columns]
-            ).T
-            parts.append(counts * np.array([value["scale"][c.name] for c in columns]))
+            relative = value.get("relative_to", {})
+            rows = np.empty((value["count"], len(columns)))
+            for i, c in enumerate(columns):  # a column's reference comes before it
+                counts = np.asarray(value["columns"][c.name], dtype=np.int64)
+                for _ in range(value.get("order", {}).get(c.name, 1)):
+                    counts = np.cumsum(counts)
+                rows[:, i] = counts * value["scale"][c.name]
+                if c.name in relative:
+                    rows[:, i] += rows[:, index[relative[c.name]]]
+            parts.append(rows)
         return np.vstack(parts) if parts else np.zeros((0, len(columns)))
 
     def config(self, side: str) -> dict | None:

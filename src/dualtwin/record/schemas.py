@@ -16,8 +16,10 @@ Topics (`{side}` is `operator` or `remote`; a demo's file has both):
   could not decode goes to `/{side}/rx/undecodable` (its length and first bytes).
 - `/operator/loop1`, `/remote/servo`, `/sim/robot_tip_truth`: per-tick samples, `LOOP1_COLUMNS`,
   `SERVO_COLUMNS`, `TRUTH_COLUMNS`, batched (`dualtwin.SampleBatch`): every column an integer count of
-  its `scale` (SI units per count: 1 µs, 0.1 µm, 1e-7, 1 µN), delta-encoded within the batch (its first
-  value absolute, then differences), which zstd shrinks some twenty-fold against plain floats. The
+  its `scale` (SI units per count: 10 µs or 1 µs, 0.1 µm or 1 µm, 1e-6, 1 µN), some relative to another
+  column (`relative_to`: a time within the tick against the tick's start), differenced within the
+  batch once or twice (`order`: its first value, then the steps, or the steps' changes), which zstd
+  shrinks tenfold and more against plain floats. The
   stylus stream is part of `/operator/loop1` (the sample each loop-1 tick used). `/sim/…` is the
   simulated world's ground truth, for evaluation only; a real robot's recording has none.
 - `/{side}/events`: safety and link events (holds and resumes with their reason, safety
@@ -44,58 +46,67 @@ from dataclasses import dataclass
 from dualtwin.link import messages
 
 SIDES = ("operator", "remote")
-TRANSFORM_RATE_HZ = 30.0  # tool poses for the 3D view: smooth at a viewer's frame rate, small on disk
+TRANSFORM_RATE_HZ = 20.0  # tool poses for the 3D view: smooth enough to watch, small on disk
 WORLD_FRAME = "world"
 
 
 @dataclass(frozen=True)
 class Column:
-    """One column of a sample batch: its name and its SI units per integer count."""
+    """One column of a sample batch: its name; its SI units per integer count; the column it is stored
+    relative to (its value less that column's, far smaller: a time within the tick); and its order, how
+    many times it is differenced within the batch (1: the step from the row before, for a time or a
+    position that moves a little each tick; 2: the step's change, for a smooth path; 0: the value)."""
 
     name: str
     scale: float
+    relative_to: str | None = None
+    order: int = 1
 
 
-def _columns(*spec: tuple[str, float]) -> tuple[Column, ...]:
-    return tuple(Column(name, scale) for name, scale in spec)
+def _columns(*spec: tuple) -> tuple[Column, ...]:
+    return tuple(Column(*c) for c in spec)
 
 
-_US, _POS, _UNIT, _FORCE = 1e-6, 1e-7, 1e-7, 1e-6
+# Resolutions: loop timing to 10 µs (the lock-step grid's times are multiples of it), the latency within
+# a tick to 1 µs, the tips the tracking figures use to 0.1 µm, the stylus to 1 µm, orientations to 1e-5,
+# forces to 10 µN. Orders as each column compressed best on a real-time demo's samples.
+_TICK, _US, _TIP, _POS, _UNIT, _FORCE = 1e-5, 1e-6, 1e-7, 1e-6, 1e-5, 1e-5
 _XYZ = ("x", "y", "z")
 _WXYZ = ("qw", "qx", "qy", "qz")
 
 # Loop 1, a row per tick: tick_time_s and stylus_time_s and command_time_s are the operator's monotonic
-# clock (the tick's start, the stylus sample's stamp, DT1's command); wall_time_s its wall clock when
-# the tick logged (the demo summary's DT1 time axis). dt1_rest_tip is DT1's tip with its pen at rest.
+# clock (the tick's start, the stylus sample's stamp, DT1's command); wall_time_s its wall clock at the
+# tick's start, as the batch's first tick put it (its wall-clock offset holds for the batch's 0.1 s).
+# dt1_rest_tip is DT1's tip with its pen at rest.
 LOOP1_COLUMNS = _columns(
-    ("tick_time_s", _US),
-    ("wall_time_s", _US),
-    ("stylus_time_s", _US),
+    ("tick_time_s", _TICK),
+    ("wall_time_s", _TICK, "tick_time_s"),
+    ("stylus_time_s", _TICK, "tick_time_s", 0),
     *((f"stylus_{a}_m", _POS) for a in _XYZ),
     *((f"stylus_{q}", _UNIT) for q in _WXYZ),
     ("stylus_buttons", 1.0),
     ("stylus_deadman_held", 1.0),
-    ("command_time_s", _US),
-    *((f"dt1_tip_{a}_m", _POS) for a in _XYZ),
-    *((f"dt1_rest_tip_{a}_m", _POS) for a in _XYZ),
-    *((f"dt1_tool_{q}", _UNIT) for q in _WXYZ),
-    *((f"stylus_force_{a}_n", _FORCE) for a in _XYZ),
+    ("command_time_s", _US, "stylus_time_s", 0),
+    *((f"dt1_tip_{a}_m", _TIP, None, 2) for a in _XYZ),
+    *((f"dt1_rest_tip_{a}_m", _TIP, f"dt1_tip_{a}_m", 2) for a in _XYZ),
+    *((f"dt1_tool_{q}", _UNIT, None, 2) for q in _WXYZ),
+    *((f"stylus_force_{a}_n", _FORCE, None, 2) for a in _XYZ),
     ("dt1_in_contact", 1.0),
 )
 # The servo loop, a row per tick: tick_time_s the remote's monotonic clock at the tick's start,
-# wall_time_s its wall clock when the tick logged; DT2's tip and tool from the measured joints; the hold
-# (HoldReason's value; 0 while following) and the safety filter's interventions so far.
+# wall_time_s its wall clock then (the batch's offset, as for loop 1); DT2's tip and tool from the
+# measured joints; the hold (HoldReason's value; 0 while following) and the safety interventions so far.
 SERVO_COLUMNS = _columns(
-    ("tick_time_s", _US),
-    ("wall_time_s", _US),
-    *((f"dt2_tip_{a}_m", _POS) for a in _XYZ),
+    ("tick_time_s", _TICK),
+    ("wall_time_s", _TICK, "tick_time_s"),
+    *((f"dt2_tip_{a}_m", _TIP) for a in _XYZ),
     *((f"dt2_tool_{q}", _UNIT) for q in _WXYZ),
     ("holding", 1.0),
     ("hold_reason", 1.0),
     ("safety_interventions", 1.0),
 )
 # The simulated world's true pen tip (EVALUATION ONLY), on the remote's wall clock.
-TRUTH_COLUMNS = _columns(("wall_time_s", _US), *((f"tip_{a}_m", _POS) for a in _XYZ))
+TRUTH_COLUMNS = _columns(("wall_time_s", _TICK), *((f"tip_{a}_m", _TIP, None, 2) for a in _XYZ))
 
 BATCHES = {"loop1": LOOP1_COLUMNS, "servo": SERVO_COLUMNS, "truth": TRUTH_COLUMNS}
 BATCH_TOPICS = {"loop1": "/operator/loop1", "servo": "/remote/servo", "truth": "/sim/robot_tip_truth"}
@@ -180,13 +191,16 @@ FLOAT32 = 7  # foxglove.NumericType
 
 SAMPLE_BATCH = {
     "title": "dualtwin.SampleBatch",
-    "description": "Per-tick samples, batched: column value (SI) = cumulative sum of its counts × scale",
+    "description": "Per-tick samples, batched: a column's value (SI) = its counts summed cumulatively "
+    "`order` times (default 1), × its scale, plus the value of the column it is relative_to (if any)",
     "type": "object",
     "properties": {
         "timestamp": _TIME,
         "count": {"type": "integer", "minimum": 0},
         "encoding": {"type": "string", "const": "delta"},
         "scale": {"type": "object", "additionalProperties": {"type": "number"}},
+        "relative_to": {"type": "object", "additionalProperties": {"type": "string"}},
+        "order": {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
         "columns": {
             "type": "object",
             "additionalProperties": {"type": "array", "items": {"type": "integer"}},

@@ -199,26 +199,34 @@ class SessionWriter:
         if not len(rows):
             return
         columns = schemas.BATCHES[batch]
-        counts = np.rint(rows / np.array([c.scale for c in columns])).astype(np.int64)
-        deltas = np.diff(counts, axis=0, prepend=np.zeros((1, counts.shape[1]), dtype=np.int64))
         index = schemas.column_index(columns)
-        wall_us = counts[:, index["wall_time_s"]]  # the µs column: the batch's time axis
-        ns = int(wall_us[0]) * 1000
+        stored = rows.copy()
+        for i, c in enumerate(columns):
+            if c.relative_to is not None:
+                stored[:, i] -= rows[:, index[c.relative_to]]
+        counts = np.rint(stored / np.array([c.scale for c in columns])).astype(np.int64)
+        for i, c in enumerate(columns):
+            for _ in range(c.order):
+                counts[1:, i] = np.diff(counts[:, i])
+        ns = round(rows[0, index["wall_time_s"]] * 1e9)
         value = {
             "timestamp": _time(ns),
             "count": len(rows),
-            "encoding": "delta",
+            "encoding": "delta",  # each column differenced `order` times
             "scale": {c.name: c.scale for c in columns},
-            "columns": {c.name: deltas[:, i].tolist() for i, c in enumerate(columns)},
+            "relative_to": {c.name: c.relative_to for c in columns if c.relative_to is not None},
+            "order": {c.name: c.order for c in columns},
+            "columns": {c.name: counts[:, i].tolist() for i, c in enumerate(columns)},
         }
         self._write(schemas.BATCH_TOPICS[batch], schemas.SAMPLE_BATCH, ns, value)
-        self._transforms(batch, rows, wall_us, index)
+        self._transforms(batch, rows, index)
 
-    def _transforms(self, batch: str, rows: np.ndarray, wall_us: np.ndarray, index: dict[str, int]) -> None:
+    def _transforms(self, batch: str, rows: np.ndarray, index: dict[str, int]) -> None:
         topic, child, tip, tool = _TRANSFORM_SOURCES[batch]
         due = self._next_transform_ns.get(topic, 0)
+        wall_ns = np.rint(rows[:, index["wall_time_s"]] * 1e9).astype(np.int64)
         for i in range(len(rows)):
-            ns = int(wall_us[i]) * 1000
+            ns = int(wall_ns[i])
             if ns < due:
                 continue
             due = ns + self._transform_every_ns
