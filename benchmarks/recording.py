@@ -101,14 +101,23 @@ def main() -> None:
             "loop1_missed_ticks": figures["loop1_missed_ticks"],
             "topics_zstd_bytes": topic_shares(sized),
         }
+    off, on, hour_mb = results["off"], results["on"], results["size"]["hour_mb"]
     rows = [
-        ("loop 1 missed ticks, all runs", f"{results['off']['loop1_missed_ticks']} / {results['on']['loop1_missed_ticks']}", "off / on: on ≤ off"),
-        ("servo missed ratio, mean", f"{results['off']['servo_missed_ratio_mean']} / {results['on']['servo_missed_ratio_mean']}", "off / on: on ≤ off"),
-        ("loop 1 p99, mean (ms)", f"{results['off']['loop1_p99_ms_mean']} / {results['on']['loop1_p99_ms_mean']}", "off / on"),
-        ("records dropped (rings full)", str(results["on"]["records_dropped"]), "0"),
+        (
+            "loop 1 missed ticks, all runs",
+            f"{off['loop1_missed_ticks']} / {on['loop1_missed_ticks']}",
+            "off / on",
+        ),
+        (
+            "servo missed ratio, mean",
+            f"{off['servo_missed_ratio_mean']} / {on['servo_missed_ratio_mean']}",
+            "off / on",
+        ),
+        ("loop 1 p99, mean (ms)", f"{off['loop1_p99_ms_mean']} / {on['loop1_p99_ms_mean']}", "off / on"),
+        ("records dropped (rings full)", str(on["records_dropped"]), "0"),
         (f"recording of {args.size_duration:g} s", f"{size / 1e6:.2f} MB", ""),
-        ("recording, one hour at that rate", f"{results['size']['hour_mb']:.1f} MB", f"< {HOUR_GOAL_MB:g} MB"),
-    ]  # fmt: skip
+        ("recording, one hour at that rate", f"{hour_mb:.1f} MB", f"< {HOUR_GOAL_MB:g} MB"),
+    ]
     print_table(
         f"Recording: {args.pairs} off/on pairs of {args.duration:g} s; a {args.size_duration:g} s recording",
         rows,
