@@ -75,12 +75,11 @@ _XYZ = ("x", "y", "z")
 _WXYZ = ("qw", "qx", "qy", "qz")
 
 # Loop 1, a row per tick: tick_time_s and stylus_time_s and command_time_s are the operator's monotonic
-# clock (the tick's start, the stylus sample's stamp, DT1's command); wall_time_s its wall clock at the
-# tick's start, as the batch's first tick put it (its wall-clock offset holds for the batch's 0.1 s).
-# dt1_rest_tip is DT1's tip with its pen at rest.
+# clock (the tick's start, the stylus sample's stamp, DT1's command); wall_time_s its wall clock when the
+# tick logged (the demo summary's DT1 time axis). dt1_rest_tip is DT1's tip with its pen at rest.
 LOOP1_COLUMNS = _columns(
     ("tick_time_s", _TICK),
-    ("wall_time_s", _TICK, "tick_time_s"),
+    ("wall_time_s", _TICK, "tick_time_s", 0),
     ("stylus_time_s", _TICK, "tick_time_s", 0),
     *((f"stylus_{a}_m", _POS) for a in _XYZ),
     *((f"stylus_{q}", _UNIT) for q in _WXYZ),
@@ -94,11 +93,11 @@ LOOP1_COLUMNS = _columns(
     ("dt1_in_contact", 1.0),
 )
 # The servo loop, a row per tick: tick_time_s the remote's monotonic clock at the tick's start,
-# wall_time_s its wall clock then (the batch's offset, as for loop 1); DT2's tip and tool from the
-# measured joints; the hold (HoldReason's value; 0 while following) and the safety interventions so far.
+# wall_time_s its wall clock when the tick logged; DT2's tip and tool from the measured joints; the hold
+# (HoldReason's value; 0 while following) and the safety filter's interventions so far.
 SERVO_COLUMNS = _columns(
     ("tick_time_s", _TICK),
-    ("wall_time_s", _TICK, "tick_time_s"),
+    ("wall_time_s", _TICK, "tick_time_s", 0),
     *((f"dt2_tip_{a}_m", _TIP) for a in _XYZ),
     *((f"dt2_tool_{q}", _UNIT) for q in _WXYZ),
     ("holding", 1.0),

@@ -17,7 +17,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from dualtwin.errors import LinkError
 from dualtwin.link import messages
@@ -98,7 +98,11 @@ class SessionWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115  (closed in close())
-        self._mcap = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        # Every index: Foxglove's and Lichtblick's indexed reader refuses a chunk without message indexes
+        # (@mcap/core ChunkCursor), though they cost 16 B a message, uncompressed (a tenth of the file).
+        self._mcap = Writer(
+            self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD, index_types=IndexType.ALL
+        )
         self._mcap.start(profile=PROFILE, library=f"dualtwin recorder {RECORDING_VERSION}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -166,7 +166,6 @@ class SideRecorder:
         self._batch_name = batch
         self._rows = np.zeros((BATCH_ROWS, len(schemas.BATCHES[batch])))
         self._count = 0
-        self._offset_s = 0.0
         self._last_operator = None
         self._last_hold = None
         self._interventions = 0
@@ -201,13 +200,6 @@ class SideRecorder:
         """Return inner wrapped so that what goes through it is recorded."""
         return RecordingTransport(inner, self)
 
-    def _wall_offset_s(self, tick_s: float) -> float:
-        """The side clock's wall time less its monotonic time, taken at each batch's first row: one
-        wall-clock reading a batch, not one a tick (the offset drifts microseconds in a batch's 0.1 s)."""
-        if self._count == 1:
-            self._offset_s = self.clock.wall_time() - tick_s
-        return self._offset_s
-
     def _next_row(self) -> np.ndarray:
         row = self._rows[self._count]
         self._count += 1
@@ -236,7 +228,7 @@ class SideRecorder:
         """Record a loop-1 tick: the sample it used, DT1, the force, the times (a row), and any event."""
         row = self._next_row()
         row[_L1["tick_time_s"]] = tick_s
-        row[_L1["wall_time_s"]] = tick_s + self._wall_offset_s(tick_s)
+        row[_L1["wall_time_s"]] = self.clock.wall_time()
         row[_L1["stylus_time_s"]] = state.timestamp_s
         i = _L1["stylus_x_m"]
         row[i : i + 3] = state.position_m
@@ -285,7 +277,7 @@ class SideRecorder:
         row = self._next_row()
         s = side.stats
         row[_SV["tick_time_s"]] = side.tick_started_s
-        row[_SV["wall_time_s"]] = side.tick_started_s + self._wall_offset_s(side.tick_started_s)
+        row[_SV["wall_time_s"]] = self.clock.wall_time()
         data, site = side.twin.data, side._tip_site
         i = _SV["dt2_tip_x_m"]
         row[i : i + 3] = data.site_xpos[site]
