@@ -7,6 +7,8 @@
 2. The size of a recording: one real-time demo of --size-duration s (default 60) recorded; its bytes,
    its bytes per second of session, and that extrapolated to an hour (goal < 100 MB), with how much of
    it each topic takes.
+3. What the hooks cost a tick, in this process: `SideRecorder.loop1_tick` (a row, and every 100th tick
+   the batch into the ring) and a datagram's record, medians of 20 rounds of 1000 calls.
 Run: .venv/bin/python benchmarks/recording.py [--duration 20] [--pairs 2] [--size-duration 300]
      → benchmarks/results/recording.json
 """
@@ -63,13 +65,49 @@ def topic_shares(path: Path) -> dict[str, int]:
     }
 
 
+def hook_costs() -> dict:
+    """Median µs of a loop-1 row (batches included) and of a datagram's record, on DT1's real model."""
+    import time
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from dualtwin.haptics.device import HapticState
+    from dualtwin.record.records import Direction
+    from dualtwin.record.ring import RecordRing
+    from dualtwin.runtime.clock import REAL_CLOCK
+    from dualtwin.sides.operator import OperatorStats
+    from dualtwin.sides.recording import SideRecorder
+    from dualtwin.twin.scene_config import SceneConfig
+    from dualtwin.twin.twin import DigitalTwin
+
+    twin = DigitalTwin(SceneConfig(), name="DT1")
+    side = SimpleNamespace(twin=twin, _tip_site=twin.model.site("pen_tip").id, stats=OperatorStats())
+    state = HapticState(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 0, 0.0)
+    force, tip, datagram = np.zeros(3), np.zeros(3), bytes(95)
+    rounds: dict[str, list[float]] = {"loop1_tick_us": [], "datagram_us": []}
+    with RecordRing.create(64 << 20) as ring:
+        recorder = SideRecorder(ring, "operator", REAL_CLOCK)
+        for _ in range(20):
+            start = time.perf_counter()
+            for i in range(1000):
+                recorder.loop1_tick(side, state, i * 0.001, 2e-4, force, False, tip)
+            rounds["loop1_tick_us"].append((time.perf_counter() - start) * 1000)
+            start = time.perf_counter()
+            for _ in range(1000):
+                recorder.message(Direction.RX, datagram)
+            rounds["datagram_us"].append((time.perf_counter() - start) * 1000)
+            ring.drain()
+    return {name: round(float(np.median(values)), 2) for name, values in rounds.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of each on/off demo")
     parser.add_argument("--pairs", type=int, default=2, help="off/on pairs")
     parser.add_argument("--size-duration", type=float, default=60.0, help="seconds of the sized recording")
     args = parser.parse_args()
-    results: dict = {"duration_s": args.duration, "pairs": args.pairs, "runs": []}
+    results: dict = {"duration_s": args.duration, "pairs": args.pairs, "runs": [], "hooks": hook_costs()}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.pairs):
             for recorded in (False, True):
@@ -115,6 +153,8 @@ def main() -> None:
         ),
         ("loop 1 p99, mean (ms)", f"{off['loop1_p99_ms_mean']} / {on['loop1_p99_ms_mean']}", "off / on"),
         ("records dropped (rings full)", str(on["records_dropped"]), "0"),
+        ("loop-1 hook per tick (µs, median)", str(results["hooks"]["loop1_tick_us"]), "≪ 1000"),
+        ("a datagram's record (µs, median)", str(results["hooks"]["datagram_us"]), ""),
         (f"recording of {args.size_duration:g} s", f"{size / 1e6:.2f} MB", ""),
         ("recording, one hour at that rate", f"{hour_mb:.1f} MB", f"< {HOUR_GOAL_MB:g} MB"),
     ]
