@@ -421,5 +421,7 @@ def plot_session(recording: Recording, report: SessionReport, path: str | Path) 
 
 
 def _start_s(loop1: np.ndarray, servo: np.ndarray) -> float:
-    starts = [a[0, c] for a, c in ((loop1, _L1["wall_time_s"]), (servo, _SV["wall_time_s"])) if len(a)]
-    return float(min(starts)) if starts else 0.0
+    """The plots' time 0: loop 1's first tick (the settling time counts from it), else the servo's."""
+    if len(loop1):
+        return float(loop1[0, _L1["wall_time_s"]])
+    return float(servo[0, _SV["wall_time_s"]]) if len(servo) else 0.0

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.errors import ConfigError
+from dualtwin.link.messages import HoldReason
 from dualtwin.link.transport import Transport
 from dualtwin.record import schemas
 from dualtwin.record.records import (
@@ -55,7 +56,7 @@ TRUTH_BATCH_ROWS = 1000
 EVENT_EVERY_S = 0.1  # safety interventions are summed into one event this often at most
 _L1 = schemas.column_index(schemas.LOOP1_COLUMNS)
 _SV = schemas.column_index(schemas.SERVO_COLUMNS)
-_HOLD_CODES = {"": 0, "link": 1, "deadman": 2, "perception": 3, "safety": 4, "fault": 5}
+_HOLD_CODES = {reason.name.lower(): int(reason) for reason in HoldReason}  # stats.hold_reason → its value
 
 
 def config_json(value) -> str:
@@ -184,9 +185,14 @@ class SideRecorder:
     def _wall_us(self) -> int:
         return round(self.clock.wall_time() * 1_000_000)
 
-    def message(self, direction: Direction, data: bytes) -> None:
-        """Record a datagram the side sent (TX) or took in (RX), now."""
-        self._put(RecordKind.MESSAGE, message_record(direction, self._wall_us(), data))
+    def message(self, direction: Direction, data: bytes, wall_time_us: int | None = None) -> None:
+        """Record a datagram the side sent (TX) or took in (RX), at wall_time_us (None: now)."""
+        when = self._wall_us() if wall_time_us is None else wall_time_us
+        self._put(RecordKind.MESSAGE, message_record(direction, when, data))
+
+    def wall_time_us(self) -> int:
+        """The side clock's wall time now (µs)."""
+        return self._wall_us()
 
     def event(self, event: str, detail: str = "") -> None:
         """Record a safety or link event, now."""
@@ -323,8 +329,11 @@ class SideRecorder:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        """Release the ring (its owner unlinks it)."""
-        self.close()
+        """Put the rows gathered so far (a side that failed mid-run keeps them), release the ring."""
+        try:
+            self.flush()
+        finally:
+            self.close()
 
 
 class RecordingTransport:
@@ -335,9 +344,10 @@ class RecordingTransport:
         self.recorder = recorder
 
     def send(self, data: bytes) -> None:
-        """Send through inner, then record it."""
+        """Send through inner, then record it with the time it was handed over."""
+        sent_us = self.recorder.wall_time_us()  # before: a preemption in send must not make it later
         self.inner.send(data)
-        self.recorder.message(Direction.TX, data)
+        self.recorder.message(Direction.TX, data, sent_us)
 
     def recv(self, timeout_s: float | None) -> bytes | None:
         """Return inner's next datagram, recorded with the time it was taken in."""
