@@ -57,6 +57,8 @@ SAME_KEYS = (
     "stylus_force_mean_n",
     "contact_time_s",
     "fault",
+    "pose_to_servo_p50_ms",
+    "pose_to_servo_p99_ms",
 )
 UPLINK_KEYS = ("uplink_bytes_per_s", "uplink_wire_bytes_per_s")
 HANDSHAKE_BYTES = 1024  # the secure link's handshake and the few datagrams before its session, at most

@@ -17,6 +17,9 @@ test_session_report.py). Where they differ a little, by design:
 - positions are recorded to 0.1 µm, times to 1 µs: the millimetre figures agree to their third decimal
   but for rounding, and the best lag may move by its 1 ms step where two lags were all but tied.
 
+- `pose_to_servo_p50_ms`/`_p99_ms` run from a pose's receive time to the end of the servo tick that
+  took it in (the tick's log time); the live ones from its decoding to the servo call in that tick.
+
 Figures of the recording itself, beyond the summary's: the one-way pose latency (the remote's receive
 time less the operator's send time, on one clock through the recorded clock offset), the heartbeats'
 round trip, the measured loss per direction (messages sent by one side that the other never took in),
@@ -218,6 +221,16 @@ class _Figures:
         f["servo_rate_hz"] = round(ticks / seconds, 1) if seconds > 0 else 0.0
         f["servo_missed_ratio"] = round(missed / (ticks + missed), 5) if ticks + missed else 0.0
         f["servo_teleop_ticks"] = ticks if len(following) else 0
+        # A pose taken in while following, to the end of the servo tick that took it (the live figure
+        # runs from its decoding to the servo call inside that tick: a fraction of a tick shorter).
+        wall = rows[:, _SV["wall_time_s"]]
+        taken = np.array([m.log_time_ns for m in self.topic("remote", "rx", "pose_frame")], dtype=float) / 1e9
+        tick_of = np.searchsorted(wall, taken - 1e-9)
+        tick_of = tick_of[tick_of < len(wall)]
+        following_ticks = tick_of[~holding[tick_of]]
+        delays_ms = (wall[following_ticks] - taken[: len(tick_of)][~holding[tick_of]]) * 1000
+        f["pose_to_servo_p50_ms"] = _r(np.percentile(delays_ms, 50), 3) if len(delays_ms) else None
+        f["pose_to_servo_p99_ms"] = _r(np.percentile(delays_ms, 99), 3) if len(delays_ms) else None
         reason = rows[:, _SV["hold_reason"]].astype(int)
         starts = np.flatnonzero(holding[1:] & ~holding[:-1]) + 1
         for key, code in _HOLDS.items():
