@@ -3,6 +3,7 @@ transport tap, events, metadata; and the writer and reader's round trip of a bat
 
 import numpy as np
 
+from dualtwin.experiments.session_report import session_report
 from dualtwin.link.keys import generate_key
 from dualtwin.link.messages import Heartbeat, PoseFrame, Role, encode
 from dualtwin.link.netem import loopback_pair
@@ -48,6 +49,8 @@ def test_a_side_recording_on_its_own_keeps_what_went_through_its_transport(tmp_p
     assert event.value["event"] == "hold_link"
     assert recording.metadata["remote"]["key_fingerprint"] == key.key_id.hex()
     assert key.secret.hex() not in recording.metadata["remote"]["config"]
+    report = session_report(recording)  # one side, no samples: reported, with the reasons
+    assert report.sides == ["remote"] and "link" in report.not_computed and "loop1" in report.not_computed
 
 
 def test_a_batch_comes_back_to_its_resolution(tmp_path):

@@ -148,7 +148,7 @@ class _Figures:
     def link_figures(self) -> None:
         f, duration = self.figures, self.duration_s
         if duration is None:
-            self.not_computed["link"] = "no loop-1 samples to time the session by"
+            self.remote_link_figures()
             return
         overhead = LINK_OVERHEAD_BYTES if self.authenticated else 0
         tx = [m for t, ms in self.rec.topics.items() if t.startswith("/operator/tx/") for m in ms]
@@ -163,6 +163,7 @@ class _Figures:
         downlink = sum(m.value.get("wire_bytes", m.value.get("bytes", 0)) for m in rx)
         poses = self.topic("operator", "tx", "pose_frame")
         keepalives = self.topic("operator", "tx", "pose_keepalive")
+        f["link_seen_by"] = "operator"  # the uplink as it sent it, the downlink as it took it in
         f["pose_frames_sent"] = len(poses)
         f["pose_frames_per_s"] = round(len(poses) / duration, 2)
         f["pose_keepalive_messages"] = len(keepalives)
@@ -174,6 +175,22 @@ class _Figures:
         f["video_frames_per_s"] = round(len(self.rec.messages("/operator/video")) / duration, 2)
         f["clouds_received"] = len(self.rec.messages("/operator/foreign_cloud"))
         self.latency_and_loss()
+
+    def remote_link_figures(self) -> None:
+        """A file with the remote side only: the link as the remote saw it, timed by its servo loop."""
+        f, servo = self.figures, self.servo
+        if len(servo) < 2:
+            self.not_computed["link"] = "no loop-1 or servo samples to time the session by"
+            return
+        duration = float(servo[-1, _SV["tick_time_s"]] - servo[0, _SV["tick_time_s"]])
+        got = [m for t, ms in self.rec.topics.items() if t.startswith("/remote/rx/") for m in ms]
+        sent = [m for t, ms in self.rec.topics.items() if t.startswith("/remote/tx/") for m in ms]
+        f["pose_frames_received"] = len(self.topic("remote", "rx", "pose_frame"))
+        f["uplink_bytes_per_s"] = round(
+            sum(m.value.get("wire_bytes", m.value.get("bytes", 0)) for m in got) / duration, 1
+        )
+        f["downlink_bytes_per_s"] = round(sum(m.value["wire_bytes"] for m in sent) / duration, 1)
+        f["link_seen_by"] = "remote"  # the uplink as it took it in, the downlink as it sent it
 
     def latency_and_loss(self) -> None:
         f = self.figures
