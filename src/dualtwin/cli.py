@@ -1056,7 +1056,7 @@ def report(
     """
     import json
 
-    from dualtwin.experiments.session_report import format_session_report, plot_session, session_report
+    from dualtwin.experiments.session_report import format_session_report, session_report
     from dualtwin.record.reader import read_recording
 
     recorded = read_recording(recording)
@@ -1076,6 +1076,8 @@ def report(
             raise ConfigError(message) from None
         typer.echo(f"no plot: {message}")
         return
+    from dualtwin.experiments.session_plot import plot_session
+
     out = plot_session(recorded, figures, plot if plot is not None else recording.with_suffix(".png"))
     typer.echo(f"wrote {out}")
 

@@ -1,4 +1,5 @@
-"""`dualtwin report FILE.mcap`: a session's figures recomputed from its recording, and their plots.
+"""`dualtwin report FILE.mcap`: a session's figures recomputed from its recording (the plots:
+experiments/session_plot.py).
 
 Every figure comes from the recorded messages and samples (record/schemas.py), never from a side's live
 counters, and has the demo summary's key (experiments/demo_summary.py) where the summary has one, with
@@ -32,11 +33,10 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from dualtwin.experiments.demo_summary import IP_UDP_HEADER_BYTES, SETTLE_S, leader_tracking
+from dualtwin.experiments.demo_summary import IP_UDP_HEADER_BYTES, leader_tracking
 from dualtwin.link.messages import LINK_OVERHEAD_BYTES, POSE_FRAME_BYTES
 from dualtwin.record import schemas
 from dualtwin.record.reader import Recording
@@ -103,8 +103,7 @@ class _Figures:
         self.authenticated = any(
             recording.metadata.get(s, {}).get("authenticated") == "true" for s in schemas.SIDES
         )
-        end = recording.metadata.get("operator_end", {})
-        self.offset_s = float(end.get("resolved_remote_clock_offset_s", "0") or 0)  # remote − operator
+        self.offset_s = clock_offset_s(recording)
         self.duration_s: float | None = None
 
     def topic(self, side: str, way: str, message: str) -> list:
@@ -318,6 +317,12 @@ def _loss(rec: Recording, sender: str, receiver: str, names: tuple[str, ...]) ->
     return round(len(sent - got) / len(sent), 5)
 
 
+def clock_offset_s(recording: Recording) -> float:
+    """The remote's clock less the operator's (s), as the operator resolved it (0: the same, or unknown)."""
+    end = recording.metadata.get("operator_end", {})
+    return float(end.get("resolved_remote_clock_offset_s", "0") or 0)
+
+
 def _json(text: str | None):
     return None if not text else json.loads(text)
 
@@ -378,80 +383,3 @@ def format_session_report(report: SessionReport) -> str:
         lines.append("the file is incomplete; missing:")
         lines.extend(f"  - {what}" for what in report.missing)
     return "\n".join(lines)
-
-
-def plot_session(recording: Recording, report: SessionReport, path: str | Path) -> Path:
-    """Plot the session (DT1's and the robot's paths, the tracking error, the latency, the bytes) to a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    work = _Figures(recording)
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
-    path_ax, error_ax, latency_ax, bytes_ax = axes.ravel()
-    loop1, servo, truth = work.loop1, work.servo, work.truth
-    t0 = _start_s(loop1, servo)
-    if len(loop1):
-        i = _L1["dt1_tip_x_m"]
-        path_ax.plot(loop1[:, i] * 1000, loop1[:, i + 1] * 1000, lw=1, label="DT1")
-    if len(servo):
-        s = _SV["dt2_tip_x_m"]
-        path_ax.plot(servo[:, s] * 1000, servo[:, s + 1] * 1000, lw=1, label="robot (measured joints)")
-    if len(truth):
-        j = _TR["tip_x_m"]
-        path_ax.plot(truth[:, j] * 1000, truth[:, j + 1] * 1000, lw=1, label="robot (true tip)")
-    path_ax.set(title="tool tip, top view", xlabel="x (mm)", ylabel="y (mm)", aspect="equal")
-    path_ax.legend(fontsize=8)
-    lag_s = (report.figures.get("lag_ms") or 0.0) / 1000
-    if len(loop1) > 1 and len(truth):
-        t_lead = loop1[:, _L1["wall_time_s"]] + work.offset_s
-        i, j = _L1["dt1_tip_x_m"], _TR["tip_x_m"]
-        t = truth[:, _TR["wall_time_s"]]
-        lead = np.column_stack([np.interp(t - lag_s, t_lead, loop1[:, i + k]) for k in range(3)])
-        inside = (t - lag_s >= t_lead[0]) & (t - lag_s <= t_lead[-1])
-        error_ax.plot(
-            t[inside] - t0, np.linalg.norm(truth[inside, j : j + 3] - lead[inside], axis=1) * 1000, lw=1
-        )
-        error_ax.axvline(SETTLE_S, color="grey", ls=":", lw=1)
-    error_ax.set(title=f"robot vs DT1 after a {lag_s * 1000:.0f} ms lag", xlabel="s", ylabel="mm")
-    sent = {m.value["seq"]: m.log_time_ns for m in recording.messages("/operator/tx/pose_frame")}
-    pairs = [
-        ((m.log_time_ns - sent[m.value["seq"]]) / 1e6 - work.offset_s * 1000, m.log_time_ns)
-        for m in recording.messages("/remote/rx/pose_frame")
-        if m.value["seq"] in sent
-    ]
-    if pairs:
-        latency_ax.plot([(ns / 1e9) - t0 for _, ns in pairs], [ms for ms, _ in pairs], ".", ms=2)
-    latency_ax.set(title="pose one-way latency", xlabel="s", ylabel="ms")
-    for side, way, label in (("operator", "tx", "uplink"), ("operator", "rx", "downlink")):
-        times = [
-            m.log_time_ns / 1e9 - t0
-            for t, ms in recording.topics.items()
-            if t.startswith(f"/{side}/{way}/")
-            for m in ms
-        ]
-        sizes = [
-            m.value.get("wire_bytes", 0)
-            for t, ms in recording.topics.items()
-            if t.startswith(f"/{side}/{way}/")
-            for m in ms
-        ]
-        if times:
-            edges = np.arange(0.0, max(times) + 1.0, 1.0)
-            bytes_ax.stairs(np.histogram(times, bins=edges, weights=sizes)[0], edges, label=label)
-    bytes_ax.set(title="link bytes per second (messages)", xlabel="s", ylabel="B/s")
-    bytes_ax.legend(fontsize=8)
-    fig.suptitle(Path(recording.path).name)
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
-
-
-def _start_s(loop1: np.ndarray, servo: np.ndarray) -> float:
-    """The plots' time 0: loop 1's first tick (the settling time counts from it), else the servo's."""
-    if len(loop1):
-        return float(loop1[0, _L1["wall_time_s"]])
-    return float(servo[0, _SV["wall_time_s"]]) if len(servo) else 0.0
