@@ -723,8 +723,8 @@ def demo(
         speed_m_s=speed_mm_s / 1000,
         duration_s=duration_s,
         device=device,
-        record_stylus=None if record_stylus is None else str(record_stylus),
         record=None if record is None else str(_mcap_path(record)),
+        record_stylus=None if record_stylus is None else str(record_stylus),
         perception=_perception_options(perception, scene_config, perception_rate_hz, seed),
         pin_cores=pin,
     )
