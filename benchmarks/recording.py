@@ -7,6 +7,8 @@
 2. The size of a recording: one real-time demo of --size-duration s (default 60) recorded; its bytes,
    its bytes per second of session, and that extrapolated to an hour (goal < 100 MB), with how much of
    it each topic takes.
+   The same for a lock-step demo of --size-duration s (simulated time: every tick at its nominal rate,
+   whatever the machine's load, which a loaded machine's real-time run does not reach).
 3. What the hooks cost a tick, in this process: `SideRecorder.loop1_tick` (a row, and every 100th tick
    the batch into the ring) and a datagram's record, medians of 20 rounds of 1000 calls.
 Run: .venv/bin/python benchmarks/recording.py [--duration 20] [--pairs 2] [--size-duration 300]
@@ -128,6 +130,17 @@ def main() -> None:
         figures = demo(args.size_duration, sized)
         size = sized.stat().st_size
         per_s = size / args.size_duration
+        stepped = Path(tmp) / "lockstep.mcap"
+        from dualtwin.experiments.lockstep import run_lockstep
+
+        run_lockstep(DemoConfig(duration_s=args.size_duration, record=str(stepped)))
+        stepped_per_s = stepped.stat().st_size / args.size_duration
+        results["size_lockstep"] = {
+            "session_s": args.size_duration,
+            "bytes": stepped.stat().st_size,
+            "bytes_per_s": round(stepped_per_s, 1),
+            "hour_mb": round(stepped_per_s * 3600 / 1e6, 1),
+        }
         results["size"] = {
             "session_s": args.size_duration,
             "bytes": size,
@@ -157,6 +170,7 @@ def main() -> None:
         ("a datagram's record (µs, median)", str(results["hooks"]["datagram_us"]), ""),
         (f"recording of {args.size_duration:g} s", f"{size / 1e6:.2f} MB", ""),
         ("recording, one hour at that rate", f"{hour_mb:.1f} MB", f"< {HOUR_GOAL_MB:g} MB"),
+        ("the same, lock-step (nominal rates)", f"{results['size_lockstep']['hour_mb']:.1f} MB", ""),
     ]
     print_table(
         f"Recording: {args.pairs} off/on pairs of {args.duration:g} s; a {args.size_duration:g} s recording",
