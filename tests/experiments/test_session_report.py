@@ -8,6 +8,7 @@ session is up excluded), and nothing else.
 """
 
 import json
+import struct
 
 import pytest
 from typer.testing import CliRunner
@@ -141,23 +142,31 @@ def test_the_recording_has_the_viewers_schemas_and_zstd_chunks(recorded):
     ] == pytest.approx(DURATION_S * 10, abs=1)
 
 
-@pytest.mark.parametrize("share", [0.02, 0.5, 0.97])
-def test_a_cut_short_file_is_reported_with_what_is_missing(recorded, tmp_path, share):
+def _summary_start(data: bytes) -> int:
+    """Where an MCAP file's summary section starts (its footer's first field: the footer is the last
+    record, 20 bytes of body before the closing 8-byte magic)."""
+    return struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+
+
+@pytest.mark.parametrize("where", ["early", "middle", "summary"])
+def test_a_cut_short_file_is_reported_with_what_is_missing(recorded, tmp_path, where):
     """Cut in its first chunks, in the middle (the sides' ends lost with the rest), or in the summary
     (every message there, only the indexes and footer missing)."""
     live, path, _ = recorded
     data = path.read_bytes()
+    start = _summary_start(data)
+    end = {"early": len(data) // 50, "middle": start // 2, "summary": (start + len(data)) // 2}[where]
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: int(len(data) * share)])
+    cut.write_bytes(data[:end])
     recording = read_recording(cut)
     missing = " | ".join(recording.missing)
     assert "the file ends inside" in missing and "summary and footer" in missing
     report = session_report(recording)
     assert report.missing == recording.missing
-    if share == 0.5:
+    if where == "middle":
         assert "the operator side's end metadata" in missing and "the remote side's end metadata" in missing
         assert report.figures["duration_s"] < live["duration_s"]
-    if share == 0.97:
+    if where == "summary":
         assert "end metadata" not in missing
         assert report.figures["tracking_rms_mm"] == live["tracking_rms_mm"]
     runner = CliRunner()
