@@ -339,6 +339,17 @@ RecordStylus = Annotated[
         "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
     ),
 ]
+RecordOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--record",
+        help="Record the session into this MCAP file: every message sent and received (with receive "
+        "times), the stylus stream, safety events, the tool poses (Foxglove and Lichtblick open it; "
+        "`dualtwin report FILE` gives its figures). Written by a process of its own, at a loop's cost "
+        "of nothing.",
+        dir_okay=False,
+    ),
+]
 ConsoleFlag = Annotated[
     bool | None,
     typer.Option(
@@ -492,6 +503,21 @@ JsonOut = Annotated[Path | None, typer.Option("--json", help="Write the side's c
 LogOut = Annotated[
     Path | None, typer.Option("--log", help="Write the tool-tip trajectory (time_s, tip) as a .npz file.")
 ]
+
+
+def _mcap_path(path: Path) -> Path:
+    if path.suffix != ".mcap":
+        raise ConfigError(f"--record writes an MCAP file: name it FILE.mcap, not {path}")
+    return path
+
+
+def _record_to(path: Path | None):
+    """The side's --record: its own recorder on that file (sides/recording.py), or None."""
+    if path is None:
+        return None
+    from dualtwin.sides.recording import RecordTo
+
+    return RecordTo(path=str(_mcap_path(path)))
 
 
 def _write_report(report, json_out: Path | None, log_out: Path | None) -> None:
@@ -707,6 +733,7 @@ def demo(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     lockstep: Annotated[
         bool,
         typer.Option(
@@ -803,6 +830,7 @@ def demo(
         speed_m_s=speed_mm_s / 1000,
         duration_s=duration_s,
         device=device,
+        record=None if record is None else str(_mcap_path(record)),
         record_stylus=None if record_stylus is None else str(record_stylus),
         perception=_perception_options(
             perception,
@@ -873,6 +901,8 @@ def demo(
     typer.echo(format_summary(summary))
     if record_stylus is not None:
         typer.echo(f"wrote {record_stylus}: the stylus stream (replay: --device replay:{record_stylus})")
+    if record is not None:
+        typer.echo(f"wrote {record}: the session (its figures: dualtwin report {record})")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
@@ -904,6 +934,7 @@ def operator(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -985,6 +1016,7 @@ def operator(
                 record_stylus=record_stylus,
                 stop=stop,
                 console=channels,
+                record=_record_to(record),
             )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
@@ -1017,6 +1049,7 @@ def remote(
     burst_rate: BurstRate = 0.01,
     seed: Seed = 0,
     duration_s: Annotated[float, typer.Option("--duration", help="Seconds to run.")] = 600.0,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -1110,6 +1143,7 @@ def remote(
             perception=perception,
             physical=physical,
             real_robot=real_robot,
+            record=_record_to(record),
         )
     if stop.is_set():
         typer.echo("stopped: writing what was measured")
@@ -1128,6 +1162,52 @@ def remote(
     if stats.fault:
         typer.secho(f"fault: {stats.fault}; the robot was stopped", fg=typer.colors.RED, err=True)
         raise typer.Exit(3)
+
+
+@app.command()
+def report(
+    recording: Annotated[
+        Path, typer.Argument(help="A session recording (--record FILE.mcap).", exists=True, dir_okay=False)
+    ],
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the figures as JSON (the demo summary's keys).")
+    ] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option("--plot", help="Where the PNG of the plots goes (default: beside the file, .png)."),
+    ] = None,
+    no_plot: Annotated[bool, typer.Option("--no-plot", help="Only the figures, no PNG.")] = False,
+) -> None:
+    """A recorded session's figures (latency, loss, tracking, bytes), recomputed from its messages, and plots.
+
+    A file cut short (its recorder killed) is read as far as it goes, and the report says what is missing.
+    """
+    import json
+
+    from dualtwin.experiments.session_report import format_session_report, session_report
+    from dualtwin.record.reader import read_recording
+
+    recorded = read_recording(recording)
+    figures = session_report(recorded)
+    typer.echo(format_session_report(figures))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(figures.to_json(), indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if no_plot:
+        return
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        message = "the plots need matplotlib: pip install 'dualtwin[report]'"
+        if plot is not None:
+            raise ConfigError(message) from None
+        typer.echo(f"no plot: {message}")
+        return
+    from dualtwin.experiments.session_plot import plot_session
+
+    out = plot_session(recorded, figures, plot if plot is not None else recording.with_suffix(".png"))
+    typer.echo(f"wrote {out}")
 
 
 eval_app = typer.Typer(
