@@ -159,6 +159,49 @@ def snapshot(
 
 
 @app.command()
+def dataset(
+    images: Annotated[int, typer.Option("--images", help="How many images to write (both splits).")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out", help="Directory to write into (new or empty, or an earlier dataset: replaced)."
+        ),
+    ],
+    seed: Annotated[int, typer.Option("--seed", help="Seed: the same seed writes the same images.")] = 0,
+    val_fraction: Annotated[
+        float, typer.Option("--val-fraction", help="Share of the images held out as the validation split.")
+    ] = 0.15,
+    scene: SceneOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar on stderr.")] = False,
+) -> None:
+    """Write synthetic known-tool training images in YOLO format (ultralytics), from the simulated D415.
+
+    Each image is the physical world's D415 (with its noise model) looking at the cell dressed at random:
+    tools of the catalogue (none to eight, some cut by the image border), foreign objects and the spiral
+    sheet as distractors, lighting, table and sheet colours, the robot in view and in the way, then
+    colour jitter. Labels are the boxes of each tool's visible pixels. Writes DIR/images/{train,val},
+    DIR/labels/{train,val}, DIR/data.yaml and DIR/dataset.json (seed, counts, the command).
+    """
+    from dualtwin.perception.dataset import write_dataset
+
+    command = "dualtwin dataset " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "dualtwin dataset"
+    manifest = write_dataset(
+        out,
+        images,
+        seed,
+        val_fraction=val_fraction,
+        progress=not quiet,
+        scene=_load_scene(scene) if scene else None,
+        command=command,
+    )
+    typer.echo(
+        f"wrote {manifest.images['train']} training and {manifest.images['val']} validation images "
+        f"({manifest.instances['train']} + {manifest.instances['val']} tools) to {out}, "
+        f"{manifest.images_per_s:.1f} images/s"
+    )
+
+
+@app.command()
 def trace(
     scene: SceneOption = None,
     speed_mm_s: Annotated[float, typer.Option("--speed-mm-s", help="Pen speed along the spiral.")] = 20.0,
@@ -367,6 +410,17 @@ RecordStylus = Annotated[
         "--record-stylus", help="Record the stylus stream to this CSV (replay it with --device replay:FILE)."
     ),
 ]
+RecordOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--record",
+        help="Record the session into this MCAP file: every message sent and received (with receive "
+        "times), the stylus stream, safety events, the tool poses (Foxglove and Lichtblick open it; "
+        "`dualtwin report FILE` gives its figures). Written by a process of its own, at a loop's cost "
+        "of nothing.",
+        dir_okay=False,
+    ),
+]
 ConsoleFlag = Annotated[
     bool | None,
     typer.Option(
@@ -522,6 +576,21 @@ LogOut = Annotated[
 ]
 
 
+def _mcap_path(path: Path) -> Path:
+    if path.suffix != ".mcap":
+        raise ConfigError(f"--record writes an MCAP file: name it FILE.mcap, not {path}")
+    return path
+
+
+def _record_to(path: Path | None):
+    """The side's --record: its own recorder on that file (sides/recording.py), or None."""
+    if path is None:
+        return None
+    from dualtwin.sides.recording import RecordTo
+
+    return RecordTo(path=str(_mcap_path(path)))
+
+
 def _write_report(report, json_out: Path | None, log_out: Path | None) -> None:
     """Write a side's report: its `to_json()` to json_out, its `log_arrays()` to log_out (.npz)."""
     import json
@@ -580,6 +649,35 @@ PerceptionRate = Annotated[
     ),
 ]
 CAMERA_CHOICES = ("auto", "sim", "none", "realsense")
+DetectorModel = Annotated[
+    Path | None,
+    typer.Option(
+        "--detector",
+        help="The known-tool detector, a YOLOv8 ONNX export (any user-trained one, with --classes), run "
+        "beside foreign-object perception on the same frame; the tools it finds go to both twins as "
+        "coordinates. Default: the shipped model (src/dualtwin/assets/detector/known_tools.onnx) where "
+        "present, else off.",
+        dir_okay=False,
+        show_default=False,
+    ),
+]
+DetectorClasses = Annotated[
+    Path | None,
+    typer.Option(
+        "--classes",
+        help='The detector\'s class list: a .json model card with "classes", or a .txt with one name a line '
+        "(catalogue names). Default: the model card beside the model.",
+        dir_okay=False,
+        show_default=False,
+    ),
+]
+NoDetector = Annotated[
+    bool,
+    typer.Option(
+        "--no-detector",
+        help="No known-tool detection: known tools the camera sees are then foreign objects to perception.",
+    ),
+]
 VideoFeedback = Annotated[
     bool,
     typer.Option(
@@ -599,24 +697,49 @@ def _video_config(enabled: bool):
     return VideoFeedbackConfig() if enabled else None
 
 
-def _has_foreign_objects(scene_config) -> bool:
-    return any(not obj.known for obj in scene_config.objects)
+def _has_objects(scene_config) -> bool:
+    """Whether the scene file puts objects in view: foreign ones, or known tools for the detector."""
+    return bool(scene_config.objects)
 
 
-def _perception_options(enabled: bool | None, scene_config, rate_hz: float, seed: int = 0):
-    """Return the perception options, or None for off; enabled None: on when the scene has foreign objects.
+def _perception_options(
+    enabled: bool | None, scene_config, rate_hz: float, seed: int = 0, known=None, known_given: bool = False
+):
+    """Return the perception options, or None for off; enabled None: on when the scene has objects.
 
-    seed: the simulated camera's noise.
+    seed: the simulated camera's noise; known: the known-tool detector's options (None: off), which run
+    only with perception; known_given: the user named the detector (then perception off is an error).
     """
     from dualtwin.camera.simulated import SimulatedD415Config
     from dualtwin.perception.live_process import PerceptionOptions
 
     if enabled is None:
-        enabled = _has_foreign_objects(scene_config)
-    return PerceptionOptions(rate_hz=rate_hz, camera=SimulatedD415Config(seed=seed)) if enabled else None
+        enabled = _has_objects(scene_config)
+    if not enabled and known_given:
+        raise ConfigError(
+            "--detector runs in the perception process, which is off: turn it on (--camera sim, --perception)"
+        )
+    if not enabled:
+        return None
+    return PerceptionOptions(rate_hz=rate_hz, camera=SimulatedD415Config(seed=seed), known=known)
 
 
-def _camera_perception(camera: str, scene_config, rate_hz: float):
+def _known_tools(detector: Path | None, classes: Path | None, no_detector: bool, perception_on: bool):
+    """The known-tool detector's options (None: off, or perception off); says once when the shipped
+    model is absent. It runs in the perception process, so without perception nothing is loaded."""
+    from dualtwin.perception.live_known import known_tool_options
+
+    if no_detector and (detector is not None or classes is not None):
+        known_tool_options(detector, classes, enabled=False)  # the error: one or the other
+    if not perception_on:
+        return None
+    options, line = known_tool_options(detector, classes, enabled=not no_detector)
+    if line is not None:
+        typer.echo(line)
+    return options
+
+
+def _camera_perception(camera: str, scene_config, rate_hz: float, known=None, known_given: bool = False):
     """Return the perception options for `remote --camera CAMERA`, or None for none."""
     if camera not in CAMERA_CHOICES:
         raise ConfigError(f"--camera must be one of {', '.join(CAMERA_CHOICES)}, got {camera!r}")
@@ -625,7 +748,8 @@ def _camera_perception(camera: str, scene_config, rate_hz: float):
             "--camera realsense is not wired into the remote side yet: it drives the simulated UR3, whose "
             "world only the simulated camera sees. Use --camera sim (or none)."
         )
-    return _perception_options({"auto": None, "sim": True, "none": False}[camera], scene_config, rate_hz)
+    enabled = {"auto": None, "sim": True, "none": False}[camera]
+    return _perception_options(enabled, scene_config, rate_hz, known=known, known_given=known_given)
 
 
 def _robot_choice(robot: str):
@@ -654,6 +778,12 @@ def _perception_line(perception) -> str:
         f"perception: {perception.frames} frames at {perception.fps:g} fps "
         f"({perception.frame_ms_median:g} ms median), {perception.objects_last_seen} foreign object(s) in "
         f"the last frame, {perception.clouds_applied} cloud update(s) sent"
+        + (
+            f"; known tools: {perception.known_objects_seen} in view, {perception.object_updates} update(s), "
+            f"detector {perception.detector_ms_median:g} ms a frame ({perception.detector_fps:g} fps)"
+            if perception.known
+            else ""
+        )
     )
 
 
@@ -674,6 +804,7 @@ def demo(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     lockstep: Annotated[
         bool,
         typer.Option(
@@ -702,6 +833,9 @@ def demo(
         ),
     ] = None,
     perception_rate_hz: PerceptionRate = 15.0,
+    detector: DetectorModel = None,
+    classes: DetectorClasses = None,
+    no_detector: NoDetector = False,
     video_feedback: VideoFeedback = False,
     pin: Annotated[
         bool,
@@ -767,8 +901,21 @@ def demo(
         speed_m_s=speed_mm_s / 1000,
         duration_s=duration_s,
         device=device,
+        record=None if record is None else str(_mcap_path(record)),
         record_stylus=None if record_stylus is None else str(record_stylus),
-        perception=_perception_options(perception, scene_config, perception_rate_hz, seed),
+        perception=_perception_options(
+            perception,
+            scene_config,
+            perception_rate_hz,
+            seed,
+            known=_known_tools(
+                detector,
+                classes,
+                no_detector,
+                perception if perception is not None else _has_objects(scene_config),
+            ),
+            known_given=detector is not None,
+        ),
         pin_cores=pin,
     )
     looking = (
@@ -776,6 +923,8 @@ def demo(
         if config.perception is not None
         else ", perception off"
     )
+    if config.perception is not None and config.perception.known is not None:
+        looking += f" with the known-tool detector {config.perception.known.model_path.name}"
     where = (
         "lock-step: both sides, the device and the link in one process on simulated time"
         if lockstep
@@ -823,6 +972,8 @@ def demo(
     typer.echo(format_summary(summary))
     if record_stylus is not None:
         typer.echo(f"wrote {record_stylus}: the stylus stream (replay: --device replay:{record_stylus})")
+    if record is not None:
+        typer.echo(f"wrote {record}: the session (its figures: dualtwin report {record})")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(summary.to_json(), indent=2) + "\n")
@@ -854,6 +1005,7 @@ def operator(
     ] = 20.0,
     device: DeviceOption = "spiral",
     record_stylus: RecordStylus = None,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -935,6 +1087,7 @@ def operator(
                 record_stylus=record_stylus,
                 stop=stop,
                 console=channels,
+                record=_record_to(record),
             )
     if stop.is_set():
         typer.echo("stopped early: writing what was measured")
@@ -967,6 +1120,7 @@ def remote(
     burst_rate: BurstRate = 0.01,
     seed: Seed = 0,
     duration_s: Annotated[float, typer.Option("--duration", help="Seconds to run.")] = 600.0,
+    record: RecordOption = None,
     json_out: JsonOut = None,
     log_out: LogOut = None,
     scene: SceneOption = None,
@@ -981,6 +1135,9 @@ def remote(
         ),
     ] = "auto",
     perception_rate_hz: PerceptionRate = 15.0,
+    detector: DetectorModel = None,
+    classes: DetectorClasses = None,
+    no_detector: NoDetector = False,
     video_feedback: VideoFeedback = False,
     geofence: GeofenceOption = None,
     key: KeyOption = None,
@@ -1023,7 +1180,11 @@ def remote(
                 "calibrated pose and intrinsics). Use --camera none"
             )
         camera = "none"  # auto
-    perception = _camera_perception(camera, scene_config, perception_rate_hz)
+    looking = camera == "sim" or (camera == "auto" and _has_objects(scene_config))
+    known = _known_tools(detector, classes, no_detector, looking)
+    perception = _camera_perception(
+        camera, scene_config, perception_rate_hz, known=known, known_given=detector is not None
+    )
     remote_config = RemoteConfig(
         scene=scene_config, safety=_safety(scene, geofence), video=_video_config(video_feedback)
     )
@@ -1053,6 +1214,7 @@ def remote(
             perception=perception,
             physical=physical,
             real_robot=real_robot,
+            record=_record_to(record),
         )
     if stop.is_set():
         typer.echo("stopped: writing what was measured")
@@ -1071,6 +1233,52 @@ def remote(
     if stats.fault:
         typer.secho(f"fault: {stats.fault}; the robot was stopped", fg=typer.colors.RED, err=True)
         raise typer.Exit(3)
+
+
+@app.command()
+def report(
+    recording: Annotated[
+        Path, typer.Argument(help="A session recording (--record FILE.mcap).", exists=True, dir_okay=False)
+    ],
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the figures as JSON (the demo summary's keys).")
+    ] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option("--plot", help="Where the PNG of the plots goes (default: beside the file, .png)."),
+    ] = None,
+    no_plot: Annotated[bool, typer.Option("--no-plot", help="Only the figures, no PNG.")] = False,
+) -> None:
+    """A recorded session's figures (latency, loss, tracking, bytes), recomputed from its messages, and plots.
+
+    A file cut short (its recorder killed) is read as far as it goes, and the report says what is missing.
+    """
+    import json
+
+    from dualtwin.experiments.session_report import format_session_report, session_report
+    from dualtwin.record.reader import read_recording
+
+    recorded = read_recording(recording)
+    figures = session_report(recorded)
+    typer.echo(format_session_report(figures))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(figures.to_json(), indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if no_plot:
+        return
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        message = "the plots need matplotlib: pip install 'dualtwin[report]'"
+        if plot is not None:
+            raise ConfigError(message) from None
+        typer.echo(f"no plot: {message}")
+        return
+    from dualtwin.experiments.session_plot import plot_session
+
+    out = plot_session(recorded, figures, plot if plot is not None else recording.with_suffix(".png"))
+    typer.echo(f"wrote {out}")
 
 
 eval_app = typer.Typer(
@@ -1114,6 +1322,61 @@ def eval_foreign(
     if not any(not o.known for o in scene_config.objects):
         raise ConfigError(f"{scene} has no foreign object ([[object]] with known = false) to look for")
     figures = run_foreign_eval(scene_config, config, progress=typer.echo, physical=physical)
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        typer.echo(f"  {key:<{width}}  {value}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
+@eval_app.command("known")
+def eval_known(
+    images: Annotated[
+        int, typer.Option("--images", help="Frames to render, each with tools placed afresh.")
+    ] = 200,
+    seed: Annotated[
+        int,
+        typer.Option("--seed", help="Seed of the placements and the camera noise (not the training set's)."),
+    ] = 7001,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
+    detector_path: Annotated[
+        Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
+    ] = None,
+    classes_path: Annotated[
+        Path | None,
+        typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
+    ] = None,
+    scene: Annotated[
+        Path | None, typer.Option("--scene", help="Scene file (default: the built-in scene).", dir_okay=False)
+    ] = None,
+    perfect_boxes: Annotated[
+        bool,
+        typer.Option(
+            "--perfect-boxes", help="Use the true boxes instead of the model's: score the 3D pose alone."
+        ),
+    ] = False,
+    log_level: LogLevel = "warning",
+    log_file: LogFile = None,
+) -> None:
+    """Score the known-tool detector on freshly rendered frames of randomly placed catalogue tools.
+
+    Writes map50, map50_95, ap50_per_class, position_error_mm_median, position_error_mm_p95,
+    yaw_error_deg_median, fps and update_bytes_per_s.
+    """
+    _start_logging(log_level, log_file)
+    import json
+
+    from dualtwin.experiments.known_eval import KnownEvalConfig, run_known_eval
+    from dualtwin.perception.known import KnownToolDetector
+
+    detector = KnownToolDetector.from_files(detector_path, classes_path)
+    config = KnownEvalConfig(images=images, seed=seed, perfect_boxes=perfect_boxes)
+    report = run_known_eval(
+        _load_scene(scene), detector, config, physical=_load_physical(scene), progress=typer.echo
+    )
+    figures = report.to_json()
+    typer.echo(f"{report.images} images, {report.truth_boxes} true boxes, {report.matched} matched at ≥ 0.9")
     width = max(len(k) for k in figures)
     for key, value in figures.items():
         typer.echo(f"  {key:<{width}}  {value}")

@@ -178,3 +178,15 @@ def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path):
 
     more = train_detector(data, out, resume=True, **{**kwargs, "epochs": 3})  # a later session plans more
     assert (more.stopped_by, more.card.epochs) == ("epochs", 3)
+
+
+def test_the_shipped_model_matches_its_card_and_the_catalogue():
+    from dualtwin.perception.known import DEFAULT_CLASSES_PATH, DEFAULT_MODEL_PATH, KnownToolDetector
+    from dualtwin.twin.tools import CLASS_NAMES
+
+    card = json.loads(DEFAULT_CLASSES_PATH.read_text())
+    assert set(MODEL_CARD_KEYS) <= set(card)
+    assert tuple(card["classes"]) == CLASS_NAMES
+    assert card["imgsz"] == 320 and card["onnx_output_shape"] == [1, 4 + len(CLASS_NAMES), 2100]
+    detector = KnownToolDetector.from_files(DEFAULT_MODEL_PATH, DEFAULT_CLASSES_PATH)
+    assert detector.class_names == CLASS_NAMES

@@ -8,7 +8,8 @@ One place for what the evaluation (`experiments/foreign_eval.py`) and the live p
   segmentation at 1/2 of that (the robot's and known objects' masks are dilated 8 px anyway): about
   half the cost of a full-size render on software GL;
 - known objects (`known = true` in a scene file) are placed in the twin as the known-object detector
-  would report them, and masked out with the robot.
+  would report them, and masked out with the robot: catalogued tools (`kind = ...`) through the twin's
+  tool slots (`twin.tools`), other known objects as primitive objects.
 """
 
 from __future__ import annotations
@@ -29,9 +30,43 @@ def place_known_objects(twin: DigitalTwin, scene: SceneConfig) -> np.ndarray:
     for obj in scene.objects:
         if obj.known:
             rotation = quat_from_euler_xyz(np.radians(obj.euler_deg))
-            twin.add_object(obj.shape, obj.size_m, obj.pos_m, rotation, obj.rgba)
+            if obj.kind:
+                twin.tools.add(obj.kind, obj.pos_m, rotation)
+            else:
+                twin.add_object(obj.shape, obj.size_m, obj.pos_m, rotation, obj.rgba)
     known = [handle.geom_id for handle in twin.objects.placed]
-    return np.concatenate([twin.robot_geom_ids, known]).astype(int)
+    return np.concatenate([twin.robot_geom_ids, known, twin.tools.geom_ids()]).astype(int)
+
+
+def render_twin_view(
+    detector: DiscrepancyDetector, frame: RgbdFrame, twin: DigitalTwin, camera: str = "d415"
+):
+    """Render the twin's `camera` as it is now (sync it first) at the detector's size, with segmentation."""
+    k = frame.intrinsics
+    factor = detector.config.ssim_downsample_factor
+    if k.width % factor or k.height % factor:
+        factor = 1  # an odd size: render at full size, the detector downsamples itself
+    width, height = k.width // factor, k.height // factor
+    scale = SEGMENTATION_SCALE
+    if factor * scale > 4 or width % scale or height % scale:
+        scale = 1  # the detector takes a segmentation down to 1/4 of the camera's size
+    return twin.render(camera, width=width, height=height, segmentation=True, segmentation_scale=scale)
+
+
+def detect_in_view(
+    detector: DiscrepancyDetector, frame: RgbdFrame, synth, ignore_geom_ids: np.ndarray
+) -> list[ForeignObject]:
+    """Return the frame's foreign objects against a render of the twin (`render_twin_view`)."""
+    return detector.detect(
+        frame.rgb,
+        frame.depth_m,
+        synth.rgb,
+        synth.depth,
+        synth.segmentation,
+        intrinsics=frame.intrinsics,
+        camera_pose=frame.camera_pose,
+        ignore_geom_ids=ignore_geom_ids,
+    )
 
 
 def detect_against_twin(
@@ -42,22 +77,4 @@ def detect_against_twin(
     camera: str = "d415",
 ) -> list[ForeignObject]:
     """Render the twin's `camera` as it is now (sync it first) and return the frame's foreign objects."""
-    k = frame.intrinsics
-    factor = detector.config.ssim_downsample_factor
-    if k.width % factor or k.height % factor:
-        factor = 1  # an odd size: render at full size, the detector downsamples itself
-    width, height = k.width // factor, k.height // factor
-    scale = SEGMENTATION_SCALE
-    if factor * scale > 4 or width % scale or height % scale:
-        scale = 1  # the detector takes a segmentation down to 1/4 of the camera's size
-    synth = twin.render(camera, width=width, height=height, segmentation=True, segmentation_scale=scale)
-    return detector.detect(
-        frame.rgb,
-        frame.depth_m,
-        synth.rgb,
-        synth.depth,
-        synth.segmentation,
-        intrinsics=k,
-        camera_pose=frame.camera_pose,
-        ignore_geom_ids=ignore_geom_ids,
-    )
+    return detect_in_view(detector, frame, render_twin_view(detector, frame, twin, camera), ignore_geom_ids)

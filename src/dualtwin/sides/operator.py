@@ -56,6 +56,7 @@ from dualtwin.link.chunks import PointCloudAssembler
 from dualtwin.link.heartbeats import HeartbeatExchange
 from dualtwin.link.messages import (
     Heartbeat,
+    ObjectUpdate,
     PointCloudChunk,
     PoseFrame,
     PoseKeepalive,
@@ -70,10 +71,11 @@ from dualtwin.link.messages import (
 )
 from dualtwin.link.transport import Transport
 from dualtwin.motion.mapping import SCALING_PRESETS, MotionMapper, MotionMapperConfig, ToolTarget
-from dualtwin.motion.rmpflow import Obstacles, RmpFlow
+from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.motion.safety import Fence
 from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyConfig
 from dualtwin.perception.foreign import voxel_downsample
+from dualtwin.perception.tool_placement import ToolPlacement
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
@@ -88,6 +90,8 @@ DISPLAY_VOXEL_M = 0.01  # DT1 shows the foreign cloud as spheres of this size
 # chunks, heartbeats), and a flood costs a 1 kHz tick a bounded time (the kernel drops the rest).
 MAX_DATAGRAMS_PER_TICK = 32
 LINK_SILENT_S = 0.3  # no robot state for this long: tell the operator
+# No update for a known tool this long (its 1 Hz keepalive missed three times): DT1 shows it stale.
+KNOWN_TOOL_SILENT_S = 3.0
 FAULT_FRAME_COPIES = 3  # a fault is sent this many times: one lost datagram must not hide it
 _TIP_RING_TICKS = 4096  # DT1's tips kept for the drift monitor: 4 s at 1 kHz, more than any lag it takes
 _SEQ_RING = 1024  # pose seq → the tick that sent it, for the last 10 s at 100 Hz
@@ -101,6 +105,7 @@ _PRESET_INDEX = {name: i for i, name in enumerate(SCALING_PRESETS)}  # micro 0, 
 
 if TYPE_CHECKING:
     from dualtwin.sides.console_link import ConsoleLink
+    from dualtwin.sides.recording import SideRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -198,6 +203,11 @@ class OperatorStats:
     video_bytes_received: int = 0
     video_frames_received: int = 0
     video_frames_dropped: int = 0
+    # The known tools (ObjectUpdates, perception/tool_placement.py): updates taken in, those dropped (bad:
+    # an unknown class, a non-finite pose, no free slot; or older than one already applied), tools in DT1.
+    object_updates_received: int = 0
+    object_updates_dropped: int = 0
+    known_tools_placed: int = 0
 
 
 class OperatorSide:
@@ -254,6 +264,9 @@ class OperatorSide:
         self._last_state_rx_s: float | None = None
         self._reengage_tool: Pose | None = None  # while set, DT1's target waits on the held robot
         self._clouds = PointCloudAssembler()
+        # The remote's known tools in DT1: rendered, RMPflow's obstacles, surfaces the pen touches.
+        self.known_tools = ToolPlacement(self.twin)
+        self._object_seq: dict[int, int] = {}  # by object id: the newest update's seq (newest wins)
         self.video = VideoReceiver()  # the remote's video frames, when it sends them (the video baseline)
         self.foreign_cloud_m = np.zeros((0, 3))
         self._last_target: np.ndarray | None = None
@@ -282,6 +295,7 @@ class OperatorSide:
         self._deadline_loop: DeadlineLoop | None = None  # run()'s, for its live missed-tick count
         # The browser console's end in loop 1 (sides/console_link.py), or None: then none of it runs.
         self.console: ConsoleLink | None = None
+        self.recording: SideRecorder | None = None  # --record (sides/recording.py): a row per tick
 
     def calibrate(self, timeout_s: float = 10.0) -> HapticState:
         """Wait for the first stylus sample and anchor it to DT1's tool home (the paper's pose correction)."""
@@ -405,6 +419,9 @@ class OperatorSide:
             self.log_dt1_rest_tip_m[i] = rest_tip
             self.log_latency_s[i] = latency_s
             self.log_count += 1
+        if self.recording is not None:
+            in_contact = contact.in_contact
+            self.recording.loop1_tick(self, state, now_s, latency_s, stylus_force, in_contact, rest_tip)
         if console is not None:
             console.after_tick(self)  # the scene at ≤ 30 Hz
         stats.ticks += 1
@@ -532,6 +549,8 @@ class OperatorSide:
         return frame
 
     def _receive(self) -> None:
+        if self.known_tools.tools and self.stats.ticks % 100 == 0:  # ~10 Hz, whether datagrams come or not
+            self.known_tools.mark_unheard_stale(self.clock.now(), KNOWN_TOOL_SILENT_S)
         for _ in range(MAX_DATAGRAMS_PER_TICK):
             data = self.transport.recv(0.0)
             if data is None:
@@ -556,6 +575,8 @@ class OperatorSide:
                 self._take_heartbeat(message)
             elif isinstance(message, VideoChunk):
                 self._take_video_chunk(message, len(data))
+            elif isinstance(message, ObjectUpdate):
+                self._take_object_update(message)
 
     def _take_video_chunk(self, chunk: VideoChunk, datagram_bytes: int) -> None:
         """A chunk of the video baseline: counted apart from the twin's downlink; a frame it completes
@@ -633,9 +654,29 @@ class OperatorSide:
         """The remote's foreign objects: DT1 keeps clear of them too, and shows them (and feels them)."""
         self.foreign_cloud_m = points_m
         self.stats.clouds_received += 1
-        self.rmp.set_obstacles(Obstacles(points_m=points_m))
+        self.rmp.set_obstacles(self.known_tools.obstacles(points_m))
         shown = voxel_downsample(points_m, DISPLAY_VOXEL_M)[: self.twin.objects.capacity("sphere")]
         self.twin.set_obstacle_spheres(shown, DISPLAY_VOXEL_M / 2)
+
+    def _take_object_update(self, update: ObjectUpdate) -> None:
+        """A known tool the remote detected: DT1 places, moves, removes or marks it stale (newest wins
+        per tool; a remote silent for LINK_SILENT_S may have restarted its seq). Bad ones are counted."""
+        stats = self.stats
+        stats.object_updates_received += 1
+        if self._remote_silent():
+            self._object_seq.clear()
+        last = self._object_seq.get(update.object_id)
+        if last is not None and not seq_is_newer(update.seq, last):
+            stats.object_updates_dropped += 1
+            return
+        self._object_seq[update.object_id] = update.seq
+        tools = self.known_tools
+        if tools.apply(update, self.clock.now()):
+            self.rmp.set_obstacles(tools.obstacles(self.foreign_cloud_m))
+        stats.object_updates_dropped = tools.counts.dropped + (
+            stats.object_updates_received - tools.counts.updates
+        )
+        stats.known_tools_placed = len(tools.tools)
 
     def _take_robot_state(self, state: RobotState) -> None:
         if (

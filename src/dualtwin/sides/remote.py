@@ -49,9 +49,11 @@ its runner writes the report and the command exits non-zero.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -64,6 +66,7 @@ from dualtwin.link.messages import (
     MAX_KEEP_OUT_BOXES,
     Heartbeat,
     HoldReason,
+    ObjectUpdate,
     PoseFrame,
     PoseKeepalive,
     RobotState,
@@ -76,10 +79,11 @@ from dualtwin.link.messages import (
     seq_is_newer,
 )
 from dualtwin.link.transport import Transport
-from dualtwin.motion.rmpflow import Obstacles, RmpFlow
+from dualtwin.motion.rmpflow import RmpFlow
 from dualtwin.motion.safety import SafetyFilter
 from dualtwin.motion.safety_config import FenceBox, SafetyConfig
-from dualtwin.robot.driver import JointState, RobotDriver
+from dualtwin.perception.tool_placement import ToolPlacement
+from dualtwin.robot.driver import MAX_SERVO_DT_S, JointState, RobotDriver
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
@@ -101,6 +105,9 @@ SAFETY_LIMITS_EVERY_S = 1.0  # the limits go to the operator at the session's st
 # this much late at most (beyond, a lasting change of the link the floor has not caught up with yet).
 TRANSIT_FLOOR_CREEP = 0.005
 MAX_LATENESS_S = 0.02
+
+if TYPE_CHECKING:
+    from dualtwin.sides.recording import SideRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -212,6 +219,7 @@ class RemoteStats:
     video_chunks_sent: int = 0
     video_bytes_sent: int = 0
     video_frames_too_large: int = 0  # over MAX_VIDEO_FRAME_BYTES: not sent
+    object_updates_sent: int = 0  # the known tools' ObjectUpdates sent to the operator
 
 
 class RemoteSide:
@@ -274,6 +282,8 @@ class RemoteSide:
         self.last_pose_applied_at_s: float | None = None
         self.last_joints: JointState | None = None  # what the last tick measured (perception reads it)
         self._cloud_m = np.zeros((0, 3))
+        self.known_tools = ToolPlacement(self.twin)  # what perception's detector reports (send_object_update)
+        self._object_seq = 0
         self._cloud_id = 0
         self._cloud_queue: list = []
         self._cloud_sent_s: float | None = None
@@ -290,6 +300,8 @@ class RemoteSide:
         # Pose in → servo out, per applied pose (s): from the tick that took the pose to its servo call.
         self.pose_to_servo_s = np.zeros(200_000)
         self.pose_to_servo_count = 0
+        self.tick_started_s = math.nan  # the clock's time at the last tick's start
+        self.recording: SideRecorder | None = None  # --record (sides/recording.py): a row per tick
 
     def start(self) -> None:
         """Connect the robot and start from where it is: DT2 and RMPflow take its measured joints."""
@@ -324,8 +336,26 @@ class RemoteSide:
             else np.zeros((0, 3))
         )
         self._cloud_m = points
-        self.rmp.set_obstacles(Obstacles(points_m=points))
+        self.rmp.set_obstacles(self.known_tools.obstacles(points))
         self._queue_cloud()
+
+    def send_object_update(self, update: ObjectUpdate) -> None:
+        """Take a known tool's update from perception's tracker: DT2 places it (its RMPflow keeps the robot
+        clear of it at once), and it goes to the operator, stamped with this side's seq and clock.
+
+        Before the operator's first pose there is nobody to send it to: the tracker's keepalive sends the
+        tool again within a second, and the operator places a tool it hears of first in a keepalive.
+        """
+        if self.known_tools.apply(update):
+            self.rmp.set_obstacles(self.known_tools.obstacles(self._cloud_m))
+        if not self._answering:
+            return
+        message = dataclasses.replace(update, seq=self._object_seq, send_time_us=now_us(self.clock))
+        self._object_seq = (self._object_seq + 1) & 0xFFFF_FFFF
+        data = encode(message)
+        self.transport.send(data)
+        self.stats.bytes_sent += len(data)
+        self.stats.object_updates_sent += 1
 
     def _queue_cloud(self) -> None:
         self._cloud_id = (self._cloud_id + 1) & 0xFFFF_FFFF
@@ -456,9 +486,12 @@ class RemoteSide:
             self._tick()
         except Exception as exc:
             self.fault(f"{type(exc).__name__} in the servo tick: {exc}")
+        if self.recording is not None:
+            self.recording.servo_tick(self)
 
     def _tick(self) -> None:
         now_s = self.clock.now()
+        self.tick_started_s = now_s
         self._receive(now_s)
         if self.faulted:  # the operator side reported a fault
             return
@@ -841,7 +874,12 @@ class RemoteSide:
                 missed = loop.missed
                 loop.wait()
                 if catch_up is not None and loop.missed > missed:
-                    catch_up((loop.missed - missed) * self._dt_s)
+                    # In steps a servo target may stand for: a stall of seconds (a suspended or starved
+                    # process) is time the world lets pass, not a bad argument that kills the side.
+                    lag_s = (loop.missed - missed) * self._dt_s
+                    while lag_s > 0.0:
+                        catch_up(min(lag_s, MAX_SERVO_DT_S))
+                        lag_s -= MAX_SERVO_DT_S
                 self.tick()
                 if start is None and self.stats.pose_frames_applied:
                     start = (clock.now(), loop.ticks, loop.missed)
