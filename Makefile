@@ -39,6 +39,9 @@ bench: $(BIN)/dualtwin
 	$(BIN)/python benchmarks/link_flood.py --secure --duration 20 --spoof-share 0.5 --baseline
 	$(BIN)/python benchmarks/console_fps.py
 	$(BIN)/python benchmarks/video_feedback.py
+	$(BIN)/python benchmarks/known_detector.py
+	$(BIN)/python benchmarks/known_tools.py
+	$(BIN)/python benchmarks/recording.py
 	$(BIN)/python benchmarks/readme_figures.py
 
 snapshot: $(BIN)/dualtwin

@@ -204,6 +204,29 @@ class PageWatch:
             page.wait_for_timeout(50)
         raise TimeoutError(f"the page reported no camera in {timeout_s:g} s")
 
+    def wait_for_still_camera(self, page, timeout_s: float = 15.0, still_s: float = 0.6) -> PageCamera:
+        """Return the page's camera once its reports have not moved (1e-5 m, same view) for `still_s`.
+
+        A wheel zoom or an orbit is damped frame by frame: on software WebGL at a frame or two a second
+        the camera keeps moving for seconds, and a pointer aimed with an older report misses its target.
+        """
+        camera = self.wait_for_camera(page, timeout_s)
+        since = 0.0
+        for _ in range(int(timeout_s / 0.1)):
+            page.wait_for_timeout(100)
+            now = self.camera
+            moved = (
+                max(
+                    abs(a - b)
+                    for a, b in zip((*now.position, *now.wxyz), (*camera.position, *camera.wxyz), strict=True)
+                )
+                > 1e-5
+            )
+            camera, since = now, 0.0 if moved else since + 0.1
+            if since >= still_s:
+                return camera
+        raise TimeoutError(f"the page's camera did not come to rest in {timeout_s:g} s")
+
     def _opened(self, socket) -> None:
         socket.on("framesent", self._sent)
         socket.on("framereceived", self._received)

@@ -30,7 +30,7 @@ def gizmo_arm_on_screen(watch, name: str, axis: int) -> tuple[np.ndarray, np.nda
 
 def drag_gizmo(page, watch, name: str, axis: int, pixels: float, steps: int = 12) -> None:
     """Drag a gizmo's `axis` arm by `pixels` along the arm's direction on the screen (negative: back)."""
-    page.wait_for_timeout(100)  # the page's newest frames (the gizmo's pose, the camera) handed over
+    watch.wait_for_still_camera(page)  # aimed with the camera the page draws with, not one it left
     centre, grab = gizmo_arm_on_screen(watch, name, axis)
     direction = (grab - centre) / max(np.linalg.norm(grab - centre), 1e-9)
     page.mouse.move(*grab)
@@ -50,7 +50,7 @@ def zoom_onto(page, watch, name: str, clicks: int = 6) -> None:
     for _ in range(clicks):
         page.mouse.wheel(0, -250)
         page.wait_for_timeout(150)
-    page.wait_for_timeout(1500)  # the camera's damped move, and the page's report of where it ended
+    watch.wait_for_still_camera(page)  # the damped move over, and the page's report of where it ended
 
 
 # The panel's widgets are clicked by events dispatched to them, not by the pointer at their place: the

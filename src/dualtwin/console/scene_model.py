@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.console.scene_geometry import BodyMesh, body_meshes, body_poses, drawn_geoms, robot_bodies
-from dualtwin.twin.scene import build_scene, tool_slot_name
+from dualtwin.twin.scene import HIDDEN_Z_M, build_scene, tool_slot_name
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.spiral import spiral_points
 from dualtwin.twin.tool_slots import STALE_TOOL_RGBA
@@ -158,7 +158,11 @@ class ConsoleScene:
                 body_id := mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, tool_slot_name(kind, k))
             ) >= 0:
                 name = tool_slot_name(kind, k)
-                frame = self.api.add_frame(f"/tools/{name}", show_axes=False, visible=False)
+                # Far below the floor, as the model's slots wait: three.js raycasts hidden meshes too, and
+                # one at the origin would sit in the way of a page's gizmo near the work area.
+                frame = self.api.add_frame(
+                    f"/tools/{name}", show_axes=False, visible=False, position=(0.0, 0.0, HIDDEN_Z_M)
+                )
                 meshes = body_meshes(self.model, body_id, merge_colours=True, any_group=True)
                 self._tool_meshes[body_id] = [
                     self._add_mesh(f"/tools/{name}/mesh_{i}", mesh, color=TOOL_RGB)
