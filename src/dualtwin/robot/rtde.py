@@ -248,6 +248,13 @@ class RtdeUR:
             np.clip(step, -self._step_limit, self._step_limit, out=step)
         self._q_command += step
         c = self.config
+        # ur_rtde notices a lost controller on its receive thread; a servoJ on the control interface's dead
+        # socket can then crash inside the library (a segfault seen once in CI), so its own link is asked.
+        if not control.isConnected():
+            raise DeviceError(
+                f"lost the RTDE control connection to the UR at {c.host}: the controller's watchdog stops "
+                "the arm; check the network, then start again"
+            )
         sent = self._ur(
             "servoJ",
             control.servoJ,
