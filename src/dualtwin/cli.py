@@ -336,10 +336,20 @@ def train_detector_command(
             "resumable (--resume) and what it has is exported.",
         ),
     ] = None,
+    init_weights: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-weights",
+            help="Start a new run from this exported YOLOv8n ONNX model (the shipped "
+            "src/dualtwin/assets/detector/known_tools.onnx, or an earlier run's) instead of random weights, "
+            "at a lower learning rate; its classes must be the data's. Ignored when the run resumes.",
+            dir_okay=False,
+        ),
+    ] = None,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
-    """Train the known-tool detector (YOLOv8n, from scratch, offline) and export it to ONNX.
+    """Train the known-tool detector (YOLOv8n, from scratch or an ONNX model, offline); export ONNX.
 
     Needs the `train` extra: pip install 'dualtwin[train]'. SIGINT or SIGTERM stops at the next batch,
     keeps the last completed epoch resumable, and validates and exports it. Writes --out/known_tools.onnx
@@ -359,6 +369,7 @@ def train_detector_command(
         seed=seed,
         workers=workers,
         stop_after_s=None if stop_after_min is None else stop_after_min * 60.0,
+        init_weights=init_weights,
         progress=typer.echo,
     )
     card = result.card

@@ -96,6 +96,13 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path):
         train_detector(data, tmp_path / "out", epochs=1, resume=False)
 
 
+def test_init_weights_that_are_not_a_file_are_refused_before_training(tmp_path):
+    data = write_tiny_dataset(tmp_path / "data")
+    with pytest.raises(ConfigError, match="--init-weights .*nowhere.onnx is not a file"):
+        train_detector(data, tmp_path / "out", epochs=1, init_weights=tmp_path / "nowhere.onnx")
+    assert not (tmp_path / "out").exists()
+
+
 def test_without_ultralytics_the_error_names_the_train_extra(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ultralytics", None)  # import ultralytics now raises ImportError
     data = write_tiny_dataset(tmp_path / "data")
@@ -143,7 +150,9 @@ def test_sigterm_becomes_a_stop_request_and_the_handler_is_restored():
     importlib.util.find_spec("ultralytics") is None,
     reason="ultralytics is not installed (the `train` extra: pip install 'dualtwin[train]')",
 )
-def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path):
+def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path, monkeypatch):
+    # ultralytics keeps the settings folder it was first imported with: not in the run that moves below
+    monkeypatch.setenv("YOLO_CONFIG_DIR", str(tmp_path / "ultralytics-settings"))
     data = write_tiny_dataset(tmp_path / "data")
     out = tmp_path / "out"
     kwargs = {"epochs": 2, "imgsz": 64, "batch": 3, "workers": 0}
@@ -178,6 +187,26 @@ def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path):
 
     more = train_detector(data, out, resume=True, **{**kwargs, "epochs": 3})  # a later session plans more
     assert (more.stopped_by, more.card.epochs) == ("epochs", 3)
+
+    # a new run from the exported model (its checkpoint gone): the same network, then trained on
+    from dualtwin.perception.train_init import checkpoint_from_onnx
+
+    images = sorted((data / "images" / "train").glob("*.jpg"))
+    rebuilt = checkpoint_from_onnx(
+        more.onnx_path, out / "yolov8n.yaml", CLASSES, images, tmp_path / "rebuilt.pt", imgsz=64
+    )
+    assert rebuilt.classes == 6 and rebuilt.tensors > 100
+    assert rebuilt.max_score_difference <= 1e-3 and rebuilt.max_box_difference_px <= 0.05
+    with pytest.raises(ConfigError, match="detects 6 classes and the training data has 2"):
+        checkpoint_from_onnx(
+            more.onnx_path, out / "yolov8n.yaml", CLASSES[:2], images, tmp_path / "x.pt", imgsz=64
+        )
+    with pytest.raises(ConfigError, match="is not an ONNX model"):
+        checkpoint_from_onnx(images[0], out / "yolov8n.yaml", CLASSES, images, tmp_path / "x.pt", imgsz=64)
+    started = train_detector(data, tmp_path / "from-onnx", init_weights=more.onnx_path, **kwargs)
+    assert (started.stopped_by, started.card.epochs, started.card.init_epochs) == ("epochs", 2, 3)
+    assert started.card.init_weights == str(more.onnx_path)
+    assert started.card.command.endswith(f"--init-weights {more.onnx_path}")
 
 
 def test_the_shipped_model_matches_its_card_and_the_catalogue():

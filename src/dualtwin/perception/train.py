@@ -10,7 +10,9 @@ layout: `images/{train,val}`, `labels/{train,val}`, `data.yaml`, `dataset.json`)
   onnxruntime, input `(1, 3, imgsz, imgsz)`, output `(1, 4 + nc, N)` (`perception/known.py` decodes it);
 - `known_tools.json`: the model card (`ModelCard`): the classes, how it was made, validation mAP.
 
-Training runs from scratch, since no pretrained weights can be fetched here, with settings the code sets
+Training runs from scratch, since no pretrained weights can be fetched here, or from an ONNX model this
+code exported (`init_weights`: the checkpoint that trained it may be gone; `perception/train_init.py`
+rebuilds the network from the file), with settings the code sets
 itself rather than leaving to the user: no network (`YOLO_OFFLINE=1`, no hub, no font download: a TTF
 from matplotlib's own data is put where ultralytics looks for Arial), `pretrained=False`, `amp=False`
 (CPU), plots off, an optimizer step every batch (ultralytics accumulates gradients to 64 images: on this
@@ -72,6 +74,11 @@ MODEL_CARD_KEYS = (
 )
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 _LEARNING_RATE = 0.001  # what ultralytics' `auto` gives AdamW for six classes (0.002 · 5 / (4 + nc))
+# From a trained model (--init-weights): about where the from-scratch schedule is at mid-run (linear from
+# 0.001 to 1 % over the planned epochs: 0.00056 at epoch 22 of 50), and a one-epoch warm-up that ramps every
+# learning rate from zero (ultralytics' default warm-up starts the biases at 0.1, which would undo them).
+_FINE_TUNE_LEARNING_RATE = 0.0005
+INIT_NAME = "init-from-onnx.pt"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,6 +145,8 @@ class ModelCard:
     resume_command: str
     data_command: str | None
     s_per_epoch: float | None  # mean wall time of this session's epochs (validation included)
+    init_weights: str | None = None  # the ONNX model training started from (None: from scratch)
+    init_epochs: int | None = None  # the epochs that model had had, from its card (None: unknown)
     model: str = MODEL_NAME
     onnx_opset: int = 17
     onnx_output_shape: tuple[int, ...] = ()
@@ -251,7 +260,9 @@ def code_commit() -> str:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def train_command(data_dir: Path | str, out_dir: Path | str, config: TrainConfig) -> str:
+def train_command(
+    data_dir: Path | str, out_dir: Path | str, config: TrainConfig, *, init_weights: Path | str | None = None
+) -> str:
     """Return the `dualtwin train-detector` command line that runs this training."""
     parts = [
         "dualtwin",
@@ -271,6 +282,8 @@ def train_command(data_dir: Path | str, out_dir: Path | str, config: TrainConfig
         "--workers",
         str(config.workers),
     ]
+    if init_weights is not None:
+        parts += ["--init-weights", str(init_weights)]
     return shlex.join(parts)
 
 
@@ -366,6 +379,49 @@ def _model_yaml(out_dir: Path, nc: int) -> Path:
     return path
 
 
+def _start_from_onnx(
+    init_weights: Path | str,
+    model_yaml: Path,
+    info: DatasetInfo,
+    classes: tuple[str, ...],
+    config: TrainConfig,
+    out_dir: Path,
+    say: Callable[[str], None],
+) -> Path:
+    """Write the checkpoint a run starts from when it starts from an ONNX model; return its path."""
+    from dualtwin.perception.train_init import CALIBRATION_IMAGES, checkpoint_from_onnx
+
+    images = sorted(
+        path
+        for path in (info.data_dir / "images" / "train").iterdir()
+        if path.suffix.lower() in _IMAGE_SUFFIXES
+    )
+    step = max(1, len(images) // CALIBRATION_IMAGES)  # spread over the whole split, the same every time
+    start = checkpoint_from_onnx(
+        init_weights,
+        model_yaml,
+        classes,
+        images[::step][:CALIBRATION_IMAGES],
+        out_dir / INIT_NAME,
+        imgsz=config.imgsz,
+    )
+    say(
+        f"starting from {start.onnx_path} ({start.tensors} tensors; against onnxruntime its class "
+        f"scores differ by {start.max_score_difference:.1g} at most, "
+        f"its boxes by {start.max_box_difference_px:.1g} px)"
+    )
+    return start.path
+
+
+def _card_epochs(onnx_path: Path) -> int | None:
+    """Return the epochs of the model card beside an ONNX file (`X.json` for `X.onnx`), None without one."""
+    try:
+        epochs = json.loads(onnx_path.with_suffix(".json").read_text()).get("epochs")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return epochs if isinstance(epochs, int) and not isinstance(epochs, bool) else None
+
+
 def validate_weights(
     weights: Path,
     data_yaml: Path,
@@ -429,6 +485,7 @@ def train_detector(
     seed: int = 0,
     workers: int = 2,
     stop_after_s: float | None = None,
+    init_weights: Path | str | None = None,
     command: str | None = None,
     clock: Clock = REAL_CLOCK,
     progress: Callable[[str], None] | None = None,
@@ -437,14 +494,22 @@ def train_detector(
 
     resume: go on from `out_dir/run/weights/last.pt` where it exists (False and a checkpoint there: a
     ConfigError, so that a run is never overwritten by mistake). `epochs` is the planned total over all
-    sessions; a resumed run that reached it only validates and exports again. command: what the card
-    records as the training command (default: the `dualtwin train-detector` line for these arguments).
+    sessions; a resumed run that reached it only validates and exports again. init_weights: an ONNX
+    export of YOLOv8n with the data's classes (the shipped model, an earlier run's) to start from instead
+    of random weights (perception/train_init.py; used only when the run is new, not when it resumes).
+    command: what the card records as the training command (default: the `dualtwin train-detector` line
+    for these arguments).
     """
     config = TrainConfig(
         epochs=epochs, imgsz=imgsz, batch=batch, seed=seed, workers=workers, stop_after_s=stop_after_s
     )
     info = read_dataset(data_dir)
-    command = command or train_command(data_dir, out_dir, config)
+    if init_weights is not None and not Path(init_weights).is_file():
+        raise ConfigError(
+            f"--init-weights {init_weights} is not a file: give an exported YOLOv8n .onnx (the shipped "
+            "src/dualtwin/assets/detector/known_tools.onnx, or an earlier run's known_tools.onnx)"
+        )
+    command = command or train_command(data_dir, out_dir, config, init_weights=init_weights)
     commit = code_commit()  # now: the tree may change while a long run trains
     out_dir = Path(out_dir).resolve()
     last_pt = out_dir / RUN_NAME / "weights" / "last.pt"
@@ -509,7 +574,21 @@ def train_detector(
             }
             say(f"resuming {last_pt} at epoch {epochs_before + 1} of {config.epochs}")
         else:
-            model = YOLO(str(_model_yaml(out_dir, len(classes))), task="detect")
+            model_yaml = _model_yaml(out_dir, len(classes))
+            start_args: dict[str, Any] = {"pretrained": False, "lr0": _LEARNING_RATE}
+            if init_weights is None:
+                model = YOLO(str(model_yaml), task="detect")
+            else:
+                model = YOLO(
+                    str(_start_from_onnx(init_weights, model_yaml, info, classes, config, out_dir, say))
+                )
+                # pretrained=True: ultralytics takes the weights of the checkpoint the model was loaded from
+                start_args = {
+                    "pretrained": True,
+                    "lr0": _FINE_TUNE_LEARNING_RATE,
+                    "warmup_epochs": 1.0,
+                    "warmup_bias_lr": 0.0,
+                }
             train_args = {
                 "data": str(data_yaml),
                 "epochs": config.epochs,
@@ -518,10 +597,9 @@ def train_detector(
                 "seed": config.seed,
                 "workers": config.workers,
                 "device": "cpu",
-                "pretrained": False,
                 "amp": False,
                 "optimizer": "AdamW",
-                "lr0": _LEARNING_RATE,
+                **start_args,
                 "nbs": config.batch,  # an optimizer step every batch (module doc)
                 "patience": 0,  # no early stop: the planned epochs are what the card reports
                 "plots": False,
@@ -576,6 +654,8 @@ def train_detector(
         resume_command=f"{command} --resume",
         data_command=info.command,
         s_per_epoch=round(train_s / epochs_now, 1) if epochs_now > 0 else None,
+        init_weights=None if init_weights is None else str(init_weights),
+        init_epochs=None if init_weights is None else _card_epochs(Path(init_weights)),
         onnx_opset=config.opset,
         onnx_output_shape=output_shape,
         ultralytics_version=ultralytics.__version__,
