@@ -1,11 +1,13 @@
-"""Numba helpers for the real-time ticks' 3-, 4- and 6-vectors, equal to numpy's results to the bit.
+"""Numba helpers for the real-time ticks' 3-, 4- and 6-vectors: fma-chain dot products, finiteness.
 
 A tick's arithmetic on small vectors costs far more in numpy's per-call overhead than in flops, so the hot
-paths run it in numba kernels. For the kernels to leave every trajectory exactly as the numpy code had
-it, their reductions follow numpy's order: numpy's `x @ y` on these sizes (and a vector times a matrix,
-`v @ R`) is a chain of fused multiply-adds from zero, s = fma(xᵢ, yᵢ, s), which `dot` reproduces with
-LLVM's fma (tests/test_small_vectors.py checks it against numpy on this machine's BLAS). A
-matrix times a vector (`R @ v`, C order) sums in another order: keep that one in numpy.
+paths run it in numba kernels. Their reductions are chains of fused multiply-adds from zero,
+s = fma(xᵢ, yᵢ, s) (LLVM's fma), the same on every machine. That is the order numpy's `x @ y` (and a
+vector times a matrix, `v @ R`) has on OpenBLAS's Haswell kernel, where the kernels were written, so
+there they left every trajectory exactly as the numpy code had it; on other CPUs (AMD EPYC) numpy's
+BLAS may round a dot's last bit differently. tests/test_small_vectors.py checks `dot` against an exact
+fma chain in Python, and against numpy within rounding. A matrix times a vector (`R @ v`, C order) sums in
+another order: keep that one in numpy.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ import numpy as np
 
 from dualtwin.haptics.force import ForceRenderer, ForceRendererConfig, wall_force
 from dualtwin.spatial import quat_from_axis_angle, quat_to_matrix
+from fakes.exact_fma import fma_vec_mat
 
 
 class NumpyWall:
@@ -35,7 +36,7 @@ class NumpyWall:
             c.wall_stiffness_n_per_m,
             c.wall_damping_n_s_per_m,
         )
-        desired += np.matmul(table, self.r_align)
+        desired += fma_vec_mat(table, self.r_align)  # numpy's `table @ r_align` on the Haswell BLAS
         return True
 
 

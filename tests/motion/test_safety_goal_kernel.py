@@ -8,6 +8,7 @@ import pytest
 
 from dualtwin.motion.safety import Fence
 from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyConfig
+from fakes.exact_fma import fma_dot
 
 DT_S = 0.001
 CUBE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=float)
@@ -18,7 +19,7 @@ def numpy_limited_goal(fence: Fence, asked, last, max_step_m: float):
     goal = fence.project(asked)
     if last is not None:
         step = goal - last
-        distance = math.sqrt(float(step @ step))
+        distance = math.sqrt(fma_dot(step, step))  # numpy's `step @ step` on the Haswell BLAS
         if distance > max_step_m:
             goal = last + step * (max_step_m / distance)
     velocity = (goal - last) / DT_S if last is not None else None

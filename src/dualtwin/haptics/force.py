@@ -324,6 +324,11 @@ class ForceRenderer:
         return self._output_view
 
     @property
+    def magnitude_n(self) -> float:
+        """Return the last rendered force's magnitude, N, as the limits computed it (≤ the cap in force)."""
+        return self._magnitude_n
+
+    @property
     def burst_budget_n_s(self) -> float:
         """Return what is left of the continuous limit's burst budget, N·s (full at start)."""
         return self._budget_n_s
@@ -354,6 +359,7 @@ class ForceRenderer:
         self._budget_n_s = self._budget_capacity_n_s  # a cold device
         self._ticks = 0
         self._peak_rendered_n = 0.0
+        self._magnitude_n = 0.0
         self._magnitude_sum_n = 0.0
         self._clamped_ticks = 0
         self._continuous_clamped_ticks = 0
@@ -406,6 +412,7 @@ class ForceRenderer:
         self._slew_limited_ticks += slewed
         self._ticks += 1
         self._magnitude_sum_n += magnitude
+        self._magnitude_n = magnitude
         if magnitude > self._peak_rendered_n:
             self._peak_rendered_n = magnitude
         return self._output_view

@@ -447,7 +447,7 @@ class OperatorSide:
             self.recorder.append(state)
 
         stats = self.stats
-        felt_n = math.sqrt(stylus_force @ stylus_force)
+        felt_n = self.force.magnitude_n  # the limits' own figure (numpy's `@` may put it 1 ulp over the cap)
         stats.stylus_force_max_n = max(stats.stylus_force_max_n, felt_n)
         if contact.in_contact:
             stats.contact_ticks += 1
