@@ -47,6 +47,7 @@ from dualtwin.experiments.operator_model import (
 from dualtwin.experiments.spiral_trace import PRESS_DEPTH_M
 from dualtwin.experiments.stylus_choice import STYLUS_HOME_M
 from dualtwin.motion.mapping import resolve_scaling
+from dualtwin.runtime.parent_death import die_with_parent
 from dualtwin.sides.operator import OperatorConfig
 from dualtwin.sides.remote import RemoteConfig
 from dualtwin.sides.runner import LinkOptions, LinkSecurity
@@ -266,8 +267,10 @@ def _run_job(job: tuple[Participant, OperatorCondition]) -> OperatorRunResult:
     return run_operator_condition(*job)
 
 
-def _quiet_worker(level: int) -> None:
-    """A pool worker logs only at `level` and above (the parent's level: spawn starts it unconfigured)."""
+def _quiet_worker(level: int, parent_pid: int) -> None:
+    """A pool worker ends with its parent (a SIGTERM or SIGKILL of `experiment` leaves no run going on
+    without it) and logs only at `level` and above (the parent's level: spawn starts it unconfigured)."""
+    die_with_parent(parent_pid)
     logging.getLogger("dualtwin").setLevel(level)
     logging.getLogger("dualtwin").addHandler(logging.StreamHandler())
 
@@ -304,7 +307,7 @@ def _pool(workers: int) -> ProcessPoolExecutor:
     context = multiprocessing.get_context("spawn")
     level = logging.getLogger("dualtwin").getEffectiveLevel()
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=_quiet_worker, initargs=(level,)
+        max_workers=workers, mp_context=context, initializer=_quiet_worker, initargs=(level, os.getpid())
     )
     _POOL.append((workers, pool))
     return pool
