@@ -77,6 +77,8 @@ _LEARNING_RATE = 0.001  # what ultralytics' `auto` gives AdamW for six classes (
 # From a trained model (--init-weights): about where the from-scratch schedule is at mid-run (linear from
 # 0.001 to 1 % over the planned epochs: 0.00056 at epoch 22 of 50), and a one-epoch warm-up that ramps every
 # learning rate from zero (ultralytics' default warm-up starts the biases at 0.1, which would undo them).
+# Mosaic stays on but for the last third of the epochs (ultralytics closes it for the last 10: a short
+# run would have none, and without it the shipped model lost 0.013 mAP50 in two epochs at this rate).
 _FINE_TUNE_LEARNING_RATE = 0.0005
 INIT_NAME = "init-from-onnx.pt"
 
@@ -588,6 +590,7 @@ def train_detector(
                     "lr0": _FINE_TUNE_LEARNING_RATE,
                     "warmup_epochs": 1.0,
                     "warmup_bias_lr": 0.0,
+                    "close_mosaic": max(1, config.epochs // 3),  # mosaic but for the last third
                 }
             train_args = {
                 "data": str(data_yaml),
