@@ -277,6 +277,17 @@ def test_a_non_finite_request_holds(model):
     assert target.hold and target.rules == Rule.NON_FINITE
 
 
+def test_finite_inputs_whose_sum_overflows_hold_as_non_finite(model):
+    """The check is the inputs' sum: huge finite numbers that overflow it hold too, as NaN does."""
+    safety = make_filter(model)
+    for request, force in (([1e308, 1e308, 0.0], ZERO3), ([0.3, 0.0, 0.1], [1e308, 1e308, 1e308])):
+        target = safety.filter_target(request, DOWN, ZERO3, 0, force, HOME, DT_S)
+        assert target.hold and target.rules == Rule.NON_FINITE
+    # Large but summable: no hold for finiteness (the fence clips the position).
+    target = safety.filter_target([1e300, 0.0, 0.1], DOWN, ZERO3, 0, ZERO3, HOME, DT_S)
+    assert Rule.NON_FINITE not in target.rules
+
+
 def wrist_singular_joints(safety: SafetyFilter, condition: float) -> np.ndarray:
     """Home with wrist 2 turned towards 0 (wrists 1 and 3 aligned) to the given condition number."""
     low, high = 1e-4, abs(HOME[4])

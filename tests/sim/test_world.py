@@ -14,6 +14,7 @@ from dualtwin.errors import ConfigError
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import SimulatedClock
 from dualtwin.sim import UR3_ENCODER_RESOLUTION_RAD, PhysicalVariant, PhysicalWorld, nominal_base_pose
+from dualtwin.sim.world import _pair_contacts
 from dualtwin.spatial import Pose, matrix_to_quat, quat_from_euler_xyz, quat_multiply, rotation_angle_between
 from dualtwin.twin.scene import build_scene
 from dualtwin.twin.scene_config import SceneConfig
@@ -318,3 +319,13 @@ def test_an_invalid_variant_or_advance_is_refused():
             dataclasses.replace(PhysicalVariant(), **{field: value})
     with pytest.raises(ConfigError, match="positive duration"):
         PhysicalWorld().advance(0.0)
+
+
+def test_the_pen_sheet_contacts_are_found_in_order_either_way_round():
+    geom1 = np.array([4, 7, 9, 7, 2, 9], dtype=np.int32)
+    geom2 = np.array([7, 9, 7, 4, 9, 7], dtype=np.int32)
+    out = np.zeros(len(geom1), dtype=np.int64)
+    count = _pair_contacts(geom1, geom2, 7, 9, out)
+    assert out[:count].tolist() == [1, 2, 5]
+    assert _pair_contacts(geom1, geom2, 3, 9, out) == 0
+    assert _pair_contacts(geom1[:0], geom2[:0], 7, 9, out) == 0

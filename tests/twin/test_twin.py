@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from dualtwin.twin import twin as twin_module
 from dualtwin.twin.gripper import PEN_STIFFNESS_N_PER_M
 from dualtwin.twin.scene import SHEET_THICKNESS_M
 from dualtwin.twin.twin import DigitalTwin
@@ -63,6 +64,21 @@ def test_contact_sensor_reads_a_force_along_the_table_normal_when_the_pen_presse
         assert contact.normal_force_n == pytest.approx(PEN_STIFFNESS_N_PER_M * compression, rel=0.15)
         # MuJoCo's own touch sensor at the tip agrees with the summed contacts.
         assert np.isclose(twin.data.sensor("pen_tip_touch").data[0], contact.normal_force_n, rtol=0.02)
+
+
+def test_the_pen_contact_kernel_gives_what_mj_contact_force_does_to_the_bit(twin, monkeypatch):
+    """tool_tip_contact reads an elliptic cone's forces in its kernel: the very sums that calling MuJoCo's
+    mj_contactForce for each pen contact (its path for other cones) gives."""
+    for depth in (0.002, 0.006):
+        twin.command_joints(solve_pen_down_ik(twin, np.array([0.03, 0.02, -depth])))
+        twin.step(700)
+        kernel = twin.tool_tip_contact()
+        with monkeypatch.context() as patch:
+            patch.setattr(twin_module, "_ELLIPTIC", -1)  # as for a pyramidal cone: MuJoCo's function
+            reference = twin.tool_tip_contact()
+        assert kernel.in_contact and reference.in_contact
+        assert np.array_equal(kernel.force_vector_n, reference.force_vector_n)
+        assert np.array_equal(kernel.normal, reference.normal)
 
 
 def test_the_rest_tip_is_where_the_kinematics_of_the_joints_alone_puts_it_while_the_pen_gives(twin):

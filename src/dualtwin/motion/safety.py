@@ -19,6 +19,7 @@ from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
+from numba import njit, types
 
 from dualtwin.errors import ConfigError
 from dualtwin.motion.safety_config import RULES, SafetyConfig, halfspace_vertices
@@ -56,6 +57,7 @@ from dualtwin.motion.safety_kernels import (
     project_convex,
     rate_limited_goal,
 )
+from dualtwin.small_vectors import VEC
 from dualtwin.twin.ur3 import JOINT_NAMES
 
 __all__ = ["Fence", "Rule", "SafeTarget", "SafetyCounts", "SafetyFilter"]
@@ -86,6 +88,17 @@ class Rule(enum.IntFlag):
 _RULE_BITS = tuple((name, 1 << i) for i, name in enumerate(RULES))
 RULE_MASK = (1 << len(RULES)) - 1
 _RULES_SEEN: dict[int, Rule] = {}
+_MODEST = 1e300  # a sum of fewer than 10⁸ numbers this small cannot overflow
+
+
+@njit(types.boolean(VEC, VEC, VEC, types.float64, types.float64), cache=True, nogil=True)
+def _modest(request, force, q, gripper, now_s):  # pragma: no cover - numba
+    """Whether every number is finite and below _MODEST in magnitude (so any sum of them is finite)."""
+    for values in (request, force, q):
+        for i in range(len(values)):
+            if not abs(values[i]) < _MODEST:  # NaN compares false
+                return False
+    return abs(gripper) < _MODEST and abs(now_s) < _MODEST
 
 
 def _rule(bits: int) -> Rule:
@@ -455,7 +468,12 @@ class SafetyFilter:
                 f"{position_m!r}, {axis!r}, {velocity_m_s!r}, {contact_force_n!r}, {q_now!r}"
             ) from None
         axis_norm = math.sqrt(request[3] ** 2 + request[4] ** 2 + request[5] ** 2)
-        if not (math.isfinite(request.sum() + force.sum() + q.sum() + gripper + now_s) and axis_norm > 1e-9):
+        # The inputs' sum is finite (numpy's sums, whose overflow counts too) — certainly so, without the
+        # three sums, when every input is finite and far from overflowing (_modest).
+        finite = _modest(request, force, q, gripper, now_s) or math.isfinite(
+            request.sum() + force.sum() + q.sum() + gripper + now_s
+        )
+        if not (finite and axis_norm > 1e-9):
             return self._answer(BIT_NON_FINITE | BIT_HOLD, now_s)
         request[3:6] /= axis_norm
         bits = self._filter(request, gripper, force, q, now_s)

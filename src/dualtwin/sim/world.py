@@ -63,6 +63,25 @@ def _follow_through_lag(drive, setpoint, blend, ctrl):  # pragma: no cover - num
         ctrl[j] = value
 
 
+_IDS = types.Array(types.int32, 1, "A", readonly=True)
+
+
+@njit(
+    types.int64(_IDS, _IDS, types.int64, types.int64, types.Array(types.int64, 1, "C")),
+    cache=True,
+    nogil=True,
+)
+def _pair_contacts(geom1, geom2, a, b, out):  # pragma: no cover - numba
+    """Write the indices of the contacts between geoms a and b (either way round), in order, into out
+    (grown by the caller to the contact list's length); return how many."""
+    count = 0
+    for i in range(len(geom1)):
+        if (geom1[i] == a and geom2[i] == b) or (geom1[i] == b and geom2[i] == a):
+            out[count] = i
+            count += 1
+    return count
+
+
 @dataclass(frozen=True)
 class WorldObject:
     """One of the scene's extra objects as built in the physical world: its spec and its MuJoCo ids."""
@@ -160,6 +179,7 @@ class PhysicalWorld:
         self._drive_blend = 1.0 if lag_s == 0 else float(1.0 - np.exp(-timestep_s / lag_s))
         self._drive_setpoint = data.qpos[:ARM_JOINTS].copy()  # what the lagging drives hold now
         self._force6 = np.zeros(6)
+        self._pair_index = np.zeros(16, dtype=np.int64)  # _record_pen_marks's, grown to the contact list
         self._step_count = 0
         self._goal_time_s = 0.0
 
@@ -247,10 +267,16 @@ class PhysicalWorld:
     def _record_pen_marks(self, time_s: float) -> None:
         model, data = self.model, self.data
         pen, sheet = self._pen_geom, self._sheet_geom
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            g1, g2 = contact.geom1, contact.geom2
-            if (g1 == pen and g2 == sheet) or (g1 == sheet and g2 == pen):
-                mujoco.mj_contactForce(model, data, i, self._force6)
-                if self._force6[0] > self.variant.mark_force_threshold_n:
-                    self.ground_truth._record_mark(time_s, contact.pos, self._force6[0])
+        # The pen–sheet contacts in MuJoCo's order, found by one kernel pass over the contact list's geom
+        # columns (a Python pass over each contact's struct cost more than the rest of the step's work).
+        if len(self._pair_index) < data.ncon:
+            self._pair_index = np.zeros(2 * data.ncon, dtype=np.int64)
+        contacts = data.contact
+        count = _pair_contacts(contacts.geom1, contacts.geom2, pen, sheet, self._pair_index)
+        if not count:
+            return
+        positions = contacts.pos
+        for i in self._pair_index[:count].tolist():
+            mujoco.mj_contactForce(model, data, i, self._force6)
+            if self._force6[0] > self.variant.mark_force_threshold_n:
+                self.ground_truth._record_mark(time_s, positions[i], self._force6[0])

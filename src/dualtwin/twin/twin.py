@@ -81,6 +81,33 @@ def _add_contact(frame, force, sign, total, normal):  # pragma: no cover - numba
         normal[j] += sign * frame[j] * pressed
 
 
+_IDS = types.Array(types.int32, 1, "A", readonly=True)
+_ID_PAIRS = types.Array(types.int32, 2, "A", readonly=True)
+_ELLIPTIC = mujoco.mjtCone.mjCONE_ELLIPTIC
+
+
+@njit(types.void(_ID_PAIRS, _IDS, _IDS, MAT, VEC, types.int64, OUT, OUT, OUT), cache=True, nogil=True)
+def _add_pen_contacts(
+    geoms, efc_address, dim, frames, efc_force, tip, force, total, normal
+):  # pragma: no cover
+    """Every contact of geom `tip` (`geoms`: the contacts' geom pairs) into the sums, in the list's order,
+    for an elliptic cone: its force is mj_contactForce's (the contact's efc_force entries, zero beyond its
+    dim, all zero when it has none), written into `force` (6,), then added by _add_contact. MuJoCo's
+    normal points from geom1 to geom2 and the force acts on geom2 along it: the sign flips it when the
+    pen is geom1."""
+    for i in range(len(geoms)):
+        if geoms[i, 0] != tip and geoms[i, 1] != tip:
+            continue
+        sign = -1.0 if geoms[i, 0] == tip else 1.0
+        for k in range(6):
+            force[k] = 0.0
+        address = efc_address[i]
+        if address >= 0:
+            for k in range(dim[i]):
+                force[k] = efc_force[address + k]
+        _add_contact(frames[i], force, sign, total, normal)
+
+
 @njit(types.void(MAT, MAT, types.int64, types.float64, OUT), cache=True, nogil=True)
 def _rest_tip(site_xmat, site_xpos, site, spring_m, out):  # pragma: no cover - numba
     """out = the site's z axis · spring_m + its position (the numpy version's multiply, then add)."""
@@ -249,18 +276,26 @@ class DigitalTwin:
         """Sum the contacts on the pen tip from the last step: force on the pen and the mean normal."""
         total = np.zeros(3)
         normal = np.zeros(3)
-        data, tip, force = self.data, self._tip_geom, self._contact_force
+        data, tip = self.data, self._tip_geom
         if data.ncon:
-            # The pen's contacts in MuJoCo's order, found by one comparison of the contact list's columns
-            # (a tracing robot's world holds some ten contacts; a Python pass over each costs more).
             contacts = data.contact
-            geom1, frames = contacts.geom1, contacts.frame
-            for i in np.flatnonzero((geom1 == tip) | (contacts.geom2 == tip)).tolist():
-                # MuJoCo's normal points from geom1 to geom2: the pen is geom1, or else geom2.
-                sign = -1.0 if geom1[i] == tip else 1.0
-                mujoco.mj_contactForce(self.model, data, i, force)
-                # The contact force acts on geom2 along +normal: flip it when the pen is geom1.
-                _add_contact(frames[i], force, sign, total, normal)
+            if self.model.opt.cone == _ELLIPTIC:
+                # One kernel over the contact list's columns: mj_contactForce's copy of the elliptic cone's
+                # forces, then _add_contact, per pen contact in MuJoCo's order (a tracing robot's world
+                # holds some ten contacts, one or two of them the pen's).
+                _add_pen_contacts(
+                    contacts.geom, contacts.efc_address, contacts.dim, contacts.frame,
+                    data.efc_force, tip, self._contact_force, total, normal,
+                )  # fmt: skip
+            else:
+                # The pen's contacts in MuJoCo's order, found by one comparison of the columns.
+                geom1, frames, force = contacts.geom1, contacts.frame, self._contact_force
+                for i in np.flatnonzero((geom1 == tip) | (contacts.geom2 == tip)).tolist():
+                    # MuJoCo's normal points from geom1 to geom2: the pen is geom1, or else geom2.
+                    sign = -1.0 if geom1[i] == tip else 1.0
+                    mujoco.mj_contactForce(self.model, data, i, force)
+                    # The contact force acts on geom2 along +normal: flip it when the pen is geom1.
+                    _add_contact(frames[i], force, sign, total, normal)
         n = math.sqrt(dot(normal, normal))  # np.linalg.norm's sum, without its per-call overhead
         if n < 1e-12:
             return TipContact(total, np.zeros(3), bool(dot(total, total) > 0))
