@@ -1,11 +1,20 @@
-"""The spiral and scaling experiments on quick-sized runs: exact figures on the lock-step clock."""
+"""The spiral and scaling experiments on quick-sized runs: exact figures on the lock-step clock; then
+`dualtwin experiment all --quick`: every part runs, into one report.md and one results.json.
+
+`experiment all` comes last in this file: its spiral and scaling runs are those the tests before it ran
+(a run this process made is not run again, experiments/operator_run.py), so it runs only what they did
+not (the video at 1 ms, macro scaling, the bandwidth part).
+"""
 
 import json
+import re
 
 import pytest
+from typer.testing import CliRunner
 
+from dualtwin.cli import app
 from dualtwin.experiments.operator_model import draw_participants
-from dualtwin.experiments.operator_run import OperatorCondition, run_operator_condition
+from dualtwin.experiments.operator_run import OperatorCondition, run_jobs
 from dualtwin.experiments.scaling import ScalingOptions, run_scaling
 from dualtwin.experiments.spiral import SPIRAL_METRICS, SpiralOptions, quick_scene, run_spiral
 from dualtwin.twin.scene_config import SceneConfig
@@ -52,8 +61,9 @@ def test_the_spiral_result_writes_a_png_per_drawing_and_its_report_section(twin_
 def test_video_feedback_is_seen_through_the_link_and_takes_longer(twin_spiral):
     participant = draw_participants(1, 0)[0]
     scene = quick_scene(SceneConfig())
-    video = run_operator_condition(
-        participant, OperatorCondition(feedback="video", rtt_ms=100.0, scene=scene)
+    # Through run_jobs, as the experiments run it (one worker: here): `experiment all` below reuses the run.
+    (video,) = run_jobs(
+        [(participant, OperatorCondition(feedback="video", rtt_ms=100.0, scene=scene))], workers=1
     )
     twin = twin_spiral.runs[1]  # the same participant with the twin at 100 ms: the module's run of it
     assert twin.condition == OperatorCondition(feedback="twin", rtt_ms=100.0, scene=scene)
@@ -91,3 +101,60 @@ def test_micro_scaling_is_slower_than_normal_and_the_1khz_stream_costs_more(twin
     # Exact on the lock-step clock (participant 0 of seed 0, the quick spiral, the drawing's uplink).
     assert (micro["completion_s"], micro["bytes"], micro["bytes_send_on_delta"]) == (3.042, 100476, 3624)
     assert (normal["completion_s"], normal["bytes"], normal["bytes_send_on_delta"]) == (2.424, 80055, 3312)
+
+
+# --- `dualtwin experiment all --quick` ---------------------------------------------------------------
+
+SPIRAL_KEYS = {
+    "deviation_rms_mm",
+    "deviation_max_mm",
+    "strays",
+    "overshoots",
+    "completion_s",
+    "uplink_bytes",
+    "downlink_bytes",
+}
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("all")
+    result = CliRunner().invoke(
+        app, ["experiment", "all", "--quick", "--participants", "1", "--workers", "1", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+@pytest.mark.slow
+def test_results_json_holds_every_part_under_the_keys_scripts_read(report_dir):
+    out, _ = report_dir
+    results = json.loads((out / "results.json").read_text())
+    for feedback in ("video", "twin"):
+        for rtt in (1, 100):
+            condition = results["spiral"][f"{feedback}_{rtt}ms"]
+            assert condition.keys() >= SPIRAL_KEYS
+    for mode in ("micro", "normal", "macro"):
+        assert {"completion_s", "bytes", "deviation_rms_mm"} <= results["scaling"][mode].keys()
+    bandwidth = results["bandwidth"]
+    assert bandwidth["ratio"] == pytest.approx(
+        bandwidth["video_bytes"] / bandwidth["coordinate_bytes"], rel=1e-3
+    )
+    run = results["run"]
+    assert run["options"]["quick"] is True and run["options"]["participants"] == 1
+    assert set(run["wall_s"]) == {"spiral", "scaling", "bandwidth"}
+    # One worker: the parts ran in turn, so the run's own wall time holds theirs (with a pool they overlap).
+    assert run["total_wall_s"] >= sum(run["wall_s"].values()) - 0.3
+
+
+@pytest.mark.slow
+def test_report_md_has_each_section_once_and_every_figure_it_names_exists(report_dir):
+    out, output = report_dir
+    text = (out / "report.md").read_text()
+    for heading in ("## Spiral task", "## Motion scaling", "## Bandwidth"):
+        assert text.count(heading + "\n") == 1, heading
+    figures = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
+    assert len(figures) >= 3
+    for name in figures:
+        assert (out / name).is_file(), name
+    assert "wrote" in output and "report.md" in output
