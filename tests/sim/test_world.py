@@ -329,3 +329,17 @@ def test_the_pen_sheet_contacts_are_found_in_order_either_way_round():
     assert out[:count].tolist() == [1, 2, 5]
     assert _pair_contacts(geom1, geom2, 3, 9, out) == 0
     assert _pair_contacts(geom1[:0], geom2[:0], 7, 9, out) == 0
+
+
+def test_the_encoders_read_numpys_rint_of_the_counts_to_the_bit():
+    world = PhysicalWorld()
+    resolution = world.variant.encoder_resolution_rad
+    rng = np.random.default_rng(0)
+    qpos = world.data.qpos.copy()
+    for k in range(300):
+        q = rng.uniform(-6.0, 6.0, 6)
+        if k % 2:  # half-way between two counts, where rounding ties go to the even count
+            q = (np.floor(q / resolution) + 0.5) * resolution
+        qpos[:6] = q
+        world.follow_state(qpos, 0.0)
+        assert np.array_equal(world.encoder_positions_rad(), np.rint(q / resolution) * resolution)

@@ -63,6 +63,13 @@ def _follow_through_lag(drive, setpoint, blend, ctrl):  # pragma: no cover - num
         ctrl[j] = value
 
 
+@njit(types.void(VEC, types.float64, OUT), cache=True, nogil=True)
+def _encoder_counts(q, resolution, out):  # pragma: no cover - numba
+    """out = np.rint(q / resolution) · resolution, element by element (numpy's operations in its order)."""
+    for j in range(len(q)):
+        out[j] = np.rint(q[j] / resolution) * resolution
+
+
 _IDS = types.Array(types.int32, 1, "A", readonly=True)
 
 
@@ -153,6 +160,7 @@ class PhysicalWorld:
         if [model.joint(i).qposadr[0] for i in range(ARM_JOINTS)] != list(range(ARM_JOINTS)):
             raise AssertionError("the arm joints must come first in qpos and qvel")
         self._jaw_qpos_adr = model.joint("left_finger_closure").qposadr[0]
+        self._arm_qpos = data.qpos[:ARM_JOINTS]  # a view: MjData's arrays keep their memory
         self._pen_geom = model.geom("pen_tip_geom").id
         self._sheet_geom = model.geom("sheet").id
         self.objects: tuple[WorldObject, ...] = tuple(
@@ -196,10 +204,13 @@ class PhysicalWorld:
 
     def encoder_positions_rad(self) -> np.ndarray:
         """Return the arm's joint angles (6,) as its encoders read them: rounded to their resolution."""
-        q = self.data.qpos[:ARM_JOINTS]
         resolution = self.variant.encoder_resolution_rad
-        # np.rint is np.round's own operation at zero decimals, without its Python-level dispatch.
-        return np.rint(q / resolution) * resolution if resolution > 0 else q.copy()
+        if resolution > 0:
+            # np.rint is np.round's own operation at zero decimals; a kernel, without numpy's per-call cost.
+            counts = np.empty(ARM_JOINTS)
+            _encoder_counts(self._arm_qpos, resolution, counts)
+            return counts
+        return self._arm_qpos.copy()
 
     def joint_velocities_rad_s(self) -> np.ndarray:
         """Return the arm's joint velocities (6,)."""
