@@ -83,18 +83,36 @@ def _add_contact(frame, force, sign, total, normal):  # pragma: no cover - numba
 
 _IDS = types.Array(types.int32, 1, "A", readonly=True)
 _ID_PAIRS = types.Array(types.int32, 2, "A", readonly=True)
-_ELLIPTIC = mujoco.mjtCone.mjCONE_ELLIPTIC
+_ELLIPTIC = int(mujoco.mjtCone.mjCONE_ELLIPTIC)  # an int: comparing MuJoCo's enum costs a microsecond
 
 
-@njit(types.void(_ID_PAIRS, _IDS, _IDS, MAT, VEC, types.int64, OUT, OUT, OUT), cache=True, nogil=True)
-def _add_pen_contacts(
-    geoms, efc_address, dim, frames, efc_force, tip, force, total, normal
-):  # pragma: no cover
-    """Every contact of geom `tip` (`geoms`: the contacts' geom pairs) into the sums, in the list's order,
-    for an elliptic cone: its force is mj_contactForce's (the contact's efc_force entries, zero beyond its
-    dim, all zero when it has none), written into `force` (6,), then added by _add_contact. MuJoCo's
-    normal points from geom1 to geom2 and the force acts on geom2 along it: the sign flips it when the
-    pen is geom1."""
+_NO_VELOCITY = np.zeros(N_ARM_JOINTS)  # sync_joints without velocities: the twin at rest
+_NO_VELOCITY.flags.writeable = False
+
+
+@njit(types.void(VEC, VEC, OUT, OUT, OUT), cache=True, nogil=True)
+def _mirror(q, qd, qpos, ctrl, qvel):  # pragma: no cover - numba
+    """qpos = ctrl = q, qvel = qd: sync_joints's three assignments of the arm's rows, in one call."""
+    for j in range(len(q)):
+        qpos[j] = q[j]
+        ctrl[j] = q[j]
+        qvel[j] = qd[j]
+
+
+_FREE, _PRESSED, _TOUCHED = 0, 1, 2  # _pen_contacts's answers
+
+
+@njit(types.int64(_ID_PAIRS, _IDS, _IDS, MAT, VEC, types.int64, OUT, OUT, OUT), cache=True, nogil=True)
+def _pen_contacts(geoms, efc_address, dim, frames, efc_force, tip, force, total, normal):  # pragma: no cover
+    """Sum every contact of geom `tip` (`geoms`: the contacts' geom pairs) into total and normal, in the
+    list's order, for an elliptic cone; then normalise normal in place. Returns _TOUCHED (a normal, now a
+    unit vector), _PRESSED (no normal, but a force) or _FREE.
+
+    A contact's force is mj_contactForce's (its efc_force entries, zero beyond its dim, all zero when it
+    has none), written into `force` (6,), then added by _add_contact: MuJoCo's normal points from geom1 to
+    geom2 and the force acts on geom2 along it, so the sign flips it when the pen is geom1. The norm is
+    tool_tip_contact's: sqrt(dot(normal, normal)), a direction from 1e-12 on.
+    """
     for i in range(len(geoms)):
         if geoms[i, 0] != tip and geoms[i, 1] != tip:
             continue
@@ -106,6 +124,12 @@ def _add_pen_contacts(
             for k in range(dim[i]):
                 force[k] = efc_force[address + k]
         _add_contact(frames[i], force, sign, total, normal)
+    n = math.sqrt(dot(normal, normal))
+    if n < 1e-12:
+        return _PRESSED if dot(total, total) > 0 else _FREE
+    for k in range(3):
+        normal[k] = normal[k] / n
+    return _TOUCHED
 
 
 @njit(types.void(MAT, MAT, types.int64, types.float64, OUT), cache=True, nogil=True)
@@ -139,6 +163,13 @@ class DigitalTwin:
         self._jnt_range = m.jnt_range[[m.joint(n).id for n in JOINT_NAMES]].copy()
         jaws = [m.jnt_qposadr[m.joint(f"{side}_finger_closure").id] for side in ("left", "right")]
         self._jaw_qpos = _as_slice(jaws)
+        # Views of the arm's rows of qpos, ctrl and qvel (MjData's arrays keep their memory), for sync_joints;
+        # None where the arm's coordinates are not consecutive.
+        self._arm_views = (
+            (self.data.qpos[self._arm_qpos], self.data.ctrl[:N_ARM_JOINTS], self.data.qvel[self._arm_dof])
+            if isinstance(self._arm_qpos, slice) and isinstance(self._arm_dof, slice)
+            else None
+        )
         self._jaw_max = m.jnt_range[m.joint("left_finger_closure").id, 1]
         arm_actuators = [m.actuator(f"{n}_servo").id for n in JOINT_NAMES]
         # Position servo: gain kp, bias [0, −kp, −kv].
@@ -150,6 +181,7 @@ class DigitalTwin:
         self._pen_body = m.body("pen").id
         self._pen_spring_qpos = m.jnt_qposadr[m.joint("pen_spring").id]
         self._contact_force = np.zeros(6)
+        self._opt = m.opt  # the model's options (a view): tool_tip_contact reads the cone from it
         self.objects = ObjectSlots(m, self.data)
         self.tools = ToolSlots(m, self.data)
         """The known tools placed in this twin (catalogue kinds, twin/tools.py), e.g. from ObjectUpdates."""
@@ -240,9 +272,13 @@ class DigitalTwin:
         """Mirror a measured robot: set joints (and velocities, jaws) directly and recompute the world."""
         q = _check_joints(q_rad, "synced joints")
         data = self.data
-        data.qpos[self._arm_qpos] = q
-        data.ctrl[:N_ARM_JOINTS] = q
-        data.qvel[self._arm_dof] = 0.0 if qd_rad_s is None else _check_joints(qd_rad_s, "synced velocities")
+        qd = _NO_VELOCITY if qd_rad_s is None else _check_joints(qd_rad_s, "synced velocities")
+        if self._arm_views is not None:  # the tick's case: one kernel writes the three rows
+            _mirror(q, qd, *self._arm_views)
+        else:
+            data.qpos[self._arm_qpos] = q
+            data.ctrl[:N_ARM_JOINTS] = q
+            data.qvel[self._arm_dof] = qd
         if gripper is not None:
             self.command_gripper(gripper)
             jaw = min(gripper / self._gripper_gear, self._jaw_max)
@@ -275,27 +311,28 @@ class DigitalTwin:
     def tool_tip_contact(self) -> TipContact:
         """Sum the contacts on the pen tip from the last step: force on the pen and the mean normal."""
         total = np.zeros(3)
+        data = self.data
+        if not data.ncon:
+            return TipContact(total, np.zeros(3), False)
         normal = np.zeros(3)
-        data, tip = self.data, self._tip_geom
-        if data.ncon:
-            contacts = data.contact
-            if self.model.opt.cone == _ELLIPTIC:
-                # One kernel over the contact list's columns: mj_contactForce's copy of the elliptic cone's
-                # forces, then _add_contact, per pen contact in MuJoCo's order (a tracing robot's world
-                # holds some ten contacts, one or two of them the pen's).
-                _add_pen_contacts(
-                    contacts.geom, contacts.efc_address, contacts.dim, contacts.frame,
-                    data.efc_force, tip, self._contact_force, total, normal,
-                )  # fmt: skip
-            else:
-                # The pen's contacts in MuJoCo's order, found by one comparison of the columns.
-                geom1, frames, force = contacts.geom1, contacts.frame, self._contact_force
-                for i in np.flatnonzero((geom1 == tip) | (contacts.geom2 == tip)).tolist():
-                    # MuJoCo's normal points from geom1 to geom2: the pen is geom1, or else geom2.
-                    sign = -1.0 if geom1[i] == tip else 1.0
-                    mujoco.mj_contactForce(self.model, data, i, force)
-                    # The contact force acts on geom2 along +normal: flip it when the pen is geom1.
-                    _add_contact(frames[i], force, sign, total, normal)
+        contacts, tip = data.contact, self._tip_geom
+        if self._opt.cone == _ELLIPTIC:
+            # One kernel over the contact list's columns: mj_contactForce's copy of the elliptic cone's
+            # forces, then _add_contact, per pen contact in MuJoCo's order (a tracing robot's world holds
+            # some ten contacts, one or two of them the pen's); then the normal's norm and direction.
+            touched = _pen_contacts(
+                contacts.geom, contacts.efc_address, contacts.dim, contacts.frame, data.efc_force, tip,
+                self._contact_force, total, normal,
+            )  # fmt: skip
+            return TipContact(total, normal if touched == _TOUCHED else np.zeros(3), touched != _FREE)
+        # The pen's contacts in MuJoCo's order, found by one comparison of the columns.
+        geom1, frames, force = contacts.geom1, contacts.frame, self._contact_force
+        for i in np.flatnonzero((geom1 == tip) | (contacts.geom2 == tip)).tolist():
+            # MuJoCo's normal points from geom1 to geom2: the pen is geom1, or else geom2.
+            sign = -1.0 if geom1[i] == tip else 1.0
+            mujoco.mj_contactForce(self.model, data, i, force)
+            # The contact force acts on geom2 along +normal: flip it when the pen is geom1.
+            _add_contact(frames[i], force, sign, total, normal)
         n = math.sqrt(dot(normal, normal))  # np.linalg.norm's sum, without its per-call overhead
         if n < 1e-12:
             return TipContact(total, np.zeros(3), bool(dot(total, total) > 0))
