@@ -1,9 +1,12 @@
 """DigitalTwin: commands, sensing at the pen tip, objects while running, sync, rendering."""
 
+import math
+
 import mujoco
 import numpy as np
 import pytest
 
+from dualtwin.errors import ConfigError
 from dualtwin.twin import twin as twin_module
 from dualtwin.twin.gripper import PEN_STIFFNESS_N_PER_M
 from dualtwin.twin.scene import SHEET_THICKNESS_M
@@ -220,3 +223,22 @@ def test_depth_with_a_full_size_segmentation_comes_from_its_pass_and_equals_the_
     assert one_pass.rgb is None
     np.testing.assert_array_equal(one_pass.segmentation, both.segmentation)
     np.testing.assert_allclose(one_pass.depth, both.depth, atol=1e-6)
+
+
+def test_joint_commands_set_the_same_servo_setpoints_from_arrays_and_lists_and_bad_ones_are_refused(twin):
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q, qd = twin.joint_positions() + rng.normal(0.0, 0.5, 6), rng.normal(0.0, 1.0, 6)
+        for velocity in (None, qd):
+            twin.command_joints(q, velocity)  # float arrays: the kernel's checks
+            from_arrays = twin.data.ctrl.copy()
+            twin.data.ctrl[:] = 0.0
+            twin.command_joints(q.tolist(), None if velocity is None else velocity.tolist())  # numpy's
+            assert np.array_equal(twin.data.ctrl, from_arrays)
+    before = twin.data.ctrl.copy()
+    for bad in (np.array([0.0, math.nan, 0, 0, 0, 0]), np.zeros(5), np.zeros(7)):
+        with pytest.raises(ConfigError, match="joint targets"):
+            twin.command_joints(bad)
+    with pytest.raises(ConfigError, match="joint velocity targets"):
+        twin.command_joints(np.zeros(6), np.array([0.0, 0, math.inf, 0, 0, 0]))
+    assert np.array_equal(twin.data.ctrl, before)  # nothing set by a refused command

@@ -70,6 +70,18 @@ def _servo_setpoints(q, jnt_range, kv_over_kp, qd, with_velocity, ctrl):  # prag
         ctrl[j] = value
 
 
+@njit(types.boolean(VEC, VEC, types.boolean, MAT, VEC, OUT), cache=True, nogil=True)
+def _checked_setpoints(q, qd, with_velocity, jnt_range, kv_over_kp, ctrl):  # pragma: no cover - numba
+    """_servo_setpoints for 6 finite joints (and velocities) and return True; else False, writing nothing
+    (command_joints then checks them and says what is wrong)."""
+    if len(q) != N_ARM_JOINTS or len(qd) != N_ARM_JOINTS or not all_finite(q):
+        return False
+    if with_velocity and not all_finite(qd):
+        return False
+    _servo_setpoints(q, jnt_range, kv_over_kp, qd, with_velocity, ctrl)
+    return True
+
+
 @njit(types.void(VEC, VEC, types.float64, OUT, OUT), cache=True, nogil=True)
 def _add_contact(frame, force, sign, total, normal):  # pragma: no cover - numba
     """One pen contact into the sums: total += sign·(Fᵀ f), normal += sign·F₀·max(f₀, 0), F the (3×3, rows:
@@ -182,6 +194,7 @@ class DigitalTwin:
         self._pen_spring_qpos = m.jnt_qposadr[m.joint("pen_spring").id]
         self._contact_force = np.zeros(6)
         self._opt = m.opt  # the model's options (a view): tool_tip_contact reads the cone from it
+        self._ctrl = self.data.ctrl  # a view (MjData's arrays keep their memory), for command_joints
         self.objects = ObjectSlots(m, self.data)
         self.tools = ToolSlots(m, self.data)
         """The known tools placed in this twin (catalogue kinds, twin/tools.py), e.g. from ObjectUpdates."""
@@ -241,6 +254,15 @@ class DigitalTwin:
         kv/kp (≈ 25 ms on the shoulder). With it, the setpoint is offset by kv/kp·q̇_target so the damping
         acts on the velocity error and the twin follows at once.
         """
+        with_velocity = qd_target_rad_s is not None
+        try:  # the tick's case, checked and set in one kernel: finite float 6-vectors (else False)
+            if _checked_setpoints(
+                q_target_rad, qd_target_rad_s if with_velocity else q_target_rad, with_velocity,
+                self._jnt_range, self._kv_over_kp, self._ctrl,
+            ):  # fmt: skip
+                return
+        except TypeError:  # not float 1-D arrays (lists, other dtypes, other shapes): checked below
+            pass
         q = _check_joints(q_target_rad, "joint targets")
         if qd_target_rad_s is None:
             _servo_setpoints(q, self._jnt_range, self._kv_over_kp, q, False, self.data.ctrl)
