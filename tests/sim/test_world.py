@@ -14,6 +14,7 @@ from dualtwin.errors import ConfigError
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.runtime.clock import SimulatedClock
 from dualtwin.sim import UR3_ENCODER_RESOLUTION_RAD, PhysicalVariant, PhysicalWorld, nominal_base_pose
+from dualtwin.sim.world import _pair_contacts
 from dualtwin.spatial import Pose, matrix_to_quat, quat_from_euler_xyz, quat_multiply, rotation_angle_between
 from dualtwin.twin.scene import build_scene
 from dualtwin.twin.scene_config import SceneConfig
@@ -318,3 +319,27 @@ def test_an_invalid_variant_or_advance_is_refused():
             dataclasses.replace(PhysicalVariant(), **{field: value})
     with pytest.raises(ConfigError, match="positive duration"):
         PhysicalWorld().advance(0.0)
+
+
+def test_the_pen_sheet_contacts_are_found_in_order_either_way_round():
+    geom1 = np.array([4, 7, 9, 7, 2, 9], dtype=np.int32)
+    geom2 = np.array([7, 9, 7, 4, 9, 7], dtype=np.int32)
+    out = np.zeros(len(geom1), dtype=np.int64)
+    count = _pair_contacts(geom1, geom2, 7, 9, out)
+    assert out[:count].tolist() == [1, 2, 5]
+    assert _pair_contacts(geom1, geom2, 3, 9, out) == 0
+    assert _pair_contacts(geom1[:0], geom2[:0], 7, 9, out) == 0
+
+
+def test_the_encoders_read_numpys_rint_of_the_counts_to_the_bit():
+    world = PhysicalWorld()
+    resolution = world.variant.encoder_resolution_rad
+    rng = np.random.default_rng(0)
+    qpos = world.data.qpos.copy()
+    for k in range(300):
+        q = rng.uniform(-6.0, 6.0, 6)
+        if k % 2:  # half-way between two counts, where rounding ties go to the even count
+            q = (np.floor(q / resolution) + 0.5) * resolution
+        qpos[:6] = q
+        world.follow_state(qpos, 0.0)
+        assert np.array_equal(world.encoder_positions_rad(), np.rint(q / resolution) * resolution)

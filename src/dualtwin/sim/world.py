@@ -63,6 +63,32 @@ def _follow_through_lag(drive, setpoint, blend, ctrl):  # pragma: no cover - num
         ctrl[j] = value
 
 
+@njit(types.void(VEC, types.float64, OUT), cache=True, nogil=True)
+def _encoder_counts(q, resolution, out):  # pragma: no cover - numba
+    """out = np.rint(q / resolution) · resolution, element by element (numpy's operations in its order)."""
+    for j in range(len(q)):
+        out[j] = np.rint(q[j] / resolution) * resolution
+
+
+_IDS = types.Array(types.int32, 1, "A", readonly=True)
+
+
+@njit(
+    types.int64(_IDS, _IDS, types.int64, types.int64, types.Array(types.int64, 1, "C")),
+    cache=True,
+    nogil=True,
+)
+def _pair_contacts(geom1, geom2, a, b, out):  # pragma: no cover - numba
+    """Write the indices of the contacts between geoms a and b (either way round), in order, into out
+    (grown by the caller to the contact list's length); return how many."""
+    count = 0
+    for i in range(len(geom1)):
+        if (geom1[i] == a and geom2[i] == b) or (geom1[i] == b and geom2[i] == a):
+            out[count] = i
+            count += 1
+    return count
+
+
 @dataclass(frozen=True)
 class WorldObject:
     """One of the scene's extra objects as built in the physical world: its spec and its MuJoCo ids."""
@@ -134,6 +160,7 @@ class PhysicalWorld:
         if [model.joint(i).qposadr[0] for i in range(ARM_JOINTS)] != list(range(ARM_JOINTS)):
             raise AssertionError("the arm joints must come first in qpos and qvel")
         self._jaw_qpos_adr = model.joint("left_finger_closure").qposadr[0]
+        self._arm_qpos = data.qpos[:ARM_JOINTS]  # a view: MjData's arrays keep their memory
         self._pen_geom = model.geom("pen_tip_geom").id
         self._sheet_geom = model.geom("sheet").id
         self.objects: tuple[WorldObject, ...] = tuple(
@@ -160,6 +187,7 @@ class PhysicalWorld:
         self._drive_blend = 1.0 if lag_s == 0 else float(1.0 - np.exp(-timestep_s / lag_s))
         self._drive_setpoint = data.qpos[:ARM_JOINTS].copy()  # what the lagging drives hold now
         self._force6 = np.zeros(6)
+        self._pair_index = np.zeros(16, dtype=np.int64)  # _record_pen_marks's, grown to the contact list
         self._step_count = 0
         self._goal_time_s = 0.0
 
@@ -176,10 +204,13 @@ class PhysicalWorld:
 
     def encoder_positions_rad(self) -> np.ndarray:
         """Return the arm's joint angles (6,) as its encoders read them: rounded to their resolution."""
-        q = self.data.qpos[:ARM_JOINTS]
         resolution = self.variant.encoder_resolution_rad
-        # np.rint is np.round's own operation at zero decimals, without its Python-level dispatch.
-        return np.rint(q / resolution) * resolution if resolution > 0 else q.copy()
+        if resolution > 0:
+            # np.rint is np.round's own operation at zero decimals; a kernel, without numpy's per-call cost.
+            counts = np.empty(ARM_JOINTS)
+            _encoder_counts(self._arm_qpos, resolution, counts)
+            return counts
+        return self._arm_qpos.copy()
 
     def joint_velocities_rad_s(self) -> np.ndarray:
         """Return the arm's joint velocities (6,)."""
@@ -247,10 +278,16 @@ class PhysicalWorld:
     def _record_pen_marks(self, time_s: float) -> None:
         model, data = self.model, self.data
         pen, sheet = self._pen_geom, self._sheet_geom
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            g1, g2 = contact.geom1, contact.geom2
-            if (g1 == pen and g2 == sheet) or (g1 == sheet and g2 == pen):
-                mujoco.mj_contactForce(model, data, i, self._force6)
-                if self._force6[0] > self.variant.mark_force_threshold_n:
-                    self.ground_truth._record_mark(time_s, contact.pos, self._force6[0])
+        # The pen–sheet contacts in MuJoCo's order, found by one kernel pass over the contact list's geom
+        # columns (a Python pass over each contact's struct cost more than the rest of the step's work).
+        if len(self._pair_index) < data.ncon:
+            self._pair_index = np.zeros(2 * data.ncon, dtype=np.int64)
+        contacts = data.contact
+        count = _pair_contacts(contacts.geom1, contacts.geom2, pen, sheet, self._pair_index)
+        if not count:
+            return
+        positions = contacts.pos
+        for i in self._pair_index[:count].tolist():
+            mujoco.mj_contactForce(model, data, i, self._force6)
+            if self._force6[0] > self.variant.mark_force_threshold_n:
+                self.ground_truth._record_mark(time_s, positions[i], self._force6[0])
