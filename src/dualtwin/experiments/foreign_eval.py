@@ -33,7 +33,6 @@ the physical world's), so this evaluates the foreign-object pipeline alone.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,11 +43,13 @@ from dualtwin.errors import ConfigError
 from dualtwin.experiments.foreign_surface import SurfaceTally, geom_surface_distance_m, score_fused_frame
 from dualtwin.link.chunks import split_point_cloud
 from dualtwin.link.messages import encode
+from dualtwin.perception.camera_workers import CameraWorkers
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.fusion import CloudFusion, FusionConfig
 from dualtwin.perception.obstacle_memory import ObstacleMemory
 from dualtwin.perception.twin_view import (
     detect_in_view,
+    match_frame_intrinsics,
     place_known_objects,
     render_twin_view,
 )
@@ -70,7 +71,7 @@ class ForeignEvalConfig:
     robot_motion_rad: float = 0.15  # amplitude of the joint sweep the robot makes during the frames
     servo_s_per_frame: float = 1 / 30  # the robot moves this long between frames (a 30 fps camera)
     cameras: tuple[str, ...] | None = None  # scene D415s to use; None: all of them
-    parallel: bool = True  # with several cameras, their detectors in threads side by side
+    parallel: bool = True  # with several cameras, each one's render and detector in a thread of its own
 
     def __post_init__(self) -> None:
         if not 1 <= self.frames <= 100_000:
@@ -120,7 +121,7 @@ def run_foreign_eval(
     detector_config = detector_config or DiscrepancyConfig()
     detectors = {name: DiscrepancyDetector(detector_config) for name in names}
     fusion = CloudFusion(fusion_config)
-    executor = ThreadPoolExecutor(len(names), "foreign-eval") if config.parallel and len(names) > 1 else None
+    workers = CameraWorkers(dt2, names, "foreign-eval") if config.parallel and len(names) > 1 else None
     foreign_geoms = {obj.geom_id: k for k, obj in enumerate(world.objects) if not obj.known}
     home = robot.read_joints().position_rad.copy()
     ious: dict[int, list[float]] = {k: [] for k in foreign_geoms.values()}
@@ -134,9 +135,9 @@ def run_foreign_eval(
     hidden_frames = hidden_kept_frames = 0
     object_centroid_errors: dict[int, list[float]] = {k: [] for k in foreign_geoms.values()}
 
-    def camera_share(name, frame):
+    def camera_share(name, frame, renderers=None):
         started = time.perf_counter()
-        view = render_twin_view(detectors[name], frame, dt2, name)
+        view = render_twin_view(detectors[name], frame, dt2, name, renderers)
         found = detect_in_view(detectors[name], frame, view, ignore)
         return found, time.perf_counter() - started
 
@@ -150,19 +151,14 @@ def run_foreign_eval(
         t0, cpu0 = time.perf_counter(), time.process_time()
         joints = robot.read_joints()
         dt2.sync_joints(joints.position_rad, gripper=joints.gripper)
-        if executor is None:
+        if workers is None:
             shares = {name: camera_share(name, frame) for name, frame in frames.items()}
         else:
-            # DT2's renders share one GL context at a size: render first, then detect side by side.
-            views = {name: render_twin_view(detectors[name], f, dt2, name) for name, f in frames.items()}
-            rendered = time.perf_counter()
-            futures = {
-                name: executor.submit(_timed_detect, detectors[name], frame, views[name], ignore)
-                for name, frame in frames.items()
-            }
+            # Each camera's render and detector in its own thread, with DT2's renderers of its own.
+            for name, frame in frames.items():
+                match_frame_intrinsics(dt2, name, frame.intrinsics)
+            futures = {name: workers.submit(name, camera_share, name, f) for name, f in frames.items()}
             shares = {name: f.result() for name, f in futures.items()}
-            render_share = (rendered - t0) / len(names)
-            shares = {name: (found, s + render_share) for name, (found, s) in shares.items()}
         per_camera = {name: found for name, (found, _) in shares.items()}
         fused = fusion.fuse(per_camera) if len(names) > 1 else None
         pipeline_s.append(time.perf_counter() - t0)
@@ -239,8 +235,8 @@ def run_foreign_eval(
                 + (f", {len(fused)} fused" if fused is not None else "")
                 + f", {1000 * pipeline_s[-1]:.1f} ms"
             )
-    if executor is not None:
-        executor.shutdown()
+    if workers is not None:
+        workers.close()
     for camera in cameras.values():
         camera.close()
     robot.close()
@@ -293,12 +289,6 @@ def run_foreign_eval(
         if hidden_frames
         else float("nan"),
     }
-
-
-def _timed_detect(detector, frame, view, ignore) -> tuple[list, float]:
-    started = time.perf_counter()
-    found = detect_in_view(detector, frame, view, ignore)
-    return found, time.perf_counter() - started
 
 
 def _cloud_bytes(points_m: np.ndarray) -> int:

@@ -14,11 +14,16 @@ One place for what the evaluation (`experiments/foreign_eval.py`) and the live p
   device), its pose being the scene's calibrated pose of that camera, which the frame carries too;
 - known objects (`known = true` in a scene file) are placed in the twin as the known-object detector
   would report them, and masked out with the robot: catalogued tools (`kind = ...`) through the twin's
-  tool slots (`twin.tools`), other known objects as primitive objects.
+  tool slots (`twin.tools`), other known objects as primitive objects;
+- with several cameras, each camera's render can run in a thread of its own beside the others'
+  (`TwinViewRenderers`: its own GL contexts and its own copy of DT2's state). MuJoCo's renderer releases
+  the GIL while it draws and reads back, so two cameras' renders and detectors overlap on two cores; the
+  images are those of DT2's own renderers, bit for bit (tested).
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -26,9 +31,16 @@ import mujoco
 import numpy as np
 
 from dualtwin.camera.source import RgbdFrame
+from dualtwin.errors import DeviceError
 from dualtwin.perception.foreign import DiscrepancyDetector, ForeignObject
 from dualtwin.spatial import quat_from_euler_xyz
-from dualtwin.twin.render import camera_intrinsics, set_camera_intrinsics
+from dualtwin.twin.render import (
+    CameraIntrinsics,
+    RenderedFrame,
+    SceneRenderer,
+    camera_intrinsics,
+    set_camera_intrinsics,
+)
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
 
@@ -62,49 +74,121 @@ def place_known_objects(twin: DigitalTwin, scene: SceneConfig) -> np.ndarray:
     return masked_geom_ids(twin)
 
 
+class TwinViewRenderers:
+    """DT2's renders of its cameras from renderers of their own: GL contexts of their own and a copy of
+    DT2's state (`data`, taken by `sync`), so that one camera's render runs in a thread beside another's.
+
+    A GL context is current in one thread at a time: use an instance from one thread only, the one that
+    first renders with it (its contexts are made there), and `close` it from that thread. DT2's model is
+    shared (read only while rendering); `sync` copies DT2's state, so DT2 may be synced for the next frame
+    only after the renders of this one. Its renders are those of `DigitalTwin.render`, bit for bit.
+    """
+
+    def __init__(self, twin: DigitalTwin):
+        self.twin = twin
+        self.model = twin.model
+        self.data = mujoco.MjData(twin.model)
+        self.synced = False
+        self._renderers: dict[tuple[int, int], SceneRenderer] = {}
+        self._thread: int | None = None
+
+    def sync(self) -> None:
+        """Copy DT2's state as it is now (its joints synced) for the next renders."""
+        mujoco.mj_copyData(self.data, self.model, self.twin.data)
+        self.synced = True
+
+    def _renderer(self, width: int, height: int) -> SceneRenderer:
+        thread = threading.get_ident()
+        if self._thread is None:
+            self._thread = thread
+        elif thread != self._thread:
+            raise DeviceError(
+                "TwinViewRenderers used from a second thread: its GL contexts are current in the first"
+            )
+        if not self.synced:
+            raise DeviceError("TwinViewRenderers.sync() DT2's state before rendering with them")
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = SceneRenderer(self.model, width, height)
+        return self._renderers[key]
+
+    def render(self, camera: str, *, width: int, height: int, segmentation: bool = False) -> RenderedFrame:
+        """RGB and depth (and the segmentation) of `camera` at width×height, as `DigitalTwin.render`."""
+        return self._renderer(width, height).render(
+            self.data, camera, segmentation=segmentation, option=self.twin.render_option
+        )
+
+    def render_segmentation_window(
+        self, camera: str, window_px: tuple[int, int, int, int], width: int, height: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A window's segmentation and depth, as `DigitalTwin.render_segmentation_window`."""
+        return self._renderer(width, height).render_segmentation_window(
+            self.data, camera, window_px, option=self.twin.render_option
+        )
+
+    def close(self) -> None:
+        """Free the GL contexts (from the thread that rendered with them)."""
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+
+def match_frame_intrinsics(twin: DigitalTwin, camera: str, k: CameraIntrinsics) -> None:
+    """Give the twin's `camera` the frame's pinhole intrinsics `k` when they differ from its own."""
+    own = camera_intrinsics(twin.model, camera, k.width, k.height)
+    # MuJoCo keeps them in float32: equal to well under a thousandth of a pixel is the same pinhole.
+    if not np.allclose((own.fx, own.fy, own.cx, own.cy), (k.fx, k.fy, k.cx, k.cy), rtol=0.0, atol=1e-3):
+        set_camera_intrinsics(twin.model, camera, k)
+
+
 def render_twin_view(
-    detector: DiscrepancyDetector, frame: RgbdFrame, twin: DigitalTwin, camera: str = "d415"
+    detector: DiscrepancyDetector,
+    frame: RgbdFrame,
+    twin: DigitalTwin,
+    camera: str = "d415",
+    renderers: TwinViewRenderers | None = None,
 ):
     """Render the twin's `camera` as it is now (sync it first) for the detector: a `TwinView`.
 
     The twin's camera takes the frame's intrinsics first when they differ from its own (a RealSense
     reports its unit's own; a simulated D415's are the twin's already), so both images share one pinhole.
+    With `renderers` (synced to the twin), the render is theirs (a thread of their own; the same images),
+    else the twin's own; call `match_frame_intrinsics` before renders run side by side.
     """
     k = frame.intrinsics
-    own = camera_intrinsics(twin.model, camera, k.width, k.height)
-    # MuJoCo keeps them in float32: equal to well under a thousandth of a pixel is the same pinhole.
-    if not np.allclose((own.fx, own.fy, own.cx, own.cy), (k.fx, k.fy, k.cx, k.cy), rtol=0.0, atol=1e-3):
-        set_camera_intrinsics(twin.model, camera, k)
+    match_frame_intrinsics(twin, camera, k)
+    source = renderers if renderers is not None else twin
     factor = detector.config.ssim_downsample_factor
     if k.width % factor or k.height % factor:
         factor = 1  # an odd size: render at full size, the detector downsamples itself
     if factor == 1:
-        full = twin.render(camera, width=k.width, height=k.height, segmentation=True)
+        full = source.render(camera, width=k.width, height=k.height, segmentation=True)
         return TwinView(full.rgb, full.depth, full.segmentation, None)
-    small = twin.render(camera, width=k.width // factor, height=k.height // factor)
-    window = own_geoms_window(twin, camera, k.width, k.height)
+    small = source.render(camera, width=k.width // factor, height=k.height // factor)
+    window = own_geoms_window(twin, camera, k.width, k.height, data=source.data)
     segmentation = np.full((k.height, k.width), -1, np.int32)
     small_depth = np.where(small.depth > 0, small.depth, np.float32(detector.config.max_depth_m))
     depth = cv2.resize(small_depth, (k.width, k.height), interpolation=cv2.INTER_LINEAR)
     if window is not None:
         x0, y0, x1, y1 = window
-        seg, exact = twin.render_segmentation_window(camera, window, k.width, k.height)
+        seg, exact = source.render_segmentation_window(camera, window, k.width, k.height)
         segmentation[y0:y1, x0:x1] = seg
         depth[y0:y1, x0:x1] = exact
     return TwinView(small.rgb, small.depth, segmentation, depth)
 
 
 def own_geoms_window(
-    twin: DigitalTwin, camera: str, width: int, height: int
+    twin: DigitalTwin, camera: str, width: int, height: int, data: mujoco.MjData | None = None
 ) -> tuple[int, int, int, int] | None:
     """Return the pixel window (x0, y0, x1, y1) where DT2's own geoms can show, None if nowhere.
 
     Each geom's bounding box (MuJoCo's `geom_aabb`, in the geom's frame) is convex, so the projections of
     its 8 corners bound its image; bounding spheres would bound a long link by a disk as wide as the link
-    is long (a window ~35 % larger for the UR3, each pixel of which the full-size pass draws).
+    is long (a window ~35 % larger for the UR3, each pixel of which the full-size pass draws). `data`: a
+    copy of the twin's state to read the poses from (`TwinViewRenderers.data`), else the twin's own.
     """
     ids = masked_geom_ids(twin)
-    model, data = twin.model, twin.data
+    model, data = twin.model, (twin.data if data is None else data)
     cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     k = camera_intrinsics(model, cam, width, height)
     aabb = model.geom_aabb[ids]  # centre (3), half-size (3), in the geom's frame

@@ -1,0 +1,51 @@
+"""One thread per camera for DT2's render and the detector of that camera, side by side with the others'.
+
+With two D415s, each frame is two renders of DT2 and two detections. One after the other they cost the sum
+of both on a machine with two cores; in threads they overlap: MuJoCo's renderer releases the GIL while it
+draws and reads back, OpenCV and the numba kernels (perception/pixel_kernels.py, ssim_kernels.py,
+twin/render_kernels.py, all `nogil`) release it in their loops. A GL context is current in one thread at
+a time, so each camera's thread renders with `TwinViewRenderers` of its own (perception/twin_view.py),
+made in that thread on its first render, and synced to DT2's state before each job: the images are DT2's
+own, bit for bit. A thread of its own per camera (a one-worker pool each) keeps every context in the
+thread that made it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
+
+from dualtwin.errors import ConfigError
+from dualtwin.perception.twin_view import TwinViewRenderers
+from dualtwin.twin.twin import DigitalTwin
+
+
+class CameraWorkers:
+    """A thread per camera, each with DT2's renderers of its own (`renderers[camera]`)."""
+
+    def __init__(self, twin: DigitalTwin, cameras: Iterable[str], thread_name: str = "dualtwin-camera"):
+        names = list(cameras)
+        if not names or len(set(names)) != len(names):
+            raise ConfigError(f"CameraWorkers needs distinct camera names, got {names}")
+        self.twin = twin
+        self.renderers = {name: TwinViewRenderers(twin) for name in names}
+        self._executors = {name: ThreadPoolExecutor(1, f"{thread_name}-{name}") for name in names}
+
+    def submit(self, camera: str, job: Callable, *args) -> Future:
+        """Run job(*args, renderers) in the camera's thread with its renderers, synced to DT2 as it is now.
+
+        DT2's joints may be synced to the next frame once this returns (the renderers read their own copy
+        of DT2's state); its model and what is placed in it must stay until the job is done.
+        """
+        if camera not in self._executors:
+            raise ConfigError(f"no worker for camera {camera!r}; these have {list(self._executors)}")
+        renderers = self.renderers[camera]
+        renderers.sync()
+        return self._executors[camera].submit(job, *args, renderers)
+
+    def close(self) -> None:
+        """Free each thread's GL contexts in that thread, then end the threads; safe to call twice."""
+        for name, executor in self._executors.items():
+            executor.submit(self.renderers[name].close).result()
+            executor.shutdown()
+        self._executors.clear()
