@@ -2,9 +2,10 @@
 
 The loop (in a spawned process, see perception/live_process.py for the remote side's handle and why a
 process): each frame, at most `rate_hz`, pose the mirror of the physical world from the published robot
-state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera,
-sync the perception's copy of DT2 to the measured joints, render it, run the `DiscrepancyDetector`, and
-put one message on the bounded result queue. With `video` (the video-feedback baseline), frames are
+state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera
+(in a thread of its own, `CameraThread`) while the perception's copy of DT2 is synced to the measured
+joints and rendered (`FramePipeline.prerender`: the two renders overlap, MuJoCo's renderer releases the
+GIL), run the `DiscrepancyDetector`, and put one message on the bounded result queue. With `video` (the video-feedback baseline), frames are
 JPEG-encoded too, at the video's fps, each put on the queue in a message of its own as soon as it is
 encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
 feeds the video (no DT2 copy, no detector): the camera's rendering then still never runs in the servo
@@ -14,8 +15,8 @@ that DT2 copy, so they are masked like the robot; foreign objects are what is le
 `known` objects are never read here: tools come from the camera only.
 
 With `extra_cameras` (a scene's second D415, camera/scene_cameras.py) every camera is read each frame,
-DT2 renders each from its own pose, their detectors run side by side in threads, and their clouds are
-fused, one per object (perception/fusion.py); the known-tool detector and the video use the first
+DT2 renders each from its own pose, each extra camera's render and detector in a thread of its own
+beside the first camera's (perception/camera_workers.py), and their clouds are fused, one per object (perception/fusion.py); the known-tool detector and the video use the first
 camera. The message carries each camera's own timing (`CameraTiming`).
 
 With RealSense cameras (`RealSenseD415Config`s: a real robot's cell) there is no world to mirror: each
@@ -38,7 +39,7 @@ import multiprocessing
 import os
 import queue as queue_module
 import signal
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,7 +151,7 @@ class PerceptionFrame:
     loop_s: float  # since the first frame began
     objects: int  # foreign objects seen in this frame
     clouds: list[np.ndarray] | None  # world-frame N×3 clouds to send on; None: nothing new to send
-    camera_s: float  # posing the world mirror and reading the (simulated) camera
+    camera_s: float  # posing the world mirror and reading the cameras (DT2's first render runs meanwhile)
     pipeline_s: float  # DT2 sync and render, the detector, the update policy
     joints_age_s: float  # how old the robot state was that posed DT2
     # The known-tool detector (empty, 0 and NaN when it is off): the updates to send on (since the last
@@ -238,10 +239,21 @@ class FramePipeline:
     known-tool detector runs first, and the tools it reports are placed in the DT2 copy, so they are
     masked (perception/live_known.py); `take_object_updates` hands its updates over. `timer` measures the
     detector's cost on the host. DT2's render is kept while the copy renders the same (`render_inputs`:
-    the robot still, no tool placed or moved), so a still robot costs no render.
+    the robot still, no tool placed or moved), so a still robot costs no render, and `prerender` renders
+    it ahead of a frame (the perception process does while its cameras render). With extra cameras, each
+    extra camera's render and detector run in a thread of their own (perception/camera_workers.py) beside
+    the first camera's, which runs in the caller's thread; `parallel=False` runs them one after the other
+    (the same results: tested).
     """
 
-    def __init__(self, options: PerceptionOptions, scene: SceneConfig, timer: Clock = REAL_CLOCK):
+    def __init__(
+        self,
+        options: PerceptionOptions,
+        scene: SceneConfig,
+        timer: Clock = REAL_CLOCK,
+        parallel: bool = True,
+    ):
+        from dualtwin.perception.camera_workers import CameraWorkers
         from dualtwin.perception.live_known import LiveKnownTools
         from dualtwin.perception.tool_placement import ToolPlacement
         from dualtwin.twin.twin import DigitalTwin
@@ -253,22 +265,31 @@ class FramePipeline:
         self.updates = CloudUpdates(options.updates)
         self.memory = ObstacleMemory()  # obstacles stay while hidden, until a camera sees them gone
         self._camera_name = options.camera.camera
-        # More cameras: a detector each (it keeps its buffers), fused clouds, detectors side by side.
+        # More cameras: a detector each (it keeps its buffers), fused clouds, each in a thread of its own.
         self._detectors = {c.camera: DiscrepancyDetector(options.detector) for c in options.extra_cameras}
         self._detectors[self._camera_name] = self.detector
         self.fusion = CloudFusion(options.fusion) if options.extra_cameras else None
-        self._executor = (
-            ThreadPoolExecutor(len(options.cameras), "dualtwin-detect") if options.extra_cameras else None
+        extra_names = [c.camera for c in options.extra_cameras]
+        self._workers = (
+            CameraWorkers(self.twin, extra_names, "dualtwin-detect") if extra_names and parallel else None
         )
-        self._views: dict[str, tuple] = {}  # the extra cameras' last DT2 render and its key
+        self._views: dict[str, tuple] = {}  # each camera's last DT2 render and its key
         self.camera_pipeline_s: dict[str, float] = {}  # each camera's render + detector, last frame
         self.camera_objects: dict[str, int] = {}  # each camera's own objects, last frame
         self._timer = timer
         self._object_updates: dict[int, object] = {}  # the newest per object id, until taken
         self.detector_s = float("nan")  # the known-tool detector's cost on the last frame
-        self._view = None  # DT2's last render, and what it was rendered from (size, render_inputs)
-        self._view_key: tuple | None = None
-        self.views_rendered = 0
+        self._prerender_s = 0.0  # the first camera's render ahead of this frame (prerender), if any
+        self._renders: dict[str, int] = {}  # DT2's renders by camera
+
+    def prerender(self, intrinsics, joint_position_rad: np.ndarray, gripper: float) -> None:
+        """Sync the DT2 copy to the robot and render its view of the first camera for a frame with these
+        pinhole `intrinsics`, ahead of the frame: `process_frames` with the same joints then finds it
+        rendered (a frame with other intrinsics is rendered anew). The results are those without it."""
+        started_s = self._timer.now()
+        self.twin.sync_joints(joint_position_rad, gripper=gripper)
+        self._twin_view(intrinsics)
+        self._prerender_s = self._timer.now() - started_s
 
     def process(self, frame, joint_position_rad: np.ndarray, gripper: float, now_s: float):
         """Return (the frame's foreign objects, the clouds due to be sent now or None) for a camera frame.
@@ -280,7 +301,7 @@ class FramePipeline:
 
         twin = self.twin
         twin.sync_joints(joint_position_rad, gripper=gripper)
-        view = self._twin_view(frame)
+        view = self._twin_view(frame.intrinsics)
         if self.known is not None:
             view = self._known_tools(frame, view, now_s)
         ignore = np.concatenate([twin.robot_geom_ids, self.tools.geom_ids()]).astype(int)
@@ -294,37 +315,41 @@ class FramePipeline:
         is `process` exactly. Each camera is compared with DT2's render from its own pose; their clouds
         are fused (perception/fusion.py), one per object, ids kept across frames.
         """
+        from dualtwin.perception.twin_view import match_frame_intrinsics
+
+        prerender_s, self._prerender_s = self._prerender_s, 0.0
         if len(frames) == 1 or self.fusion is None:
             (name, frame), *_ = frames.items()
             started_s = self._timer.now()
             found, due = self.process(frame, joint_position_rad, gripper, now_s)
-            self.camera_pipeline_s = {name: self._timer.now() - started_s}
+            self.camera_pipeline_s = {name: prerender_s + self._timer.now() - started_s}
             self.camera_objects = {name: len(found)}
             return found, due
         primary = frames[self._camera_name]
-        started_s = self._timer.now()
         self.twin.sync_joints(joint_position_rad, gripper=gripper)
-        view = self._twin_view(primary)
-        rendered_s = {self._camera_name: self._timer.now() - started_s}
-        if self.known is not None:  # its cost is detector_s, apart from the camera's
-            view = self._known_tools(primary, view, now_s)
+        extras = {name: frame for name, frame in frames.items() if name != self._camera_name}
+        view, render_s = None, 0.0
+        if self.known is not None:  # the tools it places show in every camera's render: first
+            view, render_s = self._timed_view(primary.intrinsics)
+            view = self._known_tools(primary, view, now_s)  # its cost is detector_s, apart from the camera's
         ignore = np.concatenate([self.twin.robot_geom_ids, self.tools.geom_ids()]).astype(int)
-        views = {self._camera_name: view}
-        for name, frame in frames.items():
-            if name != self._camera_name:
-                before_s = self._timer.now()
-                views[name] = self._twin_view(frame, name)
-                rendered_s[name] = self._timer.now() - before_s
-        assert self._executor is not None
-        futures = {
-            name: self._executor.submit(self._timed_detect, name, frame, views[name], ignore)
-            for name, frame in frames.items()
-        }
-        per_camera = {}
-        self.camera_pipeline_s = {}
-        for name, future in futures.items():
-            per_camera[name], detect_s = future.result()
-            self.camera_pipeline_s[name] = rendered_s[name] + detect_s
+        futures = {}
+        if self._workers is not None:  # the extra cameras in their threads, beside the first camera here
+            for name, frame in extras.items():
+                match_frame_intrinsics(self.twin, name, frame.intrinsics)
+            futures = {
+                name: self._workers.submit(name, self._camera_share, name, frame, ignore)
+                for name, frame in extras.items()
+            }
+        if view is None:
+            view, render_s = self._timed_view(primary.intrinsics)
+        found, detect_s = self._camera_share(self._camera_name, primary, ignore, view=view)
+        shares = {self._camera_name: (found, prerender_s + render_s + detect_s)}
+        if self._workers is None:
+            shares |= {name: self._camera_share(name, frame, ignore) for name, frame in extras.items()}
+        shares |= {name: future.result() for name, future in futures.items()}
+        per_camera = {name: shares[name][0] for name in frames}  # in the cameras' order
+        self.camera_pipeline_s = {name: shares[name][1] for name in frames}
         self.camera_objects = {name: len(found) for name, found in per_camera.items()}
         fused = self.fusion.fuse(per_camera)
         return fused, self.updates.update(self._obstacles(fused), now_s)
@@ -334,12 +359,20 @@ class FramePipeline:
         views = [d.last_seen for d in self._detectors.values() if d.last_seen is not None]
         return self.memory.update([obj.obstacle_m for obj in found], views)
 
-    def _timed_detect(self, name: str, frame, view, ignore: np.ndarray):
+    def _camera_share(self, name: str, frame, ignore: np.ndarray, renderers=None, view=None):
+        """One camera's (render and) detector: (its objects, seconds); in its own thread with `renderers`."""
         from dualtwin.perception.twin_view import detect_in_view
 
         started_s = self._timer.now()
+        if view is None:
+            view = self._twin_view(frame.intrinsics, name, renderers)
         found = detect_in_view(self._detectors[name], frame, view, ignore)
         return found, self._timer.now() - started_s
+
+    def _timed_view(self, intrinsics):
+        started_s = self._timer.now()
+        view = self._twin_view(intrinsics)
+        return view, self._timer.now() - started_s
 
     def _known_tools(self, frame, view, now_s: float):
         """Run the known-tool detector on the frame; return DT2's view with the tools it placed."""
@@ -350,28 +383,33 @@ class FramePipeline:
             self._object_updates.pop(update.object_id, None)  # newest last, in the order they came
             self._object_updates[update.object_id] = update
         # DT2 shows a tool found or moved in this frame: compare against that.
-        return self._twin_view(frame) if changed else view
+        return self._twin_view(frame.intrinsics) if changed else view
 
-    def _twin_view(self, frame, camera: str | None = None):
-        """DT2's render for this frame: the last one while DT2 renders the same with the same intrinsics."""
+    def _twin_view(self, intrinsics, camera: str | None = None, renderers=None):
+        """DT2's render for a frame with these intrinsics: the last one while DT2 renders the same.
+
+        With `renderers` (a camera's thread's own, synced to DT2), rendered by them.
+        """
+        from types import SimpleNamespace
+
         from dualtwin.perception.twin_view import render_twin_view
         from dualtwin.twin.render import render_inputs
 
         name = camera or self._camera_name
-        k = frame.intrinsics
-        inputs = render_inputs(self.twin.model, self.twin.data)
-        view, key = (
-            (self._view, self._view_key) if name == self._camera_name else self._views.get(name, (None, None))
-        )
-        if view is None or key is None or key[0] != k or not np.array_equal(key[1], inputs):
-            view = render_twin_view(self._detectors[name], frame, self.twin, name)
-            key = (k, inputs)
-            self.views_rendered += 1
-            if name == self._camera_name:
-                self._view, self._view_key = view, key
-            else:
-                self._views[name] = (view, key)
+        data = renderers.data if renderers is not None else self.twin.data
+        inputs = render_inputs(self.twin.model, data)
+        view, key = self._views.get(name, (None, None))
+        if view is None or key is None or key[0] != intrinsics or not np.array_equal(key[1], inputs):
+            frame = SimpleNamespace(intrinsics=intrinsics)  # all a render needs of the frame
+            view = render_twin_view(self._detectors[name], frame, self.twin, name, renderers)
+            self._views[name] = (view, (intrinsics, inputs))
+            self._renders[name] = self._renders.get(name, 0) + 1  # each camera's own thread counts its own
         return view
+
+    @property
+    def views_rendered(self) -> int:
+        """DT2's renders so far, every camera's (a kept render is not counted again)."""
+        return sum(self._renders.values())
 
     def take_object_updates(self) -> list:
         """Return the known-tool updates since the last call (the newest per object), oldest first."""
@@ -385,9 +423,9 @@ class FramePipeline:
         return self.known.tools_in_view if self.known is not None else 0
 
     def close(self) -> None:
-        """Release the DT2 copy and the detectors' threads."""
-        if self._executor is not None:
-            self._executor.shutdown()
+        """Release the DT2 copy and the cameras' threads (their GL contexts)."""
+        if self._workers is not None:
+            self._workers.close()
         self.twin.close()
 
 
@@ -434,9 +472,9 @@ def run_perception_loop(
     detect_share = options.rate_hz / options.frame_rate_hz if pipeline is not None else 0.0
     video_share = video.fps / options.frame_rate_hz if video is not None else 0.0
     detect_credit = video_credit = 1.0
+    reader = CameraThread(cameras, clock)
     try:
-        for camera in cameras:
-            camera.connect()
+        reader.connect()
         parent = multiprocessing.parent_process()
         results.put("ready", priority)
         loop = DeadlineLoop(options.frame_rate_hz, clock)
@@ -452,11 +490,11 @@ def run_perception_loop(
             first_s = start_s if first_s is None else first_s
             if world is not None:
                 world.follow_state(sample.sim_world_qpos, sample.sim_world_time_s)
-            camera_frames, read_s = {}, {}
-            for camera in cameras:
-                read_started_s = clock.now()
-                camera_frames[camera.config.camera] = camera.read()
-                read_s[camera.config.camera] = clock.now() - read_started_s
+            reading = reader.read()  # in the cameras' thread; the mirror stays as posed until it is done
+            if pipeline is not None and detect_credit >= 1.0 - 1e-9:  # detection runs on this frame:
+                # DT2's view of the first camera meanwhile (GL and the detector's kernels release the GIL).
+                pipeline.prerender(cameras[0].intrinsics, sample.joint_position_rad, sample.gripper)
+            camera_frames, read_s = reading.result()
             frame = camera_frames[options.camera.camera]
             camera_done_s = clock.now()
             if video is not None and video_credit >= 1.0 - 1e-9:
@@ -501,11 +539,51 @@ def run_perception_loop(
         if parent is not None and not parent.is_alive():
             results.queue.cancel_join_thread()  # nobody will read: do not wait on the queue at exit
     finally:
-        for camera in cameras:
-            camera.close()
+        reader.close()
         if pipeline is not None:
             pipeline.close()
         record.close()
+
+
+class CameraThread:
+    """The perception process's cameras, connected, read and closed in one thread of their own.
+
+    A simulated D415 renders with a GL context, which is current in the thread that made it: here, that
+    thread. Each frame's read then runs beside DT2's render of the frame in the perception's own thread
+    (`FramePipeline.prerender`); MuJoCo's renderer releases the GIL while it draws.
+    """
+
+    def __init__(self, cameras: list, clock: Clock):
+        self.cameras = cameras
+        self._clock = clock
+        self._executor = ThreadPoolExecutor(1, "dualtwin-camera")
+
+    def connect(self) -> None:
+        """Connect every camera (in the thread); raises what a camera's connect raises."""
+        self._executor.submit(lambda: [camera.connect() for camera in self.cameras]).result()
+
+    def read(self) -> Future:
+        """Start reading one frame of every camera; the future's result is (frames by camera name, each
+        camera's reading time in s)."""
+        return self._executor.submit(self._read)
+
+    def _read(self) -> tuple[dict, dict[str, float]]:
+        frames, read_s = {}, {}
+        for camera in self.cameras:
+            started_s = self._clock.now()
+            frames[camera.config.camera] = camera.read()
+            read_s[camera.config.camera] = self._clock.now() - started_s
+        return frames, read_s
+
+    def close(self) -> None:
+        """Close every camera (in the thread) and end the thread; safe to call twice."""
+        if self._executor is None:
+            return
+        try:
+            self._executor.submit(lambda: [camera.close() for camera in self.cameras]).result()
+        finally:
+            self._executor.shutdown()
+            self._executor = None
 
 
 def _camera_timings(read_s: dict[str, float], pipeline: FramePipeline | None) -> tuple[CameraTiming, ...]:
