@@ -8,6 +8,7 @@ render pass; depth is metric (distance along the optical axis, metres).
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 
 import mujoco
@@ -17,6 +18,7 @@ from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.twin.render_kernels import metric_depth_flipped, segment_ids_flipped
 
 BACKENDS = ("egl", "osmesa")
+_BUFFER_SIZE_LOCK = threading.Lock()  # renderers may be made in several threads over one model
 SEGMENTATION_SCALES = (1, 2, 4)
 
 
@@ -166,7 +168,17 @@ class SceneRenderer:
                 "(apt-get install libegl1 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6 and "
                 "MUJOCO_GL=osmesa); `dualtwin doctor` checks both."
             ) from exc
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        # The offscreen buffer at this renderer's size, not the model's largest (offwidth × offheight,
+        # 1280×960 in a scene's model): the software rasteriser clears and resolves the whole buffer each
+        # render, ~15 % of a 640×480 one's CPU; the pixels are the same (tested).
+        with _BUFFER_SIZE_LOCK:  # the model's size fields, set for the context's creation alone
+            visual = model.vis.global_
+            saved = visual.offwidth, visual.offheight
+            visual.offwidth, visual.offheight = width, height
+            try:
+                self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            finally:
+                visual.offwidth, visual.offheight = saved
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
