@@ -47,3 +47,16 @@ def test_voxel_downsample_keeps_one_mean_point_per_voxel():
     out = voxel_downsample(points, 0.005)
     np.testing.assert_allclose(out, [[0.002, 0.0015, 0.0025], [0.011, 0.0, 0.0]])
     assert voxel_downsample(np.empty((0, 3)), 0.005).shape == (0, 3)
+
+
+def test_the_shared_key_search_is_isin_any():
+    from dualtwin.perception.point_clouds import _any_shared_key
+
+    rng = np.random.default_rng(9)
+    answers = []
+    for _ in range(300):
+        a = rng.integers(0, 400, int(rng.integers(0, 30))).astype(np.int64)
+        b = np.sort(rng.integers(0, 400, int(rng.integers(0, 30))).astype(np.int64))
+        answers.append(bool(np.isin(a, b).any()))
+        assert _any_shared_key(a, b) == answers[-1]
+    assert 0 < sum(answers) < len(answers)

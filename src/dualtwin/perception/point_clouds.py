@@ -10,6 +10,7 @@ the points that lie inside the other cloud's box, a block of rows at a time.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, types
 
 # Voxel keys are packed into one int64 (21 bits an axis) so np.unique works on a flat array; 2^20 voxels
 # either side of the origin is 5 km at 5 mm voxels.
@@ -19,6 +20,7 @@ _SQRT3 = float(np.sqrt(3.0))
 # Rows of the smaller cloud compared with the whole other cloud at once: bounded memory (~8 MB at 1,000
 # points), and an early answer when a block already holds a near pair.
 _BLOCK_ROWS = 1024
+_KEYS = types.Array(types.int64, 1, "C", readonly=True)
 
 
 def voxel_keys(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -35,6 +37,18 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     sums = np.stack([np.bincount(inverse, weights=points_m[:, k]) for k in range(3)], axis=1)
     return sums / counts[:, None]
+
+
+@njit(types.boolean(_KEYS, _KEYS), cache=True, nogil=True)
+def _any_shared_key(keys, sorted_keys):
+    """Return whether some key of `keys` is in `sorted_keys` (ascending): `np.isin(...).any()`, answered
+    at the first key found (usually among the first few: two clouds that touch share many cells)."""
+    n = sorted_keys.shape[0]
+    for key in keys:
+        k = np.searchsorted(sorted_keys, key)
+        if k < n and sorted_keys[k] == key:
+            return True
+    return False
 
 
 def _inside(points_m: np.ndarray, low_m: np.ndarray, high_m: np.ndarray) -> np.ndarray:
@@ -60,7 +74,7 @@ def clouds_within(a_m: np.ndarray, b_m: np.ndarray, distance_m: float) -> bool:
     reach_m = max(float(np.abs(near_a).max()), float(np.abs(near_b).max()))
     if (
         reach_m < (_KEY_OFFSET - 1) * cell_m  # the keys fit their 21 bits
-        and np.isin(voxel_keys(near_a, cell_m), voxel_keys(near_b, cell_m)).any()
+        and _any_shared_key(voxel_keys(near_a, cell_m), np.sort(voxel_keys(near_b, cell_m)))
     ):
         return True
     if len(near_a) > len(near_b):
