@@ -16,9 +16,7 @@ seeded noise model:
   gamma, one 256-entry lookup table per channel) and Gaussian noise, so that detectors are not tested on
   pixels identical to the twin's.
 
-Cheap enough for live perception (~1 ms of noise a VGA frame beside the render: one numba pass each for
-the colour, the depth and the edge mask, camera/noise_kernels.py, bit for bit the OpenCV and numpy steps
-they replaced): the Gaussian draws come
+Cheap enough for live perception (~3 ms of noise a VGA frame beside the render): the Gaussian draws come
 from a pool of NOISE_POOL_SIZE standard normal draws made once per seed (`noise_pool`, exactly mean 0 and
 RMS 1), and a frame takes a contiguous window of it from an offset of its own; colour and depth each
 have one. Per pixel and per frame the noise is N(0, σ²) as before and independent of its neighbours';
@@ -44,7 +42,6 @@ import cv2
 import mujoco
 import numpy as np
 
-from dualtwin.camera.noise_kernels import depth_jumps, noisy_colour, noisy_depth
 from dualtwin.camera.source import RgbdFrame, believed_camera_pose, optical_pose_from_mujoco_camera
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.sim.world import PhysicalWorld
@@ -53,6 +50,7 @@ from dualtwin.twin.render import CameraIntrinsics, SceneRenderer, camera_intrins
 
 NOISE_POOL_SIZE = 1 << 22  # standard normal draws a seed's cameras share (16 MiB as float32)
 _POOL_SPAWN_KEY = 0xD415  # the pool's stream of a seed, apart from the frames' (seed, n) streams
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))  # a pixel and its 4-neighbours
 
 
 def _invalid(name: str, allowed: str, value: object) -> ConfigError:
@@ -134,9 +132,12 @@ def edge_mask(depth_m: np.ndarray, jump_m: float, band_px: int) -> np.ndarray:
     """Return the H×W mask of pixels within band_px of a depth jump larger than jump_m (0 counts as far)."""
     if band_px == 0:
         return np.zeros(depth_m.shape, bool)
-    # A jump to some 4-neighbour, either way (camera/noise_kernels.py: one pass, no temporaries).
-    mask = np.empty(depth_m.shape, bool)
-    depth_jumps(np.ascontiguousarray(depth_m, np.float32), np.float32(jump_m), False, mask)
+    z = np.where(depth_m > 0, depth_m, np.inf).astype(np.float32)
+    # A jump to some 4-neighbour, either way, is the neighbourhood's max above the pixel or its min below
+    # (cv2's borders add nothing to a max or a min).
+    with np.errstate(invalid="ignore"):  # inf − inf between two empty pixels: nan, which is no jump
+        mask = (cv2.dilate(z, _CROSS) - z) > jump_m
+        mask |= (z - cv2.erode(z, _CROSS)) > jump_m
     if band_px > 1:
         size = 2 * band_px - 1
         mask = cv2.dilate(mask.view(np.uint8), np.ones((size, size), np.uint8)).view(bool)
@@ -324,12 +325,8 @@ class SimulatedD415:
         view = renderer.render(data, self._cam_id, rgb=True, depth=True)
         assert view.rgb is not None and view.depth is not None
         c = self.config
-        if c.edge_band_px == 1:  # the jumps and the holes in one pass
-            always_invalid = np.empty(view.depth.shape, bool)
-            depth_jumps(view.depth, np.float32(c.edge_jump_m), True, always_invalid)
-        else:
-            always_invalid = edge_mask(view.depth, c.edge_jump_m, c.edge_band_px)
-            always_invalid |= view.depth <= 0
+        always_invalid = edge_mask(view.depth, c.edge_jump_m, c.edge_band_px)
+        always_invalid |= view.depth <= 0
         per_m = np.float32(c.subpixel_px / (self.intrinsics.fx * c.baseline_m))  # σ_Z = Z² · per_m
         self._clean = _CleanView(inputs, view.rgb, view.depth, view.depth * per_m, always_invalid)
         return self._clean
@@ -349,38 +346,40 @@ class SimulatedD415:
         self._clean_colour = (inputs, view.rgb)
         return view.rgb
 
-    def _noisy_depth(self, clean: _CleanView, offset: int) -> np.ndarray:
-        # Z' = fx·B / (fx·B/Z + subpixel·n) = Z / (1 + (Z·subpixel/(fx·B))·n); a denominator ≤ 0 is a
-        # disparity the noise pushed through zero (a far pixel): no depth. Then the Z16 unit, the range
-        # and the always-invalid pixels (camera/noise_kernels.py: one pass).
-        c = self.config
+    def _pool_window(self, offset: int, shape: tuple[int, ...]) -> np.ndarray:
         assert self._pool is not None
-        depth = np.empty(clean.depth_m.shape, np.float32)
-        per_unit = np.float32(1.0 / c.depth_unit_m) if c.depth_unit_m > 0 else np.float32(0.0)
-        noisy_depth(
-            clean.depth_m,
-            clean.scaled_depth,
-            self._pool,
-            offset,
-            c.subpixel_px > 0,
-            clean.always_invalid,
-            per_unit,
-            np.float32(c.depth_unit_m),
-            np.float32(c.min_range_m),
-            np.float32(c.max_range_m),
-            depth,
-        )
+        return self._pool[offset : offset + int(np.prod(shape))].reshape(shape)
+
+    def _noisy_depth(self, clean: _CleanView, offset: int) -> np.ndarray:
+        c = self.config
+        true_depth = clean.depth_m
+        if c.subpixel_px > 0:
+            # Z' = fx·B / (fx·B/Z + subpixel·n) = Z / (1 + (Z·subpixel/(fx·B))·n); a denominator ≤ 0 is a
+            # disparity the noise pushed through zero (a far pixel): no depth.
+            denominator = cv2.multiply(clean.scaled_depth, self._pool_window(offset, true_depth.shape))
+            denominator += np.float32(1.0)
+            depth = cv2.divide(true_depth, denominator)
+            invalid = denominator <= 0
+        else:
+            depth = true_depth.copy()
+            invalid = np.zeros(true_depth.shape, bool)
+        if c.depth_unit_m > 0:
+            depth *= np.float32(1.0 / c.depth_unit_m)
+            np.rint(depth, out=depth)
+            depth *= np.float32(c.depth_unit_m)
+        invalid |= clean.always_invalid
+        invalid |= depth < np.float32(c.min_range_m)
+        invalid |= depth > np.float32(c.max_range_m)
+        np.copyto(depth, np.float32(0.0), where=invalid)
         return depth
 
     def _noisy_colour(self, rgb: np.ndarray, offset: int) -> np.ndarray:
-        # gain · in^gamma + offset by table, the noise, rounded to the nearest level and saturated (below 0
-        # clipped first: no absolute value); camera/noise_kernels.py, one pass.
-        assert self._pool is not None
-        out = np.empty(rgb.shape, np.uint8)
-        noisy_colour(
-            rgb, self._colour_lut[0], self._pool, offset, np.float32(self.config.colour_noise_sigma), out
-        )
-        return out
+        c = self.config
+        x = cv2.LUT(rgb, self._colour_lut)  # float32 levels: gain · in^gamma + offset
+        if c.colour_noise_sigma > 0:
+            x = cv2.scaleAdd(self._pool_window(offset, rgb.shape), c.colour_noise_sigma, x)
+        # Rounded to the nearest level and saturated at 255 (below 0 clipped first: no absolute value).
+        return cv2.convertScaleAbs(cv2.max(x, 0.0))
 
 
 def _colour_lut(config: SimulatedD415Config) -> np.ndarray:
