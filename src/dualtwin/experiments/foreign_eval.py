@@ -17,7 +17,9 @@ IoU, centroid and false-positive figures pool the cameras), and their clouds are
 (perception/fusion.py). The fused clouds are scored against the objects' true surfaces
 (experiments/foreign_surface.py): the coverage of what either camera sees, and the points off the
 surface. `fps` then times all the cameras' frames of one moment to the fused clouds; `camera_fps` each
-camera's own share (DT2's render and its detector).
+camera's own share (DT2's render and its detector). Each camera's render and detector run in a thread of
+their own (perception/camera_workers.py: DT2's renderers of its own; the figures are those of the cameras
+one after the other, `parallel=False`, key by key: tested).
 
 Also per frame: the self-mask's widening each camera measured (perception/self_mask.py: the error
 between DT2's silhouette and the camera, in px and mm), frames with a blind spot (something nearer than
