@@ -5,8 +5,9 @@ process): each frame, at most `rate_hz`, pose the mirror of the physical world f
 state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera
 (in a thread of its own, `CameraThread`) while the perception's copy of DT2 is synced to the measured
 joints and rendered (`FramePipeline.prerender`: the two renders overlap, MuJoCo's renderer releases the
-GIL), run the `DiscrepancyDetector`, and put one message on the bounded result queue. With `video` (the video-feedback baseline), frames are
-JPEG-encoded too, at the video's fps, each put on the queue in a message of its own as soon as it is
+GIL; `read_beside_render=False`: one after the other), run the `DiscrepancyDetector`, and put one message
+on the bounded result queue. With `video` (the video-feedback baseline), frames are JPEG-encoded too, at
+the video's fps, each put on the queue in a message of its own as soon as it is
 encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
 feeds the video (no DT2 copy, no detector): the camera's rendering then still never runs in the servo
 loop's process. With `known` (the known-tool detector, perception/live_known.py), the detector and its
@@ -16,8 +17,9 @@ that DT2 copy, so they are masked like the robot; foreign objects are what is le
 
 With `extra_cameras` (a scene's second D415, camera/scene_cameras.py) every camera is read each frame,
 DT2 renders each from its own pose, each extra camera's render and detector in a thread of its own
-beside the first camera's (perception/camera_workers.py), and their clouds are fused, one per object (perception/fusion.py); the known-tool detector and the video use the first
-camera. The message carries each camera's own timing (`CameraTiming`).
+beside the first camera's (perception/camera_workers.py), and their clouds are fused, one per object
+(perception/fusion.py); the known-tool detector and the video use the first camera. The message carries
+each camera's own timing (`CameraTiming`).
 
 With RealSense cameras (`RealSenseD415Config`s: a real robot's cell) there is no world to mirror: each
 frame is the devices' newest, DT2 is posed from the real robot's measured joints (what the servo loop
@@ -92,6 +94,9 @@ class PerceptionOptions:
     detect_foreign: bool = True  # False: the camera only feeds the video (video-only mode)
     video: VideoFeedbackConfig | None = None  # JPEG frames for the video-feedback baseline; None: none
     known: KnownToolOptions | None = None  # the known-tool detector beside the discrepancy path; None: off
+    # The cameras read (in their own thread) while DT2 renders the first camera's view for the same frame
+    # (FramePipeline.prerender); False: the read, then the render, one after the other.
+    read_beside_render: bool = True
 
     def __post_init__(self) -> None:
         if not self.detect_foreign and self.video is None:
@@ -491,7 +496,7 @@ def run_perception_loop(
             if world is not None:
                 world.follow_state(sample.sim_world_qpos, sample.sim_world_time_s)
             reading = reader.read()  # in the cameras' thread; the mirror stays as posed until it is done
-            if pipeline is not None and detect_credit >= 1.0 - 1e-9:  # detection runs on this frame:
+            if options.read_beside_render and pipeline is not None and detect_credit >= 1.0 - 1e-9:
                 # DT2's view of the first camera meanwhile (GL and the detector's kernels release the GIL).
                 pipeline.prerender(cameras[0].intrinsics, sample.joint_position_rad, sample.gripper)
             camera_frames, read_s = reading.result()
