@@ -12,7 +12,7 @@ operator tracing the spiral) on the foreign-object scene, so RMPflow and DT2 run
 are counted over. The run checks that teleoperation happened (pose frames applied, teleoperated ticks)
 and fails if not.
 
-Run: .venv/bin/python benchmarks/perception.py   →   benchmarks/results/perception.json (about 3 min)
+Run: .venv/bin/python benchmarks/perception.py   →   benchmarks/results/perception.json (about 4 min)
 """
 
 from __future__ import annotations
@@ -103,6 +103,8 @@ def main() -> None:
     alone = teleoperated_servo(None)
     beside = teleoperated_servo(PerceptionOptions())
     beside_30 = teleoperated_servo(PerceptionOptions(rate_hz=30.0))
+    # The camera read beside DT2's render (PerceptionOptions.read_beside_render, off by default).
+    beside_30_overlap = teleoperated_servo(PerceptionOptions(rate_hz=30.0, read_beside_render=True))
     known = shipped_detector_options()
     beside_30_known = teleoperated_servo(PerceptionOptions(rate_hz=30.0, known=known)) if known else None
     figures = run_foreign_eval(load_scene_file(SCENE), ForeignEvalConfig(frames=FRAMES))
@@ -128,6 +130,8 @@ def main() -> None:
         "live_perception_fps_30hz": beside_30["perception_fps"],
         "live_perception_frame_ms_median_30hz": beside_30["perception_frame_ms_median"],
         "servo_missed_ratio_with_perception_30hz": beside_30["servo_missed_ratio"],
+        "live_perception_fps_30hz_read_beside_render": beside_30_overlap["perception_fps"],
+        "servo_missed_ratio_with_perception_30hz_read_beside_render": beside_30_overlap["servo_missed_ratio"],
         "live_perception_fps_30hz_known": beside_30_known["perception_fps"] if beside_30_known else None,
         "servo_missed_ratio_with_perception_30hz_known": (
             beside_30_known["servo_missed_ratio"] if beside_30_known else None
@@ -136,6 +140,7 @@ def main() -> None:
         "teleop_alone": alone,
         "teleop_with_perception": beside,
         "teleop_with_perception_30hz": beside_30,
+        "teleop_with_perception_30hz_read_beside_render": beside_30_overlap,
         "teleop_with_perception_30hz_known": beside_30_known,
         "servo_s": SERVO_S,
         "frames": FRAMES,
@@ -158,6 +163,16 @@ def main() -> None:
             (
                 "servo missed ticks, perception at ≤ 30 Hz",
                 f"{100 * beside_30['servo_missed_ratio']:.2f} %",
+                "< 0.1 %",
+            ),
+            (
+                "live perception, ≤ 30 Hz, camera read beside DT2's render",
+                f"{beside_30_overlap['perception_fps']:.1f} fps",
+                "≥ 15 fps",
+            ),
+            (
+                "servo missed ticks, that run",
+                f"{100 * beside_30_overlap['servo_missed_ratio']:.2f} %",
                 "< 0.1 %",
             ),
             *(

@@ -57,12 +57,12 @@ def _behind_box(camera_m: np.ndarray, points_m: np.ndarray, margin_m: float = 0.
     return (enter <= leave) & (enter <= 1.0) & (leave >= 0.0)
 
 
-def test_the_perception_process_finds_an_unknown_box_and_hands_its_cloud_over():
+@pytest.mark.parametrize("beside", [False, True])  # the camera read, then DT2's render; or side by side
+def test_the_perception_process_finds_an_unknown_box_and_hands_its_cloud_over(beside):
     world = PhysicalWorld(SCENE)
+    options = PerceptionOptions(stop_timeout_s=STOP_TIMEOUT_S, read_beside_render=beside)
     with SimulatedUR3(world=world) as robot, RobotStateRecord.create(world.model.nq) as record:
-        with PerceptionProcess(
-            PerceptionOptions(stop_timeout_s=STOP_TIMEOUT_S), SCENE, world.variant, record.name
-        ) as perception:
+        with PerceptionProcess(options, SCENE, world.variant, record.name) as perception:
             record.publish(robot.read_joints(), world.data.qpos, world.time_s)
             perception.wait_ready()
             clouds, deadline = None, time.monotonic() + FIND_TIMEOUT_S

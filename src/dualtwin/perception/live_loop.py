@@ -3,9 +3,9 @@
 The loop (in a spawned process, see perception/live_process.py for the remote side's handle and why a
 process): each frame, at most `rate_hz`, pose the mirror of the physical world from the published robot
 state (the simulated D415 must render what a real camera would see; SIMULATION ONLY), read the camera
-(in a thread of its own, `CameraThread`) while the perception's copy of DT2 is synced to the measured
-joints and rendered (`FramePipeline.prerender`: the two renders overlap, MuJoCo's renderer releases the
-GIL; `read_beside_render=False`: one after the other), run the `DiscrepancyDetector`, and put one message
+(in a thread of its own, `CameraThread`), sync the perception's copy of DT2 to the measured joints and
+render it (with `read_beside_render`, while the camera renders: `FramePipeline.prerender`, the two renders
+overlap, MuJoCo's renderer releases the GIL), run the `DiscrepancyDetector`, and put one message
 on the bounded result queue. With `video` (the video-feedback baseline), frames are JPEG-encoded too, at
 the video's fps, each put on the queue in a message of its own as soon as it is
 encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
@@ -95,8 +95,10 @@ class PerceptionOptions:
     video: VideoFeedbackConfig | None = None  # JPEG frames for the video-feedback baseline; None: none
     known: KnownToolOptions | None = None  # the known-tool detector beside the discrepancy path; None: off
     # The cameras read (in their own thread) while DT2 renders the first camera's view for the same frame
-    # (FramePipeline.prerender); False: the read, then the render, one after the other.
-    read_beside_render: bool = True
+    # (FramePipeline.prerender), the perception process then busy on both cores at once; off by default
+    # until benchmarks/perception.py shows the servo loop's misses unchanged beside it (on the loaded
+    # 2-core VM they rose: 13-15 % → 24-54 %, against 6-22 % read then rendered).
+    read_beside_render: bool = False
 
     def __post_init__(self) -> None:
         if not self.detect_foreign and self.video is None:
