@@ -38,3 +38,31 @@ def test_a_buffer_of_the_renders_size_renders_the_full_buffers_pixels():
         finally:
             fitted.close()
             reference.close()
+
+
+def test_a_renderer_made_while_another_thread_makes_one_waits_and_sees_the_models_own_size():
+    import threading
+
+    from dualtwin.twin import render
+
+    world = PhysicalWorld(SceneConfig())
+    visual = world.model.vis.global_
+    full_size = (visual.offwidth, visual.offheight)
+    made, errors = [], []
+
+    def make():
+        try:
+            made.append(SceneRenderer(world.model, 640, 480))
+        except Exception as exc:  # noqa: BLE001 - the test reports whatever it was
+            errors.append(exc)
+
+    with render._BUFFER_SIZE_LOCK:  # as another thread's renderer does while it makes its context
+        visual.offwidth, visual.offheight = 320, 240
+        thread = threading.Thread(target=make)
+        thread.start()
+        thread.join(timeout=0.2)
+        assert thread.is_alive()  # it cannot pass the lock: it waits
+        visual.offwidth, visual.offheight = full_size
+    thread.join()
+    assert errors == [] and len(made) == 1
+    made[0].close()

@@ -150,10 +150,11 @@ class SceneRenderer:
 
     def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 480, max_geom: int = 2000):
         backend = select_gl_backend()
-        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+        with _BUFFER_SIZE_LOCK:  # another thread's renderer may have set the fields for its creation
+            largest = model.vis.global_.offwidth, model.vis.global_.offheight
+        if width > largest[0] or height > largest[1]:
             raise ConfigError(
-                f"render size {width}×{height} exceeds the model's offscreen buffer "
-                f"{model.vis.global_.offwidth}×{model.vis.global_.offheight}"
+                f"render size {width}×{height} exceeds the model's offscreen buffer {largest[0]}×{largest[1]}"
             )
         self.model = model
         self.width, self.height = width, height
