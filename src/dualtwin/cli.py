@@ -346,6 +346,14 @@ def train_detector_command(
             dir_okay=False,
         ),
     ] = None,
+    lr0: Annotated[
+        float | None,
+        typer.Option(
+            "--lr0",
+            help="AdamW's initial learning rate (it falls linearly to 1 % over --epochs). Default: 0.001 "
+            "from scratch, 0.0005 with --init-weights. Ignored when the run resumes (the checkpoint's).",
+        ),
+    ] = None,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -370,6 +378,7 @@ def train_detector_command(
         workers=workers,
         stop_after_s=None if stop_after_min is None else stop_after_min * 60.0,
         init_weights=init_weights,
+        learning_rate=lr0,
         progress=typer.echo,
     )
     card = result.card

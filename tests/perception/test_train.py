@@ -60,6 +60,9 @@ def write_tiny_dataset(root, *, train=6, val=3, seed=0):
         ("workers", -1),
         ("stop_after_s", 0.0),
         ("opset", 9),
+        ("learning_rate", 0.0),
+        ("learning_rate", 0.5),
+        ("learning_rate", 1),
     ],
 )
 def test_train_config_refuses_bad_values_naming_the_field(field, value):
@@ -134,6 +137,11 @@ def test_the_recorded_command_trains_the_same_run():
         "dualtwin train-detector --data /d --out 'out dir' --epochs 30 --imgsz 320 --batch 8 --seed 0 "
         "--workers 2"
     )
+
+
+def test_the_recorded_command_keeps_a_chosen_learning_rate():
+    command = train_command("/d", "o", TrainConfig(epochs=6, learning_rate=0.00015), init_weights="m.onnx")
+    assert command.endswith("--workers 2 --init-weights m.onnx --lr0 0.00015")
 
 
 def test_sigterm_becomes_a_stop_request_and_the_handler_is_restored():

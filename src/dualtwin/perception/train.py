@@ -93,6 +93,7 @@ class TrainConfig:
     seed: int = 0
     workers: int = 2  # data-loader processes (decoding and mosaic); 0 = in the training process
     stop_after_s: float | None = None  # stop at the end of the epoch in which this much time has passed
+    learning_rate: float | None = None  # AdamW's lr0; None: _LEARNING_RATE, or _FINE_TUNE_LEARNING_RATE
     opset: int = 17
 
     def __post_init__(self) -> None:
@@ -108,6 +109,13 @@ class TrainConfig:
             raise ConfigError(f"workers must be a whole number ≥ 0, got {self.workers!r}")
         if self.stop_after_s is not None and not self.stop_after_s > 0:
             raise ConfigError(f"stop_after_s must be > 0 (or None for no budget), got {self.stop_after_s!r}")
+        if self.learning_rate is not None and not (
+            isinstance(self.learning_rate, float) and 0.0 < self.learning_rate <= 0.1
+        ):
+            raise ConfigError(
+                f"learning_rate (lr0) must be a number in (0, 0.1], got {self.learning_rate!r}: "
+                f"the default is {_LEARNING_RATE:g} from scratch, {_FINE_TUNE_LEARNING_RATE:g} from a model"
+            )
         if not isinstance(self.opset, int) or not 11 <= self.opset <= 21:
             raise ConfigError(f"opset must be an ONNX opset from 11 to 21, got {self.opset!r}")
 
@@ -286,6 +294,8 @@ def train_command(
     ]
     if init_weights is not None:
         parts += ["--init-weights", str(init_weights)]
+    if config.learning_rate is not None:
+        parts += ["--lr0", repr(config.learning_rate)]
     return shlex.join(parts)
 
 
@@ -488,6 +498,7 @@ def train_detector(
     workers: int = 2,
     stop_after_s: float | None = None,
     init_weights: Path | str | None = None,
+    learning_rate: float | None = None,
     command: str | None = None,
     clock: Clock = REAL_CLOCK,
     progress: Callable[[str], None] | None = None,
@@ -499,11 +510,18 @@ def train_detector(
     sessions; a resumed run that reached it only validates and exports again. init_weights: an ONNX
     export of YOLOv8n with the data's classes (the shipped model, an earlier run's) to start from instead
     of random weights (perception/train_init.py; used only when the run is new, not when it resumes).
-    command: what the card records as the training command (default: the `dualtwin train-detector` line
-    for these arguments).
+    learning_rate: AdamW's initial rate (default: 0.001 from scratch, 0.0005 from init_weights; a resumed
+    run keeps its checkpoint's). command: what the card records as the training command (default: the
+    `dualtwin train-detector` line for these arguments).
     """
     config = TrainConfig(
-        epochs=epochs, imgsz=imgsz, batch=batch, seed=seed, workers=workers, stop_after_s=stop_after_s
+        epochs=epochs,
+        imgsz=imgsz,
+        batch=batch,
+        seed=seed,
+        workers=workers,
+        stop_after_s=stop_after_s,
+        learning_rate=learning_rate,
     )
     info = read_dataset(data_dir)
     if init_weights is not None and not Path(init_weights).is_file():
@@ -577,7 +595,7 @@ def train_detector(
             say(f"resuming {last_pt} at epoch {epochs_before + 1} of {config.epochs}")
         else:
             model_yaml = _model_yaml(out_dir, len(classes))
-            start_args: dict[str, Any] = {"pretrained": False, "lr0": _LEARNING_RATE}
+            start_args: dict[str, Any] = {"pretrained": False, "lr0": config.learning_rate or _LEARNING_RATE}
             if init_weights is None:
                 model = YOLO(str(model_yaml), task="detect")
             else:
@@ -587,7 +605,7 @@ def train_detector(
                 # pretrained=True: ultralytics takes the weights of the checkpoint the model was loaded from
                 start_args = {
                     "pretrained": True,
-                    "lr0": _FINE_TUNE_LEARNING_RATE,
+                    "lr0": config.learning_rate or _FINE_TUNE_LEARNING_RATE,
                     "warmup_epochs": 1.0,
                     "warmup_bias_lr": 0.0,
                     "close_mosaic": max(1, config.epochs // 3),  # mosaic but for the last third
