@@ -2,7 +2,6 @@
 
 import dataclasses
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -11,7 +10,8 @@ from dualtwin.camera.simulated import edge_mask
 from dualtwin.camera.source import project_points
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.sim.world import PhysicalWorld
-from dualtwin.twin.objects import ObjectSlots
+from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.scene_objects import SceneObject
 from dualtwin.twin.twin import DigitalTwin
 
 NOISE_FRAMES = 10
@@ -176,19 +176,15 @@ def test_deprojected_table_pixel_lands_on_the_table_plane(world, frames, truth):
     assert frame.point_cloud().shape == (frame.valid.sum(), 3)
 
 
-def test_camera_sees_objects_placed_in_the_physical_world(world, camera, truth):
-    slots = ObjectSlots(world.model, world.data)
-    handle = slots.add("box", (0.06, 0.06, 0.06), (0.15, -0.15, 0.03), rgba=(0.9, 0.1, 0.1, 1))
-    try:
-        mujoco.mj_forward(world.model, world.data)
+def test_camera_sees_the_objects_of_the_physical_world(truth):
+    box = SceneObject(shape="box", size_m=(0.06,) * 3, pos_m=(0.15, -0.15, 0.03), rgba=(0.9, 0.1, 0.1, 1))
+    world = PhysicalWorld(SceneConfig(objects=(box,)))
+    with SimulatedD415(world) as camera:
         view = camera.ground_truth_view()
         frame = camera.read()
-        box = view.segmentation == handle.geom_id
-        assert box.sum() > 500
-        assert np.median(frame.depth_m[box & frame.valid]) < np.median(truth.depth_m[box])
-    finally:
-        slots.remove(handle)
-        mujoco.mj_forward(world.model, world.data)
+    seen = view.segmentation == world.objects[0].geom_id
+    assert seen.sum() > 500
+    assert np.median(frame.depth_m[seen & frame.valid]) < np.median(truth.depth_m[seen])  # the bare table's
 
 
 def test_ground_truth_view_is_noise_free_with_segmentation(world, camera, truth):

@@ -343,3 +343,10 @@ def test_the_encoders_read_numpys_rint_of_the_counts_to_the_bit():
         qpos[:6] = q
         world.follow_state(qpos, 0.0)
         assert np.array_equal(world.encoder_positions_rad(), np.rint(q / resolution) * resolution)
+
+
+def test_the_world_has_tool_slots_but_no_object_slots():
+    world = PhysicalWorld(SceneConfig(objects=(BOX, TOOL)))
+    names = [world.model.body(b).name for b in range(world.model.nbody)]
+    assert not [n for n in names if n.startswith("slot_")]  # nothing adds objects to the cell at run time
+    assert world.tools.capacity("forceps") == SceneConfig().object_slots.tools_per_kind

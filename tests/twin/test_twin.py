@@ -242,3 +242,33 @@ def test_joint_commands_set_the_same_servo_setpoints_from_arrays_and_lists_and_b
     with pytest.raises(ConfigError, match="joint velocity targets"):
         twin.command_joints(np.zeros(6), np.array([0.0, 0, math.inf, 0, 0, 0]))
     assert np.array_equal(twin.data.ctrl, before)  # nothing set by a refused command
+
+
+def test_the_robot_model_drops_the_slots_and_gives_the_twins_kinematics_to_the_bit():
+    from dualtwin.spatial import Pose, quat_from_axis_angle
+    from dualtwin.twin.scene import WorldVariant
+    from dualtwin.twin.scene_config import RobotMountConfig, SceneConfig
+
+    scene = SceneConfig(robot=RobotMountConfig(base_pos_m=(-0.28, 0.03, 0.01), base_yaw_deg=170.0))
+    offset = Pose(np.array([0.002, -0.001, 0.0005]), quat_from_axis_angle([0, 0, 1], 0.004))
+    with DigitalTwin(scene, variant=WorldVariant(base_offset=offset)) as full:
+        lean = full.robot_model()
+        names = [lean.body(b).name for b in range(lean.nbody)]
+        assert lean.nmocap == 0 and not [n for n in names if n.startswith(("slot_", "tool_"))]
+        assert full.model.nmocap > 0  # the twin keeps its slots
+        site, sites = full.model.site("pen_tip").id, lean.site("pen_tip").id
+        a, b = mujoco.MjData(full.model), mujoco.MjData(lean)
+        jac = [np.zeros((3, full.model.nv)) for _ in range(4)]
+        rng = np.random.default_rng(3)
+        for _ in range(20):
+            q = full.config.home_joints_rad + rng.uniform(-0.8, 0.8, 6)
+            for model, data, (jp, jr) in ((full.model, a, jac[:2]), (lean, b, jac[2:])):
+                data.qpos[:6] = q
+                mujoco.mj_kinematics(model, data)
+                mujoco.mj_comPos(model, data)
+                mujoco.mj_jacSite(model, data, jp, jr, model.site("pen_tip").id)
+            assert np.array_equal(a.site_xpos[site], b.site_xpos[sites])
+            assert np.array_equal(a.site_xmat[site], b.site_xmat[sites])
+            for name in names[1:]:
+                assert np.array_equal(a.body(name).xpos, b.body(name).xpos), name
+            assert np.array_equal(jac[0], jac[2]) and np.array_equal(jac[1], jac[3])

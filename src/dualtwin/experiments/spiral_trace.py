@@ -118,7 +118,7 @@ def run_spiral_trace(
     truth = world.ground_truth  # evaluation only: the summary's figures
     robot = SimulatedUR3(world=world)
     robot.connect()
-    rmp = RmpFlow(twin.model)
+    rmp = RmpFlow(twin.robot_model())
     rmp.reset(twin.joint_positions())
 
     path = spiral_target_path(scene, trace.speed_m_s, dt)

@@ -252,7 +252,7 @@ class OperatorSide:
         self.transport = transport
         self.channel = channel
         self.twin = DigitalTwin(config.scene, name="DT1")
-        self.rmp = RmpFlow(self.twin.model)
+        self.rmp = RmpFlow(self.twin.robot_model())
         self.rmp.reset(self.twin.joint_positions())
         self.mapper = MotionMapper(MotionMapperConfig(scaling=config.scaling))
         self.force = ForceRenderer(config.force, r_align=self.mapper.r_align, ratio=self.mapper.ratio)

@@ -284,7 +284,7 @@ class RemoteSide:
         self.transport = transport
         self.robot = robot
         self.twin = DigitalTwin(config.scene, name="DT2")
-        self.rmp = RmpFlow(self.twin.model)
+        self.rmp = RmpFlow(self.twin.robot_model())
         self.stats = RemoteStats()
         self.heartbeats = HeartbeatExchange(Role.REMOTE, clock)
         self._answering = False  # robot states go back from the first pose judged by the clock offset

@@ -7,6 +7,7 @@ the measured robot with `sync_joints()`. Both add, move and remove objects (`obj
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -21,7 +22,7 @@ from dualtwin.twin.gripper import GRIPPER_COMMAND_MAX
 from dualtwin.twin.objects import ObjectHandle, ObjectSlots
 from dualtwin.twin.render import RenderedFrame, SceneRenderer
 from dualtwin.twin.scene import WorldVariant, build_scene
-from dualtwin.twin.scene_config import SceneConfig
+from dualtwin.twin.scene_config import ObjectSlotsConfig, SceneConfig
 from dualtwin.twin.tool_slots import ToolSlots
 from dualtwin.twin.ur3 import JOINT_NAMES
 
@@ -167,7 +168,8 @@ class DigitalTwin:
     ):
         self.config = config or SceneConfig()
         self.name = name
-        self.model = build_scene(self.config, variant or WorldVariant())
+        self._variant = variant or WorldVariant()
+        self.model = build_scene(self.config, self._variant)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._arm_qpos = _as_slice([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
@@ -283,6 +285,18 @@ class DigitalTwin:
     def joint_velocities(self) -> np.ndarray:
         """The six arm joint velocities, rad/s."""
         return self.data.qvel[self._arm_dof].copy()
+
+    def robot_model(self) -> mujoco.MjModel:
+        """Compile this twin's cell without its object and tool slots: the same robot on the same mount
+        (calibration and variant included), for what needs the robot's kinematics alone (RMPflow).
+
+        A slot is a mocap body that each kinematics pass moves: the 96 of a default scene make a pass
+        (`mj_kinematics`, `mj_comPos`) some three times dearer than the robot's 13 bodies. The robot's
+        chain is computed from its own bodies alone, so its poses and Jacobians here are this model's, to
+        the bit (tests/twin/test_twin.py).
+        """
+        no_slots = ObjectSlotsConfig(spheres=0, boxes=0, cylinders=0, capsules=0, tools_per_kind=0)
+        return build_scene(dataclasses.replace(self.config, objects=(), object_slots=no_slots), self._variant)
 
     def gripper_position(self) -> float:
         """The jaw position on the command scale, 0 open … 255 closed."""
