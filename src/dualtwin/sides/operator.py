@@ -38,6 +38,7 @@ commands (scaling preset, home, stop/resume, the page's buttons) before the samp
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -251,7 +252,10 @@ class OperatorSide:
         self.clock = clock
         self.transport = transport
         self.channel = channel
-        self.twin = DigitalTwin(config.scene, name="DT1")
+        # DT1 adds spheres (the remote's foreign cloud, shown and felt) and known tools, nothing else: the
+        # other shapes' slots would only slow each physics step (ObjectSlotsConfig.keeping).
+        slots = config.scene.object_slots.keeping("sphere")
+        self.twin = DigitalTwin(dataclasses.replace(config.scene, object_slots=slots), name="DT1")
         self.rmp = RmpFlow(self.twin.robot_model())
         self.rmp.reset(self.twin.joint_positions())
         self.mapper = MotionMapper(MotionMapperConfig(scaling=config.scaling))

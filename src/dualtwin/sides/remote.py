@@ -283,7 +283,11 @@ class RemoteSide:
         self.clock = clock
         self.transport = transport
         self.robot = robot
-        self.twin = DigitalTwin(config.scene, name="DT2")
+        # DT2 places known tools as the camera finds them (tool slots) and no other object: foreign ones are
+        # obstacles by their clouds (ObstacleMemory). Shape slots would only slow each pass over DT2.
+        self.twin = DigitalTwin(
+            dataclasses.replace(config.scene, object_slots=config.scene.object_slots.keeping()), name="DT2"
+        )
         self.rmp = RmpFlow(self.twin.robot_model())
         self.stats = RemoteStats()
         self.heartbeats = HeartbeatExchange(Role.REMOTE, clock)

@@ -141,11 +141,10 @@ class PhysicalWorld:
         # The scene the twins believe in, calibration and all, stays `self.scene` (a simulated camera reports
         # its extrinsics from it); the model is the cell as it really stands.
         # Nothing adds objects to the cell while it runs (its objects are the scene's, its tools sit in their
-        # slots), so it has no object slots: 84 hidden mocap bodies would double the cost of each mj_step.
-        no_object_slots = dataclasses.replace(
-            self.scene.object_slots, spheres=0, boxes=0, cylinders=0, capsules=0
+        # slots), so it has no object slots (ObjectSlotsConfig.keeping: they double each mj_step's cost).
+        as_built = dataclasses.replace(
+            self.scene, calibration=None, object_slots=self.scene.object_slots.keeping()
         )
-        as_built = dataclasses.replace(self.scene, calibration=None, object_slots=no_object_slots)
         world_variant = variant.world_variant(as_built)
         if calibration_board is not None:
             world_variant = dataclasses.replace(world_variant, calibration_board=calibration_board)

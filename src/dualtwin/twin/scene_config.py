@@ -6,6 +6,7 @@ table top, z up, x pointing away from the robot base.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from dualtwin.errors import ConfigError
@@ -146,6 +147,16 @@ class ObjectSlotsConfig:
         for name in ("spheres", "boxes", "cylinders", "capsules", "tools_per_kind"):
             if not 0 <= getattr(self, name) <= 4096:
                 raise ConfigError(f"object_slots.{name} must be in [0, 4096], got {getattr(self, name)}")
+
+    def keeping(self, *shapes: str) -> ObjectSlotsConfig:
+        """Return these slots with only the given shapes' ("sphere", "box", "cylinder", "capsule") and the
+        tools': for a world whose code adds only those. Each slot is a mocap body that every physics and
+        kinematics pass moves, used or not (the default 84 shape slots double the cost of an mj_step)."""
+        fields = {"sphere": "spheres", "box": "boxes", "cylinder": "cylinders", "capsule": "capsules"}
+        unknown = set(shapes) - set(fields)
+        if unknown:
+            raise ConfigError(f"object slot shapes are {', '.join(fields)}; got {', '.join(sorted(unknown))}")
+        return dataclasses.replace(self, **{name: 0 for shape, name in fields.items() if shape not in shapes})
 
 
 @dataclass(frozen=True, kw_only=True)
