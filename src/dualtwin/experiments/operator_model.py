@@ -49,6 +49,7 @@ from typing import Protocol
 import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.experiments.operator_kernels import WALK_DRIFT, WALK_INTENT, pack_geometry, trace_step
 from dualtwin.haptics.device import GEOMAGIC_TOUCH_LIMITS, HapticLimits, HapticState
 from dualtwin.runtime.clock import Clock
 
@@ -291,8 +292,10 @@ class SimulatedOperator:
         self._rng = np.random.default_rng(p.noise_seed)
         self._last_s: float | None = None
         self._progress_m = 0.0
-        self._drift_hand = np.zeros(2)  # the heading noise's lateral displacement (hand space)
-        self._heading = 0.0
+        # The tracing's state (operator_kernels.py): the intended tip (xy, robot space, from the first
+        # tracing tick), the heading noise's lateral displacement (hand space) and the heading noise.
+        self._walk = np.zeros(5)
+        self._intending = False
         self._stage1: np.ndarray | None = None  # the neuromuscular lag's two stages (hand space)
         self._stage2: np.ndarray | None = None
         self._tremor_x = np.zeros(3)
@@ -325,12 +328,14 @@ class SimulatedOperator:
         # The nearest-point search: 5 mm either side of the last (the adjacent turn is a turn's length away).
         self._window = int(0.005 / self._spacing_m) + 1
         self._nearest_index = 0
-        self._intent: np.ndarray | None = None  # the hand's intended tip (xy, robot space), while tracing
         tangent = np.gradient(path, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        self._tangent = tangent
-        self._normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+        self._geometry = pack_geometry(path, tangent, np.column_stack([-tangent[:, 1], tangent[:, 0]]))
         self._speed_m_s = task.robot_speed_m_s(p)
+        self._walk_params = np.array([
+            self._spacing_m, self._length_m, task.path_width_m / 2, self._speed_m_s, p.crossover_rad_s,
+            self._heading_tau_s, p.heading_sd_rad, task.ratio,
+        ])  # fmt: skip
         start = np.array([path[0, 0], path[0, 1], task.paper_z_m])
         self._start_m = start
         self._above_m = start + np.array([0.0, 0.0, task.lift_m])
@@ -419,12 +424,13 @@ class SimulatedOperator:
         self._lag_sum += moved * lag
         self._lag_weight += moved
 
-    def _seen(self, ticks_back: int) -> np.ndarray | None:
-        """Return the tip the operator sees now: the screen's, ticks_back ms ago (None: none shown)."""
+    def _seen_row(self, ticks_back: int) -> int:
+        """Return the row of the screen's ring with the tip the operator sees now, ticks_back ms ago (−1:
+        none shown)."""
         if ticks_back >= self._tick or ticks_back >= self._ring:
-            return None
-        row = self._shown[(self._tick - ticks_back) % self._ring]
-        return None if math.isnan(row[0]) else row
+            return -1
+        row = (self._tick - ticks_back) % self._ring
+        return -1 if math.isnan(self._shown[row, 0]) else row
 
     def _intended_tip(self, elapsed: float, dt: float) -> np.ndarray:
         """Return where the operator means the tip to be now (robot space), advancing the trace; its xy,
@@ -443,7 +449,7 @@ class SimulatedOperator:
                 self.trace.trace_start_s = elapsed
             aim = self._trace_step(elapsed, dt)
             self._intentions[self._tick % self._ring] = aim
-            noisy = aim + self._drift_hand / task.ratio
+            noisy = aim + self._walk[WALK_DRIFT : WALK_DRIFT + 2] / task.ratio
             z = task.paper_z_m
             if self.trace.trace_end_s is not None:
                 u = _min_jerk((elapsed - self.trace.trace_end_s) / PEN_UP_S)
@@ -455,78 +461,49 @@ class SimulatedOperator:
         return intended
 
     def _trace_step(self, elapsed: float, dt: float) -> np.ndarray:
-        """Steer along the path from where the pen is seen; return the intended tip (xy, noise-free)."""
-        p, task = self.participant, self.task
-        half_width = task.path_width_m / 2
-        if self._intent is None:
-            self._intent = self._path[0].copy()
-        delay_ticks = self._delay_ticks
+        """Steer along the path from where the pen is seen; return the intended tip (xy, noise-free).
+
+        The arithmetic is operator_kernels.trace_step's (one kernel a tick); what it models:
+        - Where the pen is: a Smith predictor (Miall, Weir, Wolpert & Stein 1993, J Motor Behav 25:203):
+          the tip now is the tip seen plus what the hand did since, over the delays the operator knows (its
+          own, and an expert's learned lag). A delay it does not know (the link's, the video's) leaves the
+          prediction that much behind the pen. Nothing seen yet: its own intention is all it knows.
+        - Where on the path it believes the pen is (the nearest point within a few mm of the last: its arc
+          length), and how far off the path across it.
+        - The steering law's local form (Accot & Zhai 1997): the speed is proportional to the width across
+          the path, here the room the operator sees left to the nearer edge; stopped while it sees the pen
+          outside (move and wait, Ferrell 1965). It moves the pen along the path as it runs from where it
+          believes the pen is: behind the pen by a delay it does not know, on a curve that direction points
+          out of the curve by the angle the path turns in that delay (κ·v·delay), and the pen drifts that
+          way until it is seen off the path; the correction then comes that delay late too.
+        - The integral correction of the crossover model (McRuer & Jex 1967) on the error across the path.
+        - Heading noise (hand space): an Ornstein–Uhlenbeck heading error, correlation time one delay.
+        """
+        task, walk = self.task, self._walk
+        if not self._intending:
+            walk[WALK_INTENT : WALK_INTENT + 2] = self._path[0]
+            self._intending = True
         predicted_ticks = self._own_delay_ticks
         if task.practised and self._lag_weight > 0:  # and, an expert, the system's lag it has learned
             predicted_ticks += max(0, int(round(self._lag_sum / self._lag_weight)) - 2 * self._tau_ticks)
-        seen = self._seen(delay_ticks)
-        if seen is not None and predicted_ticks < self._tick:
-            # Smith predictor (Miall, Weir, Wolpert & Stein 1993, J Motor Behav 25:203): the tip now is the
-            # tip seen plus what the hand did since, over the delays the operator knows (its own). A delay
-            # it does not know (the link's, the video's) leaves the prediction that much behind the pen.
-            before = self._intentions[(self._tick - predicted_ticks) % self._ring]
-            pen = seen + self._intent - before
-        else:
-            pen = self._intent  # nothing seen yet: its own intention is all it knows of the pen
-        index, offset = self._nearest(pen)
-        # Where on the path it believes the pen is (its arc length), and how far off the path across it.
-        along = float(offset @ self._tangent[index])
-        believed_m = min(max(index * self._spacing_m + along, 0.0), self._length_m)
-        lateral = float(offset @ self._normal[index]) * self._normal[index]
+        seen_row = self._seen_row(self._delay_ticks)
+        before_row = (self._tick - predicted_ticks) % self._ring if predicted_ticks < self._tick else -1
         trace = self.trace
-        seen_error = abs(float(offset @ self._normal[index]))
+        tracing = trace.trace_end_s is None
+        draw = float(self._rng.standard_normal()) if dt > 0 else 0.0
+        index, seen_error, room, believed_m, ahead_m = trace_step(
+            walk, self._shown, self._intentions, seen_row, before_row, self._geometry, self._nearest_index,
+            self._window, self._walk_params, tracing, dt, draw,
+        )  # fmt: skip
+        self._nearest_index = index
         trace.seen_error_max_m = max(trace.seen_error_max_m, seen_error)
-        # The steering law's local form (Accot & Zhai 1997): the speed is proportional to the width across
-        # the path, here the room the operator sees left to the nearer edge; stopped while it sees the pen
-        # outside (move and wait, Ferrell 1965). It moves the pen along the path as it runs from where it
-        # believes the pen is: behind the pen by a delay it does not know, on a curve that direction points
-        # out of the curve by the angle the path turns in that delay (κ·v·delay), and the pen drifts that
-        # way until it is seen off the path; the correction then comes that delay late too.
-        room = max(0.0, 1.0 - seen_error / half_width)
-        if trace.trace_end_s is None:
+        if tracing:
             if room == 0.0:
                 trace.waiting_s += dt
-            speed = self._speed_m_s * room
-            ahead_m = min(believed_m + speed * dt, self._length_m)
-            self._intent = self._intent + self._interpolate(ahead_m) - self._interpolate(believed_m)
             self._progress_m = believed_m
             if ahead_m >= self._length_m:
                 trace.trace_end_s = elapsed
-        else:
-            speed = 0.0
-        # The integral correction of the crossover model (McRuer & Jex 1967) on the error across the path.
-        self._intent = self._intent - p.crossover_rad_s * lateral * dt
-        # Heading noise (hand space): an Ornstein–Uhlenbeck heading error, correlation time one delay.
-        tau = self._heading_tau_s
-        if dt > 0:
-            self._heading += -self._heading * dt / tau + p.heading_sd_rad * math.sqrt(2 * dt / tau) * float(
-                self._rng.standard_normal()
-            )
-            self._drift_hand += speed * task.ratio * math.sin(self._heading) * self._normal[index] * dt
-        return self._intent.copy()
-
-    def _nearest(self, point: np.ndarray) -> tuple[int, np.ndarray]:
-        """Return the path's point nearest `point` within a few mm of the last one, and the offset from it
-        (2,): where on the path the operator believes the pen is, and how far off it."""
-        last = self._nearest_index
-        lo, hi = max(0, last - self._window), min(len(self._path), last + self._window + 1)
-        offsets = point - self._path[lo:hi]
-        k = int(np.argmin(np.einsum("ij,ij->i", offsets, offsets)))
-        self._nearest_index = lo + k
-        return self._nearest_index, offsets[k]
-
-    def _interpolate(self, progress_m: float) -> np.ndarray:
-        """Return the path's point at arc length progress_m (linear between its points)."""
-        path, spacing = self._path, self._spacing_m
-        f = progress_m / spacing
-        i = min(int(f), len(path) - 2)
-        u = f - i
-        return path[i] + u * (path[i + 1] - path[i])
+        return walk[WALK_INTENT : WALK_INTENT + 2].copy()
 
     def _neuromuscular(self, intended_stylus_m: np.ndarray, dt: float) -> np.ndarray:
         """Two first-order stages of τ: the critically damped second-order lag from intention to hand."""
