@@ -93,3 +93,39 @@ def test_the_kernel_steps_as_the_numpy_code_did(monkeypatch, ratio, delay_s):
             break
     assert len(compared) > 1000 and sum(compared) > 500  # traced, off the centre line most of the time
     assert operator.trace.trace_end_s is not None
+
+
+def numpy_hand(intended, homes, hand, noise, first, ratio, a, dt, shaking, scale, damping, stiffness):
+    """operator_model.py's to_stylus, _neuromuscular and _tremor as they were written on numpy 3-vectors."""
+    stage1, stage2, x, v = (row.copy() for row in hand)
+    stylus = homes[0] + ratio * (intended - homes[1])
+    if first:
+        stage1, stage2 = stylus.copy(), stylus.copy()
+    else:
+        stage1 += a * (stylus - stage1)
+        stage2 += a * (stage1 - stage2)
+    if shaking:
+        v += (noise * scale - damping * v - stiffness * x) * dt
+        x += v * dt
+    return stage2 + x, np.array([stage1, stage2, x, v])
+
+
+def test_the_hand_kernel_is_the_numpy_hand_to_the_bit(monkeypatch):
+    kernel, ticks = om.hand_step, []
+
+    def both(intended, homes, hand, noise, first, ratio, a, dt, shaking, scale, damping, stiffness, out):
+        expected, expected_hand = numpy_hand(
+            intended, homes, hand, noise, first, ratio, a, dt, shaking, scale, damping, stiffness
+        )
+        kernel(intended, homes, hand, noise, first, ratio, a, dt, shaking, scale, damping, stiffness, out)
+        assert np.array_equal(out, expected) and np.array_equal(hand, expected_hand)
+        ticks.append(shaking)
+
+    monkeypatch.setattr(om, "hand_step", both)
+    clock = SimulatedClock()
+    operator = SimulatedOperator(draw_participants(1, 5)[0], _task(1.3), clock)
+    operator.connect()
+    for k in range(3000):
+        clock.set(k / 1000)
+        operator.read()
+    assert len(ticks) == 3000 and ticks[0] is False and all(ticks[1:])  # the first read: no time passed

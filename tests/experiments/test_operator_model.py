@@ -149,7 +149,9 @@ def test_tremor_has_the_participants_rms_and_frequency():
     participant = draw_participants(1, 0)[0]
     operator = SimulatedOperator(participant, _task(), SimulatedClock())
     operator.connect()
-    samples = np.array([operator._tremor(1e-3) for _ in range(20000)])[2000:, 0]
+    held = np.asarray(operator.task.tool_home_m, dtype=float)  # the intention still: the hand's noise alone
+    samples = np.array([operator._hand(held, 1e-3) for _ in range(20000)])[2000:, 0]
+    samples = samples - operator.task.stylus_home_m[0]
     assert np.sqrt(np.mean(samples**2)) == pytest.approx(participant.tremor_rms_m, rel=0.25)
     spectrum = np.abs(np.fft.rfft(samples - samples.mean()))
     peak_hz = np.fft.rfftfreq(len(samples), 1e-3)[int(np.argmax(spectrum))]

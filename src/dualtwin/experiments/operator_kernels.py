@@ -13,6 +13,8 @@ Packed inputs (numba unboxes each array on every call):
 - `geometry` (N, 6) per path point: position (xy), unit tangent (xy), unit normal (xy).
 - `params` (8,): point spacing, path length, half the path's width (m), the speed with an open path (m/s),
   the crossover gain (rad/s), the heading noise's correlation time (s) and SD (rad), the motion ratio.
+- `homes` (2, 3): the stylus's home and the tool's (the motion map's origins).
+- `hand` (4, 3), read and written: the neuromuscular lag's two stages, the tremor's position and velocity.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import math
 import numpy as np
 from numba import njit, types
 
-from dualtwin.small_vectors import MAT, OUT, VEC, fma
+from dualtwin.small_vectors import MAT, OUT, OUT2, VEC, fma
 
 WALK_INTENT, WALK_DRIFT, WALK_HEADING = 0, 2, 4
 P_SPACING, P_LENGTH, P_HALF_WIDTH, P_SPEED, P_CROSSOVER, P_HEADING_TAU, P_HEADING_SD, P_RATIO = range(8)
@@ -104,3 +106,37 @@ def trace_step(
         walk[WALK_DRIFT] += sway * nx * dt
         walk[WALK_DRIFT + 1] += sway * ny * dt
     return index, seen_error, room, believed_m, ahead_m
+
+
+HAND_STAGE1, HAND_STAGE2, HAND_TREMOR_X, HAND_TREMOR_V = range(4)
+
+
+@njit(
+    types.void(VEC, MAT, OUT2, VEC, types.boolean, types.float64, types.float64, types.float64,
+               types.boolean, types.float64, types.float64, types.float64, OUT),
+    cache=True,
+    nogil=True,
+)  # fmt: skip
+def hand_step(
+    intended_m, homes, hand, noise, first, ratio, a, dt, shaking, noise_scale, damping, stiffness, out
+):  # pragma: no cover - numba
+    """From the intended tip (robot space) to the stylus (operator_model.py's `read`), numpy's order:
+    the inverse motion map, the neuromuscular lag's two first-order stages (gain `a` a tick; on the
+    `first` tick both start at the stylus) and, while `shaking`, the tremor's resonance x'' + 2ζω x' + ω² x
+    = q w (damping 2ζω, stiffness ω², `noise` the tick's normal draws, noise_scale q/√dt), semi-implicit
+    Euler. Writes `hand` and the stylus position into `out` (3,)."""
+    for k in range(3):
+        stylus = homes[0, k] + ratio * (intended_m[k] - homes[1, k])
+        if first:
+            hand[HAND_STAGE1, k] = stylus
+            hand[HAND_STAGE2, k] = stylus
+        else:
+            hand[HAND_STAGE1, k] += a * (stylus - hand[HAND_STAGE1, k])
+            hand[HAND_STAGE2, k] += a * (hand[HAND_STAGE1, k] - hand[HAND_STAGE2, k])
+        if shaking:
+            v = hand[HAND_TREMOR_V, k]
+            x = hand[HAND_TREMOR_X, k]
+            v += (noise[k] * noise_scale - damping * v - stiffness * x) * dt
+            hand[HAND_TREMOR_V, k] = v
+            hand[HAND_TREMOR_X, k] = x + v * dt
+        out[k] = hand[HAND_STAGE2, k] + hand[HAND_TREMOR_X, k]

@@ -49,7 +49,13 @@ from typing import Protocol
 import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
-from dualtwin.experiments.operator_kernels import WALK_DRIFT, WALK_INTENT, pack_geometry, trace_step
+from dualtwin.experiments.operator_kernels import (
+    WALK_DRIFT,
+    WALK_INTENT,
+    hand_step,
+    pack_geometry,
+    trace_step,
+)
 from dualtwin.haptics.device import GEOMAGIC_TOUCH_LIMITS, HapticLimits, HapticState
 from dualtwin.runtime.clock import Clock
 
@@ -107,6 +113,8 @@ SPEED_MECHANISMS = ("hand_speed", "visual_width")
 # hand's own movement weighs an estimate.
 LAG_SEARCH_TICKS = 600
 LAG_WEIGHT_S = 0.1
+_NO_NOISE = np.zeros(3)  # the tremor's draws on a tick it holds still (no time passed, or no tremor)
+_NO_NOISE.setflags(write=False)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -296,10 +304,11 @@ class SimulatedOperator:
         # tracing tick), the heading noise's lateral displacement (hand space) and the heading noise.
         self._walk = np.zeros(5)
         self._intending = False
-        self._stage1: np.ndarray | None = None  # the neuromuscular lag's two stages (hand space)
-        self._stage2: np.ndarray | None = None
-        self._tremor_x = np.zeros(3)
-        self._tremor_v = np.zeros(3)
+        # The hand (operator_kernels.hand_step): the neuromuscular lag's two stages (hand space, from the
+        # first read), the tremor's position and velocity.
+        self._hand_state = np.zeros((4, 3))
+        self._hand_first = True
+        self._homes = np.array([task.stylus_home_m, task.tool_home_m], dtype=float)
         # The screen's samples and the corrections issued, one per ms, for the delays looked back over.
         self._ring = 4096
         self._shown = np.full((self._ring, 2), np.nan)
@@ -314,7 +323,7 @@ class SimulatedOperator:
         self._heading_tau_s = max(p.visuomotor_delay_s, 1e-3)
         omega = 2 * math.pi * p.tremor_hz
         zeta = TREMOR_BANDWIDTH_HZ / (2 * p.tremor_hz)  # half-power bandwidth 2ζf
-        self._tremor_omega, self._tremor_zeta = omega, zeta
+        self._tremor_damping, self._tremor_stiffness = 2 * zeta * omega, omega * omega
         self._tremor_q = p.tremor_rms_m * math.sqrt(4 * zeta * omega**3)
         self._lag_sum = 0.0  # an expert's estimate of the lag from intention to screen (ticks), weighted
         self._lag_weight = 0.0
@@ -385,8 +394,7 @@ class SimulatedOperator:
         self._last_s = elapsed
         self._look(elapsed)
         intended = self._intended_tip(elapsed, dt)  # robot space (3,)
-        hand = self._neuromuscular(self.task.to_stylus(intended), dt)
-        hand = hand + self._tremor(dt)
+        hand = self._hand(intended, dt)
         self._tick += 1
         return HapticState.owning(hand, self._orientation, 0, now, True)
 
@@ -505,27 +513,24 @@ class SimulatedOperator:
                 trace.trace_end_s = elapsed
         return walk[WALK_INTENT : WALK_INTENT + 2].copy()
 
-    def _neuromuscular(self, intended_stylus_m: np.ndarray, dt: float) -> np.ndarray:
-        """Two first-order stages of τ: the critically damped second-order lag from intention to hand."""
-        if self._stage1 is None or self._stage2 is None:
-            self._stage1 = intended_stylus_m.copy()
-            self._stage2 = intended_stylus_m.copy()
-            return self._stage2.copy()
-        a = 1.0 - math.exp(-dt / self.participant.neuromuscular_tau_s) if dt > 0 else 0.0
-        self._stage1 += a * (intended_stylus_m - self._stage1)
-        self._stage2 += a * (self._stage1 - self._stage2)
-        return self._stage2.copy()
-
-    def _tremor(self, dt: float) -> np.ndarray:
-        """A narrow-band (resonant) noise per axis at the participant's tremor frequency and RMS."""
+    def _hand(self, intended_m: np.ndarray, dt: float) -> np.ndarray:
+        """Return the stylus position for the intended tip (robot space): through the inverse motion map,
+        two first-order stages of τ (the critically damped second-order lag from intention to hand), and
+        a narrow-band (resonant) noise per axis at the participant's tremor frequency and RMS
+        (operator_kernels.hand_step)."""
         p = self.participant
-        if dt <= 0 or p.tremor_rms_m == 0:
-            return self._tremor_x.copy()
-        omega, zeta, q = self._tremor_omega, self._tremor_zeta, self._tremor_q
-        noise = self._rng.standard_normal(3) * (q / math.sqrt(dt))
-        self._tremor_v += (noise - 2 * zeta * omega * self._tremor_v - omega * omega * self._tremor_x) * dt
-        self._tremor_x += self._tremor_v * dt  # semi-implicit Euler: stable at 1 kHz for ≤ 30 Hz
-        return self._tremor_x.copy()
+        a = 1.0 - math.exp(-dt / p.neuromuscular_tau_s) if dt > 0 else 0.0
+        shaking = dt > 0 and p.tremor_rms_m != 0
+        noise, scale = (
+            (self._rng.standard_normal(3), self._tremor_q / math.sqrt(dt)) if shaking else (_NO_NOISE, 0.0)
+        )
+        out = np.empty(3)
+        hand_step(
+            intended_m, self._homes, self._hand_state, noise, self._hand_first, self.task.ratio, a, dt,
+            shaking, scale, self._tremor_damping, self._tremor_stiffness, out,
+        )  # fmt: skip
+        self._hand_first = False
+        return out
 
 
 @dataclass(frozen=True, kw_only=True)
