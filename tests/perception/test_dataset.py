@@ -55,7 +55,7 @@ def test_written_labels_are_the_boxes_of_each_tools_segmentation(tmp_path):
     manifest = write_dataset(tmp_path / "ds", count, seed, val_fraction=0.0, progress=False)
     assert manifest.images == {"train": count, "val": 0}
     # Image n again, in a world of its own: what the writer labelled is what the camera's truth shows.
-    world = PhysicalWorld(dataset_scene(), seed=seed)
+    world = PhysicalWorld(dataset_scene(), seed=seed, keep_object_slots=True)
     with SimulatedD415(world, SimulatedD415Config(seed=seed)) as camera:
         cell = RandomisedCell(world, camera)
         seen_cut = False
@@ -170,3 +170,9 @@ def test_the_command_writes_a_dataset_with_a_progress_bar_and_rejects_bad_flags(
     )
     result = runner.invoke(app, ["dataset", "--images", "0", "--out", str(tmp_path / "bad")])
     assert result.exit_code == 2 and "--images must be a whole number" in result.output
+
+
+def test_a_world_without_object_slots_is_refused_with_the_way_to_build_it():
+    world = PhysicalWorld(dataset_scene())
+    with SimulatedD415(world) as camera, pytest.raises(ConfigError, match="keep_object_slots=True"):
+        RandomisedCell(world, camera)

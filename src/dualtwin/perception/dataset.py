@@ -175,7 +175,7 @@ def write_dataset(
         (out / "images" / split).mkdir(parents=True, exist_ok=True)
         (out / "labels" / split).mkdir(parents=True, exist_ok=True)
 
-    world = PhysicalWorld(dataset_scene(scene), seed=seed)
+    world = PhysicalWorld(dataset_scene(scene), seed=seed, keep_object_slots=True)  # the distractors'
     camera = SimulatedD415(world, SimulatedD415Config(seed=seed))
     camera.connect()
     intrinsics = camera.intrinsics

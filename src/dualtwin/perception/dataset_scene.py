@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.camera.simulated import SimulatedD415
+from dualtwin.errors import ConfigError
 from dualtwin.sim.world import PhysicalWorld
 from dualtwin.spatial import quat_from_axis_angle, quat_from_euler_xyz
 from dualtwin.twin.objects import ObjectSlots
@@ -89,6 +90,11 @@ class RandomisedCell:
         self.world, self.camera = world, camera
         m = world.model
         self._objects = ObjectSlots(m, world.data)
+        if not any(self._objects.capacity(shape) for shape in ("sphere", "box", "cylinder", "capsule")):
+            raise ConfigError(
+                "the dataset's world has no object slots for its distractors: build it with "
+                "PhysicalWorld(dataset_scene(), keep_object_slots=True)"
+            )
         self._table = m.geom("table_top").id
         self._sheet = m.geom("sheet").id
         self._sheet_mat = int(m.geom_matid[self._sheet])

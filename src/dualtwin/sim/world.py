@@ -111,6 +111,8 @@ class PhysicalWorld:
     A scene's `calibration` (what the twins believe after a registration) does not move anything here: the
     world is built from the scene as the file gives it, with the variant's offsets. `calibration_board`
     lays a ChArUco board on the table (twin/calibration_board.py), as a person does to register the cell.
+    The model has the scene's tool slots but no object slots (nothing adds objects to a running cell);
+    `keep_object_slots` keeps them, for code that adds objects itself (the dataset's distractors).
     """
 
     def __init__(
@@ -122,6 +124,7 @@ class PhysicalWorld:
         wall_time: Callable[[], float] | None = None,
         tip_record_hz: float = DEFAULT_TIP_RECORD_HZ,
         calibration_board: CalibrationBoardConfig | None = None,
+        keep_object_slots: bool = False,
     ) -> None:
         self.scene = scene or SceneConfig()
         variant = variant or PhysicalVariant()
@@ -140,11 +143,10 @@ class PhysicalWorld:
 
         # The scene the twins believe in, calibration and all, stays `self.scene` (a simulated camera reports
         # its extrinsics from it); the model is the cell as it really stands.
-        # Nothing adds objects to the cell while it runs (its objects are the scene's, its tools sit in their
-        # slots), so it has no object slots (ObjectSlotsConfig.keeping: they double each mj_step's cost).
-        as_built = dataclasses.replace(
-            self.scene, calibration=None, object_slots=self.scene.object_slots.keeping()
-        )
+        # A running cell's objects are the scene's and its tools sit in their slots: it has no object slots
+        # (ObjectSlotsConfig.keeping: they double each mj_step's cost) unless its code adds objects.
+        slots = self.scene.object_slots if keep_object_slots else self.scene.object_slots.keeping()
+        as_built = dataclasses.replace(self.scene, calibration=None, object_slots=slots)
         world_variant = variant.world_variant(as_built)
         if calibration_board is not None:
             world_variant = dataclasses.replace(world_variant, calibration_board=calibration_board)
