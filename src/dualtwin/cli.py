@@ -2030,8 +2030,8 @@ def experiment_all(
 
     Writes `OUT/report.md` (the tables and figures), `OUT/results.json` (`spiral.<feedback>_<rtt>ms.*`,
     `scaling.<mode>.*`, `bandwidth.*`, and `run`: the commit, the options, each part's wall time) and each
-    part's PNGs. The full run: about 1,770 CPU-s (15 min on two quiet cores of a 2.45 GHz AMD EPYC VM);
-    `--quick` costs about 80 CPU-s.
+    part's PNGs. The full run: about 1,100 CPU-s (9 min 27 s on two quiet cores of a 2.45 GHz AMD EPYC
+    VM); `--quick` about 80 CPU-s (47 s).
     """
     _start_logging(log_level, log_file)
     from dualtwin.experiments.report import AllOptions, ProgressBar, run_all
