@@ -5,7 +5,7 @@ step, written on numpy's 2-vectors, cost ~20 µs a tick in per-call overhead (ab
 feedback run's CPU). This is the same arithmetic on scalars, operation for operation in the numpy code's
 order (elementwise sums and products round alike), its dot products fma chains as small_vectors.dot's
 (numpy's `@` on OpenBLAS's Haswell kernel; another CPU's BLAS may round their last bit differently).
-tests/experiments/test_operator_kernels.py checks it against the numpy step it replaced.
+tests/experiments/test_operator_model.py checks it against the numpy step it replaced.
 
 Packed inputs (numba unboxes each array on every call):
 - `walk` (5,), read and written: the intended tip (xy), the heading noise's drift (xy, hand space), the
