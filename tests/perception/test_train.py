@@ -215,6 +215,9 @@ def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path, mo
     assert (started.stopped_by, started.card.epochs, started.card.init_epochs) == ("epochs", 2, 3)
     assert started.card.init_weights == str(more.onnx_path)
     assert started.card.command.endswith(f"--init-weights {more.onnx_path}")
+    # a chain of runs keeps its whole history: 3 epochs, then 2 from that model, then from this one
+    chained = train_detector(data, tmp_path / "chained", init_weights=started.onnx_path, **kwargs)
+    assert (chained.card.epochs, chained.card.init_epochs) == (2, 5)
 
 
 def test_the_shipped_model_matches_its_card_and_the_catalogue():

@@ -156,7 +156,7 @@ class ModelCard:
     data_command: str | None
     s_per_epoch: float | None  # mean wall time of this session's epochs (validation included)
     init_weights: str | None = None  # the ONNX model training started from (None: from scratch)
-    init_epochs: int | None = None  # the epochs that model had had, from its card (None: unknown)
+    init_epochs: int | None = None  # every epoch that model had had, its own start's too (None: unknown)
     model: str = MODEL_NAME
     onnx_opset: int = 17
     onnx_output_shape: tuple[int, ...] = ()
@@ -426,12 +426,20 @@ def _start_from_onnx(
 
 
 def _card_epochs(onnx_path: Path) -> int | None:
-    """Return the epochs of the model card beside an ONNX file (`X.json` for `X.onnx`), None without one."""
+    """Return every epoch the model beside an ONNX file had had, from its card (`X.json` for `X.onnx`).
+
+    A model fine-tuned from another counts that one's too (`epochs + init_epochs`), so a chain of runs
+    keeps its whole history; None without a card or with an unreadable count.
+    """
     try:
-        epochs = json.loads(onnx_path.with_suffix(".json").read_text()).get("epochs")
+        card = json.loads(onnx_path.with_suffix(".json").read_text())
+        epochs, before = card.get("epochs"), card.get("init_epochs", 0)
     except (OSError, ValueError, AttributeError):
         return None
-    return epochs if isinstance(epochs, int) and not isinstance(epochs, bool) else None
+    counts = (epochs, 0 if before is None else before)
+    if not all(isinstance(count, int) and not isinstance(count, bool) for count in counts):
+        return None
+    return counts[0] + counts[1]
 
 
 def validate_weights(
