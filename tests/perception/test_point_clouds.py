@@ -60,3 +60,31 @@ def test_the_shared_key_search_is_isin_any():
         answers.append(bool(np.isin(a, b).any()))
         assert _any_shared_key(a, b) == answers[-1]
     assert 0 < sum(answers) < len(answers)
+
+
+def _unique_and_bincount_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """The numpy version the kernels replaced: np.unique's inverse, then one np.bincount an axis."""
+    from dualtwin.perception.point_clouds import voxel_keys
+
+    _, inverse, counts = np.unique(
+        voxel_keys(points_m, voxel_size_m), return_inverse=True, return_counts=True
+    )
+    sums = np.stack([np.bincount(inverse, weights=points_m[:, k]) for k in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_voxel_downsample_equals_unique_and_bincount_to_the_bit(dtype):
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        n = int(rng.integers(1, 4000))
+        points = (rng.normal(0.0, [0.002, 0.05, 1.0][trial % 3], (n, 3)) + rng.normal(0.0, 1.0, 3)).astype(
+            dtype
+        )
+        if trial % 4 == 0:
+            points = np.repeat(points[: max(n // 50, 1)], 50, axis=0)  # many points on one spot
+        voxel_m = float(rng.choice([0.001, 0.005, 0.02]))
+        expected = _unique_and_bincount_downsample(points, voxel_m)
+        got = voxel_downsample(points, voxel_m)
+        assert got.dtype == np.float64 and got.shape == expected.shape
+        assert np.array_equal(got, expected), trial

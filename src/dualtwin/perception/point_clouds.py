@@ -33,10 +33,48 @@ def voxel_downsample(points_m: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """Return the centroid of the points in each occupied voxel (M×3, in voxel-key order)."""
     if len(points_m) == 0:
         return np.empty((0, 3))
-    keys = voxel_keys(points_m, voxel_size_m)
-    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    sums = np.stack([np.bincount(inverse, weights=points_m[:, k]) for k in range(3)], axis=1)
-    return sums / counts[:, None]
+    points = np.asarray(points_m)
+    if points.dtype == np.float64:
+        keys = _voxel_keys_f64(points, float(voxel_size_m))
+    else:  # float32 divides in float32 (NumPy's scalar rule), which the kernel would not
+        keys = voxel_keys(points, voxel_size_m)
+        points = points.astype(np.float64)
+    # A stable sort keeps each voxel's points in their order: the sums are np.bincount's, to the bit.
+    return _voxel_means(keys, np.argsort(keys, kind="stable"), points)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_keys_f64(points, voxel_size_m):
+    """`voxel_keys` of float64 points in one pass (the same floor of the same quotient)."""
+    keys = np.empty(points.shape[0], np.int64)
+    for i in range(points.shape[0]):
+        x = np.int64(np.floor(points[i, 0] / voxel_size_m)) + _KEY_OFFSET
+        y = np.int64(np.floor(points[i, 1] / voxel_size_m)) + _KEY_OFFSET
+        z = np.int64(np.floor(points[i, 2] / voxel_size_m)) + _KEY_OFFSET
+        keys[i] = (x << (2 * _KEY_BITS)) | (y << _KEY_BITS) | z
+    return keys
+
+
+@njit(cache=True, nogil=True)
+def _voxel_means(keys, order, points):
+    """The mean point of each run of equal keys along `order` (keys sorted by it), run by run."""
+    n = keys.shape[0]
+    runs = 1
+    for i in range(1, n):
+        runs += keys[order[i]] != keys[order[i - 1]]
+    means = np.empty((runs, 3))
+    run, count, sx, sy, sz = 0, 0, 0.0, 0.0, 0.0
+    for i in range(n):
+        j = order[i]
+        if i > 0 and keys[j] != keys[order[i - 1]]:
+            means[run, 0], means[run, 1], means[run, 2] = sx / count, sy / count, sz / count
+            run, count, sx, sy, sz = run + 1, 0, 0.0, 0.0, 0.0
+        sx += points[j, 0]
+        sy += points[j, 1]
+        sz += points[j, 2]
+        count += 1
+    means[run, 0], means[run, 1], means[run, 2] = sx / count, sy / count, sz / count
+    return means
 
 
 @njit(types.boolean(_KEYS, _KEYS), cache=True, nogil=True)
