@@ -123,6 +123,10 @@ def test_a_page_receives_each_moved_bodys_pose_and_nothing_for_a_still_one(serve
         listener.wait_for_scene()
         qpos = _random_qpos(model, 3)
         scene.show_snapshot(scene_snapshot(dt1_qpos=qpos))
+        # The page gets the messages in order: once a marker sent after them is there, all of them are
+        # (DT1's and the ghost's, which the check below does not look at), and none can count as a resend.
+        scene.api.add_frame("/test_marker_first", show_axes=False)
+        _wait_until(lambda: listener.node_pose("/test_marker_first") is not None)
         truth = _kinematics(model, qpos)
         paths = {b: path for b, path in scene.dt1_tree.path.items()}
 

@@ -166,5 +166,8 @@ def test_remote_robot_ur_reports_a_lost_controller_as_a_fault_and_writes_its_rep
         watcher.join(5.0)
         assert result.exit_code == 3, result.output
         fault = json.loads(out.read_text())["stats"]["fault"]
-        # ur_rtde's own DeviceError, or its segfault on this (its servoJ/receive-thread race): both reported.
-        assert "connection" in fault.lower() or "SIGSEGV (signal 11)" in fault, fault
+        # However the lost controller shows first, it is the fault: ur_rtde's own DeviceError, its segfault
+        # on this (its servoJ/receive-thread race), or the gripper's URCap socket on that controller closing
+        # (the same process served it: which the servo tick meets first depends on the load).
+        lost_gripper = f"URCap on {fake.host} closed its socket" in fault
+        assert "connection" in fault.lower() or "SIGSEGV (signal 11)" in fault or lost_gripper, fault
