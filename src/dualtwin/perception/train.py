@@ -433,13 +433,12 @@ def _card_epochs(onnx_path: Path) -> int | None:
     """
     try:
         card = json.loads(onnx_path.with_suffix(".json").read_text())
-        epochs, before = card.get("epochs"), card.get("init_epochs", 0)
+        epochs, before = card.get("epochs"), card.get("init_epochs") or 0  # null: trained from scratch
     except (OSError, ValueError, AttributeError):
         return None
-    counts = (epochs, 0 if before is None else before)
-    if not all(isinstance(count, int) and not isinstance(count, bool) for count in counts):
+    if not all(isinstance(count, int) and not isinstance(count, bool) for count in (epochs, before)):
         return None
-    return counts[0] + counts[1]
+    return epochs + before
 
 
 def validate_weights(
