@@ -301,9 +301,12 @@ def trace(
 @app.command("train-detector")
 def train_detector_command(
     data: Annotated[
-        Path,
+        list[Path],
         typer.Option(
-            "--data", help="A `dualtwin dataset` folder (images/, labels/, data.yaml).", file_okay=False
+            "--data",
+            help="A `dualtwin dataset` folder (images/, labels/, data.yaml); repeat it to train on several "
+            "together (their held-out splits validate together).",
+            file_okay=False,
         ),
     ],
     out: Annotated[

@@ -17,7 +17,9 @@ from dualtwin.perception.train import (
     MODEL_CARD_KEYS,
     TrainConfig,
     _StopRequests,
+    _write_data_yaml,
     read_dataset,
+    read_datasets,
     train_command,
     train_detector,
 )
@@ -90,6 +92,34 @@ def test_read_dataset_says_what_is_missing(tmp_path):
         read_dataset(data)
 
 
+def test_several_datasets_train_together_with_the_same_classes_once_each(tmp_path):
+    import yaml
+
+    first = write_tiny_dataset(tmp_path / "a", train=4, val=2, seed=1)
+    second = write_tiny_dataset(tmp_path / "b", train=3, val=1, seed=2)
+    infos = read_datasets([first, second])
+    assert [(info.seed, info.images_train, info.images_val) for info in infos] == [(1, 4, 2), (2, 3, 1)]
+    assert read_datasets(first) == infos[:1]
+    data_yaml, classes = _write_data_yaml(infos, tmp_path)
+    data = yaml.safe_load(data_yaml.read_text())
+    assert classes == CLASSES and data["names"] == dict(enumerate(CLASSES))
+    assert data["train"] == [str(first.resolve() / "images/train"), str(second.resolve() / "images/train")]
+    assert data["val"] == [str(first.resolve() / "images/val"), str(second.resolve() / "images/val")]
+    one = yaml.safe_load(_write_data_yaml(infos[:1], tmp_path)[0].read_text())
+    assert (one["path"], one["train"], one["val"]) == (str(first.resolve()), "images/train", "images/val")
+
+    with pytest.raises(ConfigError, match="given twice"):
+        read_datasets([first, tmp_path / "a" / ".." / "a"])
+    with pytest.raises(ConfigError, match="no dataset given"):
+        read_datasets([])
+    names = (second / "data.yaml").read_text().replace("0: scalpel", "0: lancet")
+    (second / "data.yaml").write_text(names)
+    with pytest.raises(ConfigError, match="must have the same classes"):
+        _write_data_yaml(read_datasets([first, second]), tmp_path)
+    command = train_command([first, second], "o", TrainConfig(epochs=2))
+    assert command.startswith(f"dualtwin train-detector --data {first} --data {second} --out o ")
+
+
 def test_an_existing_run_is_not_overwritten_without_resume(tmp_path):
     data = write_tiny_dataset(tmp_path / "data")
     last = tmp_path / "out" / "run" / "weights" / "last.pt"
@@ -123,6 +153,7 @@ def test_cli_help_and_bad_epochs(tmp_path):
     assert result.exit_code == 0
     for flag in ("--data", "--out", "--epochs", "--resume", "--imgsz", "--batch", "--stop-after-min"):
         assert flag in result.output
+    assert "repeat it" in result.output  # several datasets together
     data = write_tiny_dataset(tmp_path / "data")
     result = runner.invoke(
         app, ["train-detector", "--data", str(data), "--out", str(tmp_path), "--epochs", "0"]
@@ -215,9 +246,20 @@ def test_tiny_training_stops_on_its_budget_resumes_and_exports_onnx(tmp_path, mo
     assert (started.stopped_by, started.card.epochs, started.card.init_epochs) == ("epochs", 2, 3)
     assert started.card.init_weights == str(more.onnx_path)
     assert started.card.command.endswith(f"--init-weights {more.onnx_path}")
-    # a chain of runs keeps its whole history: 3 epochs, then 2 from that model, then from this one
-    chained = train_detector(data, tmp_path / "chained", init_weights=started.onnx_path, **kwargs)
+    # a chain of runs keeps its whole history: 3 epochs, then 2 from that model, then from this one,
+    # which trains on a second dataset beside the first
+    more_data = write_tiny_dataset(tmp_path / "more-data", train=4, val=2, seed=5)
+    chained = train_detector(
+        [data, more_data], tmp_path / "chained", init_weights=started.onnx_path, **kwargs
+    )
     assert (chained.card.epochs, chained.card.init_epochs) == (2, 5)
+    assert (chained.card.images_train, chained.card.images_val, chained.card.data_seed) == (10, 5, 0)
+    card = json.loads(chained.card_path.read_text())
+    assert [(one["dir"], one["seed"], one["images_train"]) for one in card["datasets"]] == [
+        (str(data.resolve()), 0, 6),
+        (str(more_data.resolve()), 5, 4),
+    ]
+    assert f"--data {data} --data {more_data} " in card["command"]
 
 
 def test_the_shipped_model_matches_its_card_and_the_catalogue():

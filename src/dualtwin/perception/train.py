@@ -1,7 +1,9 @@
 """Training the known-tool detector: ultralytics YOLOv8n from scratch, offline, resumable, exported to ONNX.
 
 `train_detector(data_dir, out_dir, epochs=N)` trains on a `dualtwin dataset` folder (ultralytics' YOLO
-layout: `images/{train,val}`, `labels/{train,val}`, `data.yaml`, `dataset.json`) and leaves in `out_dir`:
+layout: `images/{train,val}`, `labels/{train,val}`, `data.yaml`, `dataset.json`), or on several at once
+(their training splits together, validated on their held-out splits together: more images without
+rewriting a set that exists), and leaves in `out_dir`:
 
 - `run/weights/last.pt`: ultralytics' checkpoint after the last completed epoch, with its optimizer, so
   that a later call with `resume=True` goes on from there (more epochs than one session allows);
@@ -43,7 +45,7 @@ import shutil
 import signal
 import subprocess
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,8 +142,8 @@ class ModelCard:
 
     classes: tuple[str, ...]  # class id → name, the model's output channels 4.. in this order
     imgsz: int
-    data_seed: int | None
-    images_train: int
+    data_seed: int | None  # the (first) dataset's
+    images_train: int  # of every dataset
     images_val: int
     epochs: int  # completed, over all sessions
     command: str  # the training command (a resumed session continues this same training)
@@ -153,11 +155,12 @@ class ModelCard:
     batch: int
     seed: int
     resume_command: str
-    data_command: str | None
+    data_command: str | None  # the (first) dataset's
     s_per_epoch: float | None  # mean wall time of this session's epochs (validation included)
     init_weights: str | None = None  # the ONNX model training started from (None: from scratch)
     init_epochs: int | None = None  # every epoch that model had had, its own start's too (None: unknown)
     model: str = MODEL_NAME
+    datasets: tuple[dict, ...] = ()  # each dataset trained on: dir, seed, images_train, images_val, command
     onnx_opset: int = 17
     onnx_output_shape: tuple[int, ...] = ()
     ultralytics_version: str = ""
@@ -168,6 +171,7 @@ class ModelCard:
         out = dataclasses.asdict(self)
         out["classes"] = list(self.classes)
         out["onnx_output_shape"] = list(self.onnx_output_shape)
+        out["datasets"] = list(self.datasets)
         return out
 
 
@@ -218,6 +222,20 @@ def read_dataset(data_dir: Path | str) -> DatasetInfo:
         seed=seed,
         command=command,
     )
+
+
+def read_datasets(data_dirs: Path | str | Sequence[Path | str]) -> tuple[DatasetInfo, ...]:
+    """`read_dataset` of one folder or of each of several (none twice; at least one), in their order."""
+    dirs = [data_dirs] if isinstance(data_dirs, (str, Path)) else list(data_dirs)
+    if not dirs:
+        raise ConfigError("no dataset given: name a `dualtwin dataset` folder (--data DIR, repeatable)")
+    infos = tuple(read_dataset(data_dir) for data_dir in dirs)
+    seen: set[Path] = set()
+    for info in infos:
+        if info.data_dir in seen:
+            raise ConfigError(f"dataset {info.data_dir} is given twice: its images would count double")
+        seen.add(info.data_dir)
+    return infos
 
 
 def load_ultralytics(config_dir: Path | None = None):
@@ -271,14 +289,18 @@ def code_commit() -> str:
 
 
 def train_command(
-    data_dir: Path | str, out_dir: Path | str, config: TrainConfig, *, init_weights: Path | str | None = None
+    data_dir: Path | str | Sequence[Path | str],
+    out_dir: Path | str,
+    config: TrainConfig,
+    *,
+    init_weights: Path | str | None = None,
 ) -> str:
-    """Return the `dualtwin train-detector` command line that runs this training."""
-    parts = [
-        "dualtwin",
-        "train-detector",
-        "--data",
-        str(data_dir),
+    """Return the `dualtwin train-detector` command line that runs this training (one --data a dataset)."""
+    dirs = [data_dir] if isinstance(data_dir, (str, Path)) else list(data_dir)
+    parts = ["dualtwin", "train-detector"]
+    for one in dirs:
+        parts += ["--data", str(one)]
+    parts += [
         "--out",
         str(out_dir),
         "--epochs",
@@ -358,8 +380,8 @@ def _plan_more_epochs(last_pt: Path, epochs: int) -> None:
     tmp.replace(last_pt)
 
 
-def _write_data_yaml(info: DatasetInfo, out_dir: Path) -> tuple[Path, tuple[str, ...]]:
-    """Write a copy of the dataset's data.yaml with an absolute `path`; return it and the class names."""
+def _dataset_classes(info: DatasetInfo) -> tuple[tuple[str, ...], dict]:
+    """Return a dataset's class names (id order) and its data.yaml (ConfigError without `names`)."""
     import yaml  # ultralytics' dependency
 
     data = yaml.safe_load((info.data_dir / "data.yaml").read_text())
@@ -367,10 +389,33 @@ def _write_data_yaml(info: DatasetInfo, out_dir: Path) -> tuple[Path, tuple[str,
         raise ConfigError(f"{info.data_dir / 'data.yaml'} has no `names` (the class list)")
     names = data["names"]
     classes = tuple(names[i] for i in sorted(names)) if isinstance(names, dict) else tuple(names)
+    return classes, data
+
+
+def _write_data_yaml(infos: Sequence[DatasetInfo], out_dir: Path) -> tuple[Path, tuple[str, ...]]:
+    """Write the data.yaml the run trains on (absolute paths); return it and the class names.
+
+    One dataset: a copy of its data.yaml with an absolute `path`. Several: their splits as lists of
+    absolute folders (ultralytics concatenates them), once every dataset has the first one's classes.
+    """
+    import yaml
+
+    classes, data = _dataset_classes(infos[0])
+    train = [str(infos[0].data_dir / data.get("train", "images/train"))]
+    val = [str(infos[0].data_dir / data.get("val", "images/val"))]
+    for info in infos[1:]:
+        other, more = _dataset_classes(info)
+        if other != classes:
+            raise ConfigError(
+                f"{info.data_dir} has the classes {list(other)}, {infos[0].data_dir} has {list(classes)}: "
+                "datasets trained together must have the same classes in the same order"
+            )
+        train.append(str(info.data_dir / more.get("train", "images/train")))
+        val.append(str(info.data_dir / more.get("val", "images/val")))
     resolved = {
-        "path": str(info.data_dir),
-        "train": data.get("train", "images/train"),
-        "val": data.get("val", "images/val"),
+        "path": str(infos[0].data_dir),
+        "train": data.get("train", "images/train") if len(infos) == 1 else train,
+        "val": data.get("val", "images/val") if len(infos) == 1 else val,
         "names": dict(enumerate(classes)),
     }
     out = out_dir / "data.yaml"
@@ -494,7 +539,7 @@ def export_onnx(weights: Path, out_path: Path, *, imgsz: int, opset: int, nc: in
 
 
 def train_detector(
-    data_dir: Path | str,
+    data_dir: Path | str | Sequence[Path | str],
     out_dir: Path | str,
     *,
     epochs: int,
@@ -510,8 +555,10 @@ def train_detector(
     clock: Clock = REAL_CLOCK,
     progress: Callable[[str], None] | None = None,
 ) -> TrainResult:
-    """Train (or resume) YOLOv8n on a `dualtwin dataset` folder, export ONNX and write the model card.
+    """Train (or resume) YOLOv8n on `dualtwin dataset` folders, export ONNX and write the model card.
 
+    data_dir: one dataset folder or several (trained on together, validated on their held-out splits
+    together; a resumed run must name the same ones).
     resume: go on from `out_dir/run/weights/last.pt` where it exists (False and a checkpoint there: a
     ConfigError, so that a run is never overwritten by mistake). `epochs` is the planned total over all
     sessions; a resumed run that reached it only validates and exports again. init_weights: an ONNX
@@ -530,7 +577,8 @@ def train_detector(
         stop_after_s=stop_after_s,
         learning_rate=learning_rate,
     )
-    info = read_dataset(data_dir)
+    infos = read_datasets(data_dir)
+    info = infos[0]  # its training images calibrate a start from ONNX; its seed is the card's data_seed
     if init_weights is not None and not Path(init_weights).is_file():
         raise ConfigError(
             f"--init-weights {init_weights} is not a file: give an exported YOLOv8n .onnx (the shipped "
@@ -550,7 +598,7 @@ def train_detector(
     ultralytics = load_ultralytics(out_dir / "ultralytics-settings")
     from ultralytics import YOLO
 
-    data_yaml, classes = _write_data_yaml(info, out_dir)
+    data_yaml, classes = _write_data_yaml(infos, out_dir)
     epochs_before = 0
     stopped_by = "epochs"
     if last_pt.exists():
@@ -668,8 +716,8 @@ def train_detector(
         classes=classes,
         imgsz=config.imgsz,
         data_seed=info.seed,
-        images_train=info.images_train,
-        images_val=info.images_val,
+        images_train=sum(one.images_train for one in infos),
+        images_val=sum(one.images_val for one in infos),
         epochs=epochs_done,
         command=command,
         map50=map50,
@@ -684,6 +732,16 @@ def train_detector(
         s_per_epoch=round(train_s / epochs_now, 1) if epochs_now > 0 else None,
         init_weights=None if init_weights is None else str(init_weights),
         init_epochs=None if init_weights is None else _card_epochs(Path(init_weights)),
+        datasets=tuple(
+            {
+                "dir": str(one.data_dir),
+                "seed": one.seed,
+                "images_train": one.images_train,
+                "images_val": one.images_val,
+                "command": one.command,
+            }
+            for one in infos
+        ),
         onnx_opset=config.opset,
         onnx_output_shape=output_shape,
         ultralytics_version=ultralytics.__version__,
