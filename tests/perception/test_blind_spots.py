@@ -73,3 +73,48 @@ def test_config_rejects_bad_values():
         BlindSpotConfig(min_range_m=-1.0)
     with pytest.raises(ConfigError, match="opening_px"):
         BlindSpotConfig(opening_px=4)
+
+
+def _spots_over_the_whole_frame(real_valid, rgb_ssim, synth_depth_m, hidden_mask, threshold, c):
+    """find_blind_spots as it was: the components labelled over the whole frame (the reference)."""
+    import cv2
+
+    suspect = ~real_valid & (synth_depth_m > c.min_range_m) & ~hidden_mask
+    kernel = np.ones((c.opening_px, c.opening_px), np.uint8)
+    opened = cv2.dilate(cv2.erode(suspect.view(np.uint8), kernel), kernel)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(opened, connectivity=8, ltype=cv2.CV_32S)
+    differing = np.bincount(labels[rgb_ssim < threshold], minlength=n)
+    return sorted(
+        (
+            (tuple(int(v) for v in stats[i, :4]), int(stats[i, 4]), tuple(centroids[i]))
+            for i in range(1, n)
+            if stats[i, 4] >= c.min_area_px and differing[i] >= max(1.0, c.min_differing * stats[i, 4])
+        ),
+        key=lambda spot: -spot[1],
+    )
+
+
+def test_spots_labelled_in_their_bounding_box_are_those_of_the_whole_frame():
+    rng = np.random.default_rng(3)
+    c = BlindSpotConfig()
+    found = 0
+    for _ in range(40):
+        h, w = 480, 640
+        real_valid = np.ones((h, w), bool)
+        for _ in range(int(rng.integers(0, 5))):  # holes of every size, some touching the border
+            x, y = int(rng.integers(-20, w)), int(rng.integers(-20, h))
+            real_valid[
+                max(y, 0) : y + int(rng.integers(3, 90)), max(x, 0) : x + int(rng.integers(3, 120))
+            ] = False
+        real_valid &= rng.random((h, w)) > 0.002  # speckle
+        rgb_ssim = rng.random((h, w)).astype(np.float32)
+        synth_depth = np.where(rng.random((h, w)) > 0.01, 0.6, 0.1).astype(np.float32)
+        hidden = np.zeros((h, w), bool)
+        hidden[: int(rng.integers(0, 100)), : int(rng.integers(0, 200))] = True
+        spots = find_blind_spots(real_valid, rgb_ssim, synth_depth, hidden, 0.3, c)
+        expected = _spots_over_the_whole_frame(real_valid, rgb_ssim, synth_depth, hidden, 0.3, c)
+        assert [(s.bbox_px, s.pixel_count) for s in spots] == [(b, n) for b, n, _ in expected]
+        for spot, (_, _, centre) in zip(spots, expected, strict=True):
+            assert spot.centre_px == pytest.approx(centre, abs=1e-9)
+        found += len(spots)
+    assert found >= 20

@@ -88,15 +88,21 @@ def find_blind_spots(
     opened = cv2.dilate(eroded, kernel)
     if cv2.countNonZero(opened) < c.min_area_px:
         return []
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(opened, connectivity=8, ltype=cv2.CV_32S)
+    # The components within the opened pixels' bounding box alone: the usual spot is a few thousand pixels
+    # of a 640×480 frame, and labelling the whole frame cost ~3.5 ms where the box costs a tenth of one.
+    x0, y0, box_w, box_h = cv2.boundingRect(opened)
+    box = (slice(y0, y0 + box_h), slice(x0, x0 + box_w))
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(
+        opened[box], connectivity=8, ltype=cv2.CV_32S
+    )
     if n <= 1:
         return []
-    differing = np.bincount(labels[rgb_ssim < rgb_ssim_threshold], minlength=n)
+    differing = np.bincount(labels[rgb_ssim[box] < rgb_ssim_threshold], minlength=n)
     spots = [
         BlindSpot(
-            bbox_px=tuple(int(v) for v in stats[i, :4]),
+            bbox_px=(int(stats[i, 0]) + x0, int(stats[i, 1]) + y0, int(stats[i, 2]), int(stats[i, 3])),
             pixel_count=int(stats[i, cv2.CC_STAT_AREA]),
-            centre_px=(float(centroids[i, 0]), float(centroids[i, 1])),
+            centre_px=(float(centroids[i, 0]) + x0, float(centroids[i, 1]) + y0),
             max_depth_m=c.min_range_m,
         )
         for i in range(1, n)
