@@ -1806,6 +1806,54 @@ def eval_known(
         typer.echo(f"wrote {json_out}")
 
 
+@eval_app.command("dataset")
+def eval_dataset(
+    data: Annotated[
+        Path,
+        typer.Option(
+            "--data", help="A `dualtwin dataset` folder (images/, labels/, dataset.json).", file_okay=False
+        ),
+    ],
+    split: Annotated[
+        str, typer.Option("--split", help="Which split to score: val (the held-out one) or train.")
+    ] = "val",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
+    detector_path: Annotated[
+        Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
+    ] = None,
+    classes_path: Annotated[
+        Path | None,
+        typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
+    ] = None,
+    log_level: LogLevel = "warning",
+    log_file: LogFile = None,
+) -> None:
+    """Score the known-tool detector on a dataset folder's labelled images, as training validates.
+
+    Runs the model on onnxruntime (no torch): writes images, truth_boxes, map50, map50_95, ap50_per_class,
+    map50_class_agnostic (the wrong tool's name forgiven: what confusion costs) and by_size (mAP50 of the
+    boxes whose side is under 16, 16 to 32, and 32 pixels or more, the others ignored).
+    """
+    _start_logging(log_level, log_file)
+    import json
+
+    from dualtwin.experiments.dataset_eval import run_dataset_eval
+    from dualtwin.perception.known import KnownToolDetector
+
+    if split not in ("val", "train"):
+        raise ConfigError(f"--split must be val or train, got {split!r}")
+    detector = KnownToolDetector.from_files(detector_path, classes_path)
+    report = run_dataset_eval(data, detector, split=split, progress=typer.echo)
+    figures = report.to_json()
+    typer.echo(f"{report.images} images, {report.truth_boxes} true boxes ({split} split of {data})")
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        typer.echo(f"  {key:<{width}}  {value}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
 @eval_app.command("faults")
 def eval_faults(
     json_out: Annotated[Path, typer.Option("--json", help="Write the figures as JSON here.", dir_okay=False)],
