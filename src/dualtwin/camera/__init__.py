@@ -6,20 +6,40 @@ reads a real D415 or a recording of one through pyrealsense2 (the `realsense` ex
 (one or more, `kind = "d415"`) become configs of either through camera/scene_cameras.py.
 """
 
-from dualtwin.camera.realsense import RealSenseD415, RealSenseD415Config
-from dualtwin.camera.scene_cameras import d415_camera_names, realsense_d415_configs, simulated_d415_configs
-from dualtwin.camera.simulated import GroundTruthView, SimulatedD415, SimulatedD415Config
-from dualtwin.camera.source import (
-    EndOfStream,
-    RgbdFrame,
-    RgbdSource,
-    default_d415_pose,
-    deproject_pixels,
-    optical_pose_from_camera_config,
-    optical_pose_from_mujoco_camera,
-    project_points,
-)
-from dualtwin.camera.video_feedback import VideoFeedbackConfig, decode_jpeg, encode_jpeg
+import importlib
+
+# What each name is imported from, on first use (PEP 562): importing one of the package's modules (the
+# video feedback's config, say) must not import the renderer, OpenGL and their kernels with it.
+_WHERE = {
+    "RealSenseD415": "realsense",
+    "RealSenseD415Config": "realsense",
+    "d415_camera_names": "scene_cameras",
+    "realsense_d415_configs": "scene_cameras",
+    "simulated_d415_configs": "scene_cameras",
+    "GroundTruthView": "simulated",
+    "SimulatedD415": "simulated",
+    "SimulatedD415Config": "simulated",
+    "EndOfStream": "source",
+    "RgbdFrame": "source",
+    "RgbdSource": "source",
+    "default_d415_pose": "source",
+    "deproject_pixels": "source",
+    "optical_pose_from_camera_config": "source",
+    "optical_pose_from_mujoco_camera": "source",
+    "project_points": "source",
+    "VideoFeedbackConfig": "video_feedback",
+    "decode_jpeg": "video_feedback",
+    "encode_jpeg": "video_feedback",
+}
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "EndOfStream",
