@@ -1684,6 +1684,28 @@ eval_app = typer.Typer(
 app.add_typer(eval_app, name="eval")
 
 
+FiguresJson = Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")]
+DetectorFile = Annotated[
+    Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
+]
+ClassesFile = Annotated[
+    Path | None,
+    typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
+]
+
+
+def _echo_figures(figures: dict, json_out: Path | None) -> None:
+    """Print an evaluation's figures, one a line, and write them as JSON where asked."""
+    import json
+
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        typer.echo(f"  {key:<{width}}  {value}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(figures, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
 @eval_app.command("foreign")
 def eval_foreign(
     scene: Annotated[
@@ -1697,7 +1719,7 @@ def eval_foreign(
     ],
     frames: Annotated[int, typer.Option("--frames", help="Camera frames to run.")] = 100,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the camera noise and the robot's world.")] = 0,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
+    json_out: FiguresJson = None,
     cameras: Annotated[
         str | None,
         typer.Option(
@@ -1732,7 +1754,6 @@ def eval_foreign(
     obstacle).
     """
     _start_logging(log_level, log_file)
-    import json
 
     from dualtwin.experiments.foreign_eval import ForeignEvalConfig, run_foreign_eval
 
@@ -1743,12 +1764,7 @@ def eval_foreign(
     if not any(not o.known for o in scene_config.objects):
         raise ConfigError(f"{scene} has no foreign object ([[object]] with known = false) to look for")
     figures = run_foreign_eval(scene_config, config, progress=typer.echo, physical=physical)
-    width = max(len(k) for k in figures)
-    for key, value in figures.items():
-        typer.echo(f"  {key:<{width}}  {value}")
-    if json_out is not None:
-        json_out.write_text(json.dumps(figures, indent=2) + "\n")
-        typer.echo(f"wrote {json_out}")
+    _echo_figures(figures, json_out)
 
 
 @eval_app.command("known")
@@ -1760,14 +1776,9 @@ def eval_known(
         int,
         typer.Option("--seed", help="Seed of the placements and the camera noise (not the training set's)."),
     ] = 7001,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
-    detector_path: Annotated[
-        Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
-    ] = None,
-    classes_path: Annotated[
-        Path | None,
-        typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
-    ] = None,
+    json_out: FiguresJson = None,
+    detector_path: DetectorFile = None,
+    classes_path: ClassesFile = None,
     scene: Annotated[
         Path | None, typer.Option("--scene", help="Scene file (default: the built-in scene).", dir_okay=False)
     ] = None,
@@ -1786,7 +1797,6 @@ def eval_known(
     yaw_error_deg_median, fps and update_bytes_per_s.
     """
     _start_logging(log_level, log_file)
-    import json
 
     from dualtwin.experiments.known_eval import KnownEvalConfig, run_known_eval
     from dualtwin.perception.known import KnownToolDetector
@@ -1798,12 +1808,7 @@ def eval_known(
     )
     figures = report.to_json()
     typer.echo(f"{report.images} images, {report.truth_boxes} true boxes, {report.matched} matched at ≥ 0.9")
-    width = max(len(k) for k in figures)
-    for key, value in figures.items():
-        typer.echo(f"  {key:<{width}}  {value}")
-    if json_out is not None:
-        json_out.write_text(json.dumps(figures, indent=2) + "\n")
-        typer.echo(f"wrote {json_out}")
+    _echo_figures(figures, json_out)
 
 
 @eval_app.command("dataset")
@@ -1817,14 +1822,9 @@ def eval_dataset(
     split: Annotated[
         str, typer.Option("--split", help="Which split to score: val (the held-out one) or train.")
     ] = "val",
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures as JSON here.")] = None,
-    detector_path: Annotated[
-        Path | None, typer.Option("--detector", help="A YOLOv8 ONNX model (default: the shipped one).")
-    ] = None,
-    classes_path: Annotated[
-        Path | None,
-        typer.Option("--classes", help="Its class list: a .json model card or a .txt, one name a line."),
-    ] = None,
+    json_out: FiguresJson = None,
+    detector_path: DetectorFile = None,
+    classes_path: ClassesFile = None,
     log_level: LogLevel = "warning",
     log_file: LogFile = None,
 ) -> None:
@@ -1835,7 +1835,6 @@ def eval_dataset(
     boxes whose side is under 16, 16 to 32, and 32 pixels or more, the others ignored).
     """
     _start_logging(log_level, log_file)
-    import json
 
     from dualtwin.experiments.dataset_eval import run_dataset_eval
     from dualtwin.perception.known import KnownToolDetector
@@ -1846,12 +1845,7 @@ def eval_dataset(
     report = run_dataset_eval(data, detector, split=split, progress=typer.echo)
     figures = report.to_json()
     typer.echo(f"{report.images} images, {report.truth_boxes} true boxes ({split} split of {data})")
-    width = max(len(k) for k in figures)
-    for key, value in figures.items():
-        typer.echo(f"  {key:<{width}}  {value}")
-    if json_out is not None:
-        json_out.write_text(json.dumps(figures, indent=2) + "\n")
-        typer.echo(f"wrote {json_out}")
+    _echo_figures(figures, json_out)
 
 
 @eval_app.command("faults")
