@@ -100,6 +100,8 @@ def test_the_cli_writes_the_figures_and_refuses_what_it_cannot_score(tmp_path):
     (data / "dataset.json").write_text(json.dumps({"class_names": ["scalpel", "lancet"]}))
     with pytest.raises(ConfigError, match="has no class 'lancet'"):
         run_dataset_eval(data, KnownToolDetector.from_files(model, classes))
+    with pytest.raises(ConfigError, match="does not exist: write one with `dualtwin dataset"):
+        run_dataset_eval(tmp_path / "nowhere", KnownToolDetector.from_files(model, classes))
     (data / "dataset.json").unlink()
     result = runner.invoke(app, args)
     assert result.exit_code == 2 and "that `dualtwin dataset` wrote" in result.output

@@ -78,6 +78,11 @@ def bucket_label(low: float, high: float) -> str:
 
 def dataset_class_names(data_dir: Path) -> tuple[str, ...]:
     """Return a `dualtwin dataset` folder's class names, in class-id order, from its dataset.json."""
+    if not data_dir.is_dir():
+        raise ConfigError(
+            f"dataset folder {data_dir} does not exist: write one with `dualtwin dataset --images N --seed S "
+            f"--out {data_dir}`"
+        )
     manifest = data_dir / "dataset.json"
     try:
         names = json.loads(manifest.read_text()).get("class_names")
