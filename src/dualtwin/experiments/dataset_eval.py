@@ -70,7 +70,7 @@ def _number(x: float) -> float | None:
 def bucket_label(low: float, high: float) -> str:
     """Return a size bucket's key: "<16", "16-32", ">=32" (box side in pixels)."""
     if low == 0:
-        return f"<{low + high:g}"
+        return f"<{high:g}"
     if math.isinf(high):
         return f">={low:g}"
     return f"{low:g}-{high:g}"
@@ -97,11 +97,10 @@ def dataset_class_names(data_dir: Path) -> tuple[str, ...]:
     return tuple(names)
 
 
-def read_split_truths(data_dir: Path, split: str) -> list[tuple[Path, list[tuple[int, np.ndarray]]]]:
-    """Return each image of the split with its labelled boxes: (class id, x1 y1 x2 y2 in image pixels).
-
-    The labels are YOLO's (class cx cy w h, normalised to the image); an image without a label file is a
-    background image (no truth). A label line that is not five numbers is a ConfigError naming it.
+def read_split_truths(data_dir: Path, split: str) -> list[tuple[Path, np.ndarray]]:
+    """Return each image of the split with its labels: rows of (class id, cx, cy, w, h), YOLO's form,
+    normalised to the image (`pixel_boxes` makes them pixels); an image without a label file is a
+    background image (no row). A label line that is not five numbers is a ConfigError naming it.
     """
     images_dir, labels_dir = data_dir / "images" / split, data_dir / "labels" / split
     if not images_dir.is_dir():
@@ -111,42 +110,27 @@ def read_split_truths(data_dir: Path, split: str) -> list[tuple[Path, list[tuple
         raise ConfigError(f"{images_dir} holds no image")
     out = []
     for path in images:
-        size = _image_size(path)
         label = labels_dir / f"{path.stem}.txt"
-        boxes = []
+        rows = []
         if label.is_file():
             for number, line in enumerate(label.read_text().splitlines(), start=1):
                 if not line.strip():
                     continue
+                values = line.split()
                 try:
-                    class_id, cx, cy, w, h = (float(v) for v in line.split())
+                    rows.append([float(v) for v in values])
                 except ValueError:
-                    raise ConfigError(
-                        f"{label}:{number}: {line!r} is not a YOLO label (class cx cy w h)"
-                    ) from None
-                width, height = size
-                boxes.append(
-                    (
-                        int(class_id),
-                        np.array(
-                            [
-                                (cx - w / 2) * width,
-                                (cy - h / 2) * height,
-                                (cx + w / 2) * width,
-                                (cy + h / 2) * height,
-                            ]
-                        ),
-                    )
-                )
-        out.append((path, boxes))
+                    values = []
+                if len(values) != 5:
+                    raise ConfigError(f"{label}:{number}: {line!r} is not a YOLO label (class cx cy w h)")
+        out.append((path, np.array(rows, float).reshape(-1, 5)))
     return out
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
-
-    with Image.open(path) as image:
-        return image.size
+def pixel_boxes(labels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Return YOLO label rows (class, cx, cy, w, h, normalised) as x1 y1 x2 y2 boxes in pixels."""
+    cx, cy, w, h = labels[:, 1] * width, labels[:, 2] * height, labels[:, 3] * width, labels[:, 4] * height
+    return np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1)
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -201,14 +185,16 @@ def run_dataset_eval(
     to_dataset_id = {i: names.index(name) for i, name in enumerate(detector.class_names) if name in names}
     split_truths = read_split_truths(data_dir, split)
     detections, truths = [], []
-    for image_id, (path, boxes) in enumerate(split_truths):
-        for class_id, box in boxes:
+    for image_id, (path, labels) in enumerate(split_truths):
+        rgb = _read_rgb(path)
+        boxes = pixel_boxes(labels, rgb.shape[1], rgb.shape[0])
+        for class_id, box in zip(labels[:, 0].astype(int), boxes, strict=True):
             if not 0 <= class_id < len(names):
                 raise ConfigError(
                     f"{path.name}'s label has class {class_id}, {data_dir} has {len(names)} classes"
                 )
-            truths.append(TruthBox(image_id, class_id, box))
-        output, fit = detector.run_model(_read_rgb(path))
+            truths.append(TruthBox(image_id, int(class_id), box))
+        output, fit = detector.run_model(rgb)
         boxes_out = decode_yolov8(  # every box of the curve, as `eval known` and ultralytics score
             output,
             conf_threshold=MAP_CONF_THRESHOLD,
