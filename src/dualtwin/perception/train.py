@@ -224,9 +224,14 @@ def read_dataset(data_dir: Path | str) -> DatasetInfo:
     )
 
 
+def _as_dirs(data_dirs: Path | str | Sequence[Path | str]) -> list[Path | str]:
+    """One dataset folder or several, as a list."""
+    return [data_dirs] if isinstance(data_dirs, (str, Path)) else list(data_dirs)
+
+
 def read_datasets(data_dirs: Path | str | Sequence[Path | str]) -> tuple[DatasetInfo, ...]:
     """`read_dataset` of one folder or of each of several (none twice; at least one), in their order."""
-    dirs = [data_dirs] if isinstance(data_dirs, (str, Path)) else list(data_dirs)
+    dirs = _as_dirs(data_dirs)
     if not dirs:
         raise ConfigError("no dataset given: name a `dualtwin dataset` folder (--data DIR, repeatable)")
     infos = tuple(read_dataset(data_dir) for data_dir in dirs)
@@ -296,9 +301,8 @@ def train_command(
     init_weights: Path | str | None = None,
 ) -> str:
     """Return the `dualtwin train-detector` command line that runs this training (one --data a dataset)."""
-    dirs = [data_dir] if isinstance(data_dir, (str, Path)) else list(data_dir)
     parts = ["dualtwin", "train-detector"]
-    for one in dirs:
+    for one in _as_dirs(data_dir):
         parts += ["--data", str(one)]
     parts += [
         "--out",
@@ -400,22 +404,24 @@ def _write_data_yaml(infos: Sequence[DatasetInfo], out_dir: Path) -> tuple[Path,
     """
     import yaml
 
-    classes, data = _dataset_classes(infos[0])
-    train = [str(infos[0].data_dir / data.get("train", "images/train"))]
-    val = [str(infos[0].data_dir / data.get("val", "images/val"))]
-    for info in infos[1:]:
-        other, more = _dataset_classes(info)
-        if other != classes:
+    classes, first = _dataset_classes(infos[0])
+    splits: dict[str, list[str]] = {"train": [], "val": []}
+    for info in infos:
+        names, data = _dataset_classes(info)
+        if names != classes:
             raise ConfigError(
-                f"{info.data_dir} has the classes {list(other)}, {infos[0].data_dir} has {list(classes)}: "
+                f"{info.data_dir} has the classes {list(names)}, {infos[0].data_dir} has {list(classes)}: "
                 "datasets trained together must have the same classes in the same order"
             )
-        train.append(str(info.data_dir / more.get("train", "images/train")))
-        val.append(str(info.data_dir / more.get("val", "images/val")))
+        for split, folders in splits.items():
+            folders.append(str(info.data_dir / data.get(split, f"images/{split}")))
+    if len(infos) == 1:  # the dataset's own (relative) entries under its absolute `path`
+        resolved_splits: dict = {split: first.get(split, f"images/{split}") for split in splits}
+    else:
+        resolved_splits = splits
     resolved = {
         "path": str(infos[0].data_dir),
-        "train": data.get("train", "images/train") if len(infos) == 1 else train,
-        "val": data.get("val", "images/val") if len(infos) == 1 else val,
+        **resolved_splits,
         "names": dict(enumerate(classes)),
     }
     out = out_dir / "data.yaml"
