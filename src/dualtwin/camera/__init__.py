@@ -41,24 +41,4 @@ def __getattr__(name: str):
     return value
 
 
-__all__ = [
-    "EndOfStream",
-    "GroundTruthView",
-    "RealSenseD415",
-    "RealSenseD415Config",
-    "RgbdFrame",
-    "RgbdSource",
-    "SimulatedD415",
-    "SimulatedD415Config",
-    "VideoFeedbackConfig",
-    "d415_camera_names",
-    "decode_jpeg",
-    "default_d415_pose",
-    "deproject_pixels",
-    "encode_jpeg",
-    "optical_pose_from_camera_config",
-    "optical_pose_from_mujoco_camera",
-    "project_points",
-    "realsense_d415_configs",
-    "simulated_d415_configs",
-]
+__all__ = sorted(_WHERE)  # the names __getattr__ resolves
