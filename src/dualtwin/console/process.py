@@ -32,6 +32,7 @@ from typing import Self
 from dualtwin.console.options import ConsoleOptions
 from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.runtime.affinity import pin_process, plan_side_cores, usable_cores
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.runtime.cpu_share import DEFAULT_CPU_WEIGHT, lower_cgroup_weight, renice_process
@@ -139,7 +140,7 @@ class ConsoleProcess:
 
     def __init__(self, options: ConsoleOptions, scene: SceneConfig, channels: ConsoleChannels):
         self.options = options
-        context = multiprocessing.get_context("spawn")
+        context = child_context()
         self._stop = context.Event()
         self._conn, child_conn = context.Pipe(duplex=False)
         target, args = logged_target(console_process_main, options, scene, channels, child_conn, self._stop)

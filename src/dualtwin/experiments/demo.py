@@ -4,7 +4,6 @@ operator tracing the spiral; progress while it runs, a summary table (and JSON) 
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import queue as queue_module
 import signal
 import threading
@@ -25,6 +24,7 @@ from dualtwin.perception.live_process import PerceptionOptions
 from dualtwin.record.process import WriterPriority
 from dualtwin.robot.simulated import SimulatedUR3Config
 from dualtwin.runtime.affinity import pin_process, plan_side_cores, usable_cores
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK, OffsetClock
 from dualtwin.sides.console_feed import ConsoleChannels
@@ -231,7 +231,7 @@ def run_demo(
     duration_s = natural_duration_s(config)
     cores = plan_side_cores(usable_cores()) if config.pin_cores else None
     pinned: dict[str, list[int]] = {}
-    context = multiprocessing.get_context("spawn")
+    context = child_context()
     out = context.Queue()
     stop = stop if stop is not None else threading.Event()
     stop_remote, stop_operator = context.Event(), context.Event()

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import multiprocessing
 import os
 import queue as queue_module
 import signal
@@ -36,6 +35,7 @@ from dualtwin.experiments.demo import (
 )
 from dualtwin.experiments.fault_figures import FaultFigures, FenceBox, TipTrace, score
 from dualtwin.link.udp import UdpConfig
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.sides import runner
@@ -110,7 +110,7 @@ class _Sides:
 
     def __init__(self, config: DemoConfig, run_s: float, remote_target, remote_args: tuple):
         self.config, self.run_s = config, run_s
-        self.context = multiprocessing.get_context("spawn")
+        self.context = child_context()
         self.out = self.context.Queue()
         self.stop_remote, self.stop_operator = self.context.Event(), self.context.Event()
         target, args = logged_target(remote_target, config, *remote_args, self.out, self.stop_remote)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing
 import signal
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.haptics.device import HapticDevice
 from dualtwin.haptics.force import clamp_magnitude
 from dualtwin.haptics.shm import DeviceLoopStats, HapticChannel
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.deadline import DeadlineLoop
@@ -193,7 +193,7 @@ def _device_loop_process(device_factory, channel_name, stop, config, failures) -
 
 
 class DeviceProcess:
-    """The device loop in its own process (spawned by default), with an Event to stop it.
+    """The device loop in its own process (runtime/child_start.py), with an Event to stop it.
 
     Usage::
 
@@ -206,9 +206,9 @@ class DeviceProcess:
         device_factory: Callable[[], HapticDevice],
         channel_name: str,
         config: DeviceLoopConfig | None = None,
-        start_method: str = "spawn",
+        start_method: str | None = None,
     ):
-        context = multiprocessing.get_context(start_method)
+        context = child_context(start_method)
         self._stop = context.Event()
         self._failures, child_end = context.Pipe(duplex=False)
         target, args = logged_target(

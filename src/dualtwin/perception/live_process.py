@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import multiprocessing
 import queue as queue_module
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -35,6 +34,7 @@ from dualtwin.perception.live_loop import (
     lower_priority,
     perception_process_main,
 )
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK
 from dualtwin.sim.variant import PhysicalVariant
@@ -143,7 +143,7 @@ class PerceptionProcess:
         record_name: str,
     ):
         self.options = options
-        context = multiprocessing.get_context("spawn")
+        context = child_context()
         self._stop = context.Event()
         self._results = ResultChannel(context)
         target, args = logged_target(

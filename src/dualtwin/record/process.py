@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
 import os
 import resource
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ from typing import Self
 from dualtwin.errors import ConfigError, DualTwinError
 from dualtwin.record.ring import RecordRing
 from dualtwin.record.schemas import SIDES
+from dualtwin.runtime.child_start import child_context
 
 RING_BYTES = 8 * 1024 * 1024  # per side: minutes of a side's records (benchmarks/recording.py: headroom)
 DRAIN_EVERY_S = 0.02  # how often the writer looks at the rings
@@ -237,7 +237,7 @@ class RecorderProcess:
             raise ConfigError(f"a recording is an .mcap file, got {self.path}")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rings = {side: RecordRing.create(ring_bytes) for side in sides}
-        context = multiprocessing.get_context("spawn")
+        context = child_context()
         self._stop = context.Event()
         self._reader, writer_end = context.Pipe(duplex=False)
         names = {side: ring.name for side, ring in self._rings.items()}

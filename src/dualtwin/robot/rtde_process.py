@@ -37,7 +37,6 @@ import contextlib
 import importlib.util
 import logging
 import math
-import multiprocessing
 import os
 import signal
 
@@ -54,6 +53,7 @@ from dualtwin.robot.rtde_config import E_SERIES_RATE_HZ, RtdeURConfig
 from dualtwin.robot.rtde_server import RtdeStatus, rtde_process_main
 from dualtwin.robot.shm_channel import RobotChannel, RobotChannelState
 from dualtwin.robot.shm_driver import ShmRobotDriver
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.realtime import SchedulingGrant, request_fifo_priority, restore_scheduling
@@ -91,7 +91,7 @@ class RtdeProcessUR(ShmRobotDriver):
         stop_timeout_s: float = 10.0,
         request_timeout_s: float = 15.0,
         clock: Clock = REAL_CLOCK,
-        start_method: str = "spawn",
+        start_method: str | None = None,
     ) -> None:
         if state_timeout_s is None:
             watchdog_period_s = 1.0 / config.watchdog_min_frequency_hz
@@ -109,7 +109,7 @@ class RtdeProcessUR(ShmRobotDriver):
         self.config = config
         self.start_timeout_s = start_timeout_s
         self.request_timeout_s = request_timeout_s
-        self._context = multiprocessing.get_context(start_method)
+        self._context = child_context(start_method)
         self.servo_rate_hz = config.servo_rate_hz or E_SERIES_RATE_HZ
         """The controller's rate (from the child, at connect)."""
         self.polyscope_version = ""

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
 import os
 import signal
 from dataclasses import dataclass, field
@@ -47,6 +46,7 @@ from dualtwin.robot.shm_channel import RobotChannel
 from dualtwin.robot.sim_loop import PhysicalTruth, RobotLoop, RobotProcessReport, physical_truth
 from dualtwin.robot.simulated import SimulatedUR3
 from dualtwin.robot.simulated_config import SimulatedUR3Config
+from dualtwin.runtime.child_start import child_context
 from dualtwin.runtime.children import ChildFailure, logged_target
 from dualtwin.sim.variant import PhysicalVariant
 from dualtwin.sim.world import PhysicalWorld
@@ -164,7 +164,7 @@ def world_qpos_size(scene: SceneConfig, physical: PhysicalVariant) -> int:
 
 
 class RobotProcess:
-    """The simulated robot in its own process (spawned), with the channel a remote's driver attaches to.
+    """The simulated robot in its own process (runtime/child_start.py), with the channel a remote attaches to.
 
     `start()` creates the channel, starts the child and returns once it ticks; `name` is the channel's
     shared-memory name (for `ShmRobotDriver(name)` or `run_remote(..., robot_process=name)`); `truth()`
@@ -172,9 +172,9 @@ class RobotProcess:
     RobotProcessReport. Used as a context manager: started on entry, stopped on exit.
     """
 
-    def __init__(self, config: RobotProcessConfig | None = None, start_method: str = "spawn"):
+    def __init__(self, config: RobotProcessConfig | None = None, start_method: str | None = None):
         self.config = config if config is not None else RobotProcessConfig()
-        self._context = multiprocessing.get_context(start_method)
+        self._context = child_context(start_method)
         self._channel: RobotChannel | None = None
         self._control = None
         self._process = None

@@ -1,4 +1,4 @@
-"""Spawned child processes: they log where their parent logs, and their failure reaches it with its traceback.
+"""Child processes: they log where their parent logs, and their failure reaches it with its traceback.
 
 A child that fails sends a `ChildFailure` on whatever channel it has to its parent (a queue, a pipe)
 instead of printing its traceback; the parent logs the traceback at ERROR and raises an error naming the
@@ -39,9 +39,10 @@ class ChildFailure:
 
 
 def logged_target(target: Callable[..., object], *args: object) -> tuple[Callable[..., None], tuple]:
-    """Return (target, args) for a spawned Process that logs as this process does, then calls target(*args).
+    """Return (target, args) for a child Process that logs as this process does, then calls target(*args).
 
-    The target and its arguments must be picklable (a module-level function), as for any spawned child.
+    The target and its arguments must be picklable (a module-level function): they cross to the child in
+    a pipe (runtime/child_start.py).
     """
     return _run_logged, (current_log_settings(), target, args)
 
