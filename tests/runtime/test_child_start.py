@@ -1,5 +1,6 @@
 """child_context: children fork from a clean server that has the parent's dualtwin modules imported, and
-they still see their real parent; a script's own functions are targets; spawn stays available by name.
+they still see their real parent; a script's own functions are targets; a child's own children, and any
+child asked to, are spawned.
 
 Each case runs in a fresh owner process (a script run by path, as a user's would be), so that what the
 fork server preloads is what that owner had imported, whatever this test process has."""
@@ -11,7 +12,7 @@ import sys
 
 import pytest
 
-from dualtwin.runtime.child_start import START_METHOD, preloaded_modules
+from dualtwin.runtime.child_start import NESTED_START_METHOD, START_METHOD, preloaded_modules
 
 OWNER = """
 import json, multiprocessing, os, sys, threading
@@ -41,7 +42,7 @@ def run(context, target, *args):
 
 
 def middle(out, method):
-    # A child's own child: from a server of the child's own, with what the child has imported by then.
+    # A child's own child (spawned unless told otherwise): what the child has imported does not matter.
     import dualtwin.sides.operator  # noqa: F401
 
     out.put(run(child_context(method), probe))
@@ -77,10 +78,10 @@ def test_a_child_starts_with_its_parents_modules_imported_one_thread_and_its_rea
         "parent_pid": report["owner_pid"],  # its real parent, not the fork server
         "start_method": START_METHOD,
     }
-    grandchild = report["grandchild"]
-    assert grandchild["remote_imported"] and grandchild["operator_imported"]  # what its parent had
-    assert grandchild["threads"] == 1 and grandchild["start_method"] == START_METHOD
-    assert grandchild["parent_pid"] not in (None, report["owner_pid"])  # the middle child
+    grandchild = report["grandchild"]  # a child's child: spawned, a fresh interpreter
+    assert grandchild["start_method"] == NESTED_START_METHOD == "spawn"
+    assert not grandchild["remote_imported"] and not grandchild["operator_imported"]
+    assert grandchild["threads"] == 1 and grandchild["parent_pid"] not in (None, report["owner_pid"])
 
 
 @pytest.mark.slow

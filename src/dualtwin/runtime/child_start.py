@@ -11,6 +11,12 @@ child, a fresh interpreter (the fork server) starts and imports the `dualtwin` m
 imported by then; each child is then a fork of that server, single-threaded and with no GL context,
 whose imports are done. A child still imports, on start, whatever its target needs beyond them.
 
+That pays where a process that has imported the stack starts the children that need it: the demo, the
+evaluations and a test process starting the sides, the robot process, the console. A child's own
+children (the operator's device loop, the remote's perception process) are spawned instead: a server
+of the child's would import the whole side it has imported (~2.2 s for the operator), where the device
+loop, spawned, imports only its own few modules (~0.4 s); perception's imports are its own either way.
+
 What a child inherits from the fork server rather than from its parent at the child's start: the
 environment, the working directory, the CPU affinity and the nice level, as they were when the server
 started (the parent's first child). Our children set their own affinity and share (runtime/affinity.py,
@@ -30,15 +36,19 @@ import multiprocessing.context
 import sys
 
 START_METHOD = "forkserver"
+NESTED_START_METHOD = "spawn"  # a child's own children (the module doc says why)
 
 
 def child_context(start_method: str | None = None) -> multiprocessing.context.BaseContext:
     """Return the multiprocessing context our child processes start from (the module doc says why).
 
-    Its fork server, started at this process's first child, imports the `dualtwin` modules this process
-    has imported by the time of this call (the last call before that child wins). `start_method` names
-    another of multiprocessing's methods instead ("spawn": a fresh interpreter per child).
+    In a process that is not itself a multiprocessing child: the fork server's, which (started at this
+    process's first child) imports the `dualtwin` modules this process has imported by the time of this
+    call (the last call before that child wins). In a child: `spawn`. `start_method` names one of
+    multiprocessing's methods instead.
     """
+    if start_method is None and multiprocessing.parent_process() is not None:
+        start_method = NESTED_START_METHOD
     if start_method is not None and start_method != START_METHOD:
         return multiprocessing.get_context(start_method)
     context = multiprocessing.get_context(START_METHOD)
