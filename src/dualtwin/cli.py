@@ -1172,6 +1172,10 @@ def demo(
         ros2, ros2_domain_id, ros2_endpoint, None if zenoh is None else zenoh_endpoint
     )
     record_ros2 = _record_ros2(record, record_ros2)
+    if not lockstep:  # the sides' processes will fork from it: its imports go beside this process's
+        from dualtwin.runtime.child_start import start_child_server
+
+        start_child_server(["dualtwin.experiments.demo"])
     import contextlib
     import dataclasses
     import json

@@ -49,12 +49,22 @@ def middle(out, method):
 
 
 if __name__ == "__main__":
-    import dualtwin.sides.remote  # noqa: F401  (only here: importing this script does not import it)
+    if sys.argv[1] == "early":  # the server imports it, this process never does
+        from dualtwin.runtime.child_start import start_child_server
 
-    method = None if sys.argv[1] == "default" else sys.argv[1]
+        start_child_server(["dualtwin.sides.remote"])
+    else:
+        import dualtwin.sides.remote  # noqa: F401  (only here: importing this script does not import it)
+
+    method = None if sys.argv[1] in ("default", "early") else sys.argv[1]
     child = run(child_context(method), probe)
     grandchild = run(child_context(method), middle, method)
-    print(json.dumps({"owner_pid": os.getpid(), "child": child, "grandchild": grandchild}))
+    print(json.dumps({
+        "owner_pid": os.getpid(),
+        "owner_imported_remote": "dualtwin.sides.remote" in sys.modules,
+        "child": child,
+        "grandchild": grandchild,
+    }))
 """
 
 
@@ -82,6 +92,13 @@ def test_a_child_starts_with_its_parents_modules_imported_one_thread_and_its_rea
     assert grandchild["start_method"] == NESTED_START_METHOD == "spawn"
     assert not grandchild["remote_imported"] and not grandchild["operator_imported"]
     assert grandchild["threads"] == 1 and grandchild["parent_pid"] not in (None, report["owner_pid"])
+
+
+def test_a_server_started_early_preloads_what_it_was_given_and_later_calls_change_nothing(tmp_path):
+    report = _owner(tmp_path, "early")
+    assert report["owner_imported_remote"] is False
+    assert report["child"]["remote_imported"] is True  # from the early server's preload
+    assert report["child"]["operator_imported"] is False and report["child"]["start_method"] == START_METHOD
 
 
 @pytest.mark.slow

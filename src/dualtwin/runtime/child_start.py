@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import multiprocessing
 import multiprocessing.context
+import multiprocessing.forkserver
 import sys
+from collections.abc import Sequence
 
 START_METHOD = "forkserver"
 NESTED_START_METHOD = "spawn"  # a child's own children (the module doc says why)
@@ -54,6 +56,21 @@ def child_context(start_method: str | None = None) -> multiprocessing.context.Ba
     context = multiprocessing.get_context(START_METHOD)
     context.set_forkserver_preload(preloaded_modules())
     return context
+
+
+def start_child_server(modules: Sequence[str]) -> None:
+    """Start this process's fork server now, importing `modules`, while this process goes on with its own.
+
+    A command that will start children (the demo) calls this before it imports the stack itself: the
+    server's imports then run beside the command's (two cores: ~2 s sooner to the first child) instead of
+    after them. The server keeps this preload: `child_context()` calls made later change nothing. In a
+    multiprocessing child (whose children are spawned) it does nothing.
+    """
+    if multiprocessing.parent_process() is not None:
+        return
+    context = multiprocessing.get_context(START_METHOD)
+    context.set_forkserver_preload(["__main__", *modules])
+    multiprocessing.forkserver.ensure_running()
 
 
 def preloaded_modules() -> list[str]:
