@@ -25,6 +25,10 @@ cpu_share.py), and none of our code changes the environment after it has started
 `os.getppid()` is the fork server's pid, which the server's end follows: the server exits when its parent
 does, so a watch on the parent pid (robot/sim_process.py) still fires.
 
+The server takes requests on a Unix socket of mode 0600 in a folder of mode 0700 (multiprocessing's own
+temporary folder): another user's process cannot reach it; one of the same user could already do whatever
+the server can (ptrace, signals, the shared memory), so no one new can start code in a child.
+
 `die_with_parent` (runtime/parent_death.py) asks the kernel to signal the child when its *parent pid*
 ends, which here would be the fork server: the experiment's run pool, which relies on it, keeps `spawn`.
 """
