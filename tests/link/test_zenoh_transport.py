@@ -264,11 +264,14 @@ def test_an_observer_reads_the_stream_undisturbed_and_commands_nothing(endpoint)
         assert seen_by["operator"] == seen_by["observer"] == list(range(1, 21))
         assert observer.counters.opened == 20 and counters.observer_copies >= 20
         # The raw subscriber saw the remote's sealed datagrams only: none decodes as a plain message.
-        # Its session's samples come on Zenoh's threads: wait for them (38 of 40 had come at load 4-10).
+        # Its session's samples come on Zenoh's threads: wait for them. Our publications are congestion
+        # control DROP (a late pose is worth nothing), so on a loaded machine a subscriber that is no
+        # party to the link may miss some (38 of the 40 came at load 4-10, twice): it must have seen
+        # most of the stream, and every one it saw must be sealed.
         deadline = time.monotonic() + DELIVERY_TIMEOUT_S
         while len(raw) < 40 and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert len(raw) >= 40
+        assert len(raw) >= 20
         for data in raw:
             with pytest.raises(LinkError):
                 decode(data)
