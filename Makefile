@@ -4,6 +4,10 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
+# Python caches each module's bytecode beside it (__pycache__, ignored by git); an environment that turns
+# that off (PYTHONDONTWRITEBYTECODE=1, as some containers do) makes every process of the suite and of the
+# demo compile the package's 54,000 lines again: importing the stack 1.33 → 1.55 s per process.
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: demo test lint bench snapshot screenshot doctor clean
 

@@ -1,8 +1,9 @@
 """The demo's two processes over Zenoh (`dualtwin demo --transport zenoh`): they behave as over UDP, and
 an observer holding the observer key reads the robot's stream without disturbing it, commanding nothing.
 
-Real time on a machine others load: these assert what load cannot break, with the same bounds for both
-transports (tests/sides/test_two_processes.py says why; the exact figures are the lock-step demo's).
+Real time on a machine others load: these assert what load cannot break, the bounds a real-time demo over
+UDP meets (tests/sides/test_two_processes.py runs those and says why; the exact figures are the lock-step
+demo's). A UDP demo beside this one, as a control, cost 20 CPU-s and checked nothing those do not.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ pytestmark = pytest.mark.slow
 
 
 def demo_summary(tmp_path, *transport: str) -> dict:
-    out = tmp_path / f"summary-{transport[-1] if transport else 'udp'}.json"
+    out = tmp_path / "summary.json"
     result = subprocess.run(
         [sys.executable, "-m", "dualtwin", "demo", "--duration", "6", "--headless", "--json", str(out)]
         + list(transport),
@@ -45,23 +46,21 @@ def demo_summary(tmp_path, *transport: str) -> dict:
 
 
 def test_the_demo_over_zenoh_behaves_as_over_udp(tmp_path):
-    udp = demo_summary(tmp_path)
-    zenoh = demo_summary(tmp_path, "--transport", "zenoh")
-    for name, summary in (("udp", udp), ("zenoh", zenoh)):
-        assert summary["pose_frame_bytes"] == 46, name  # the same sealed datagrams
-        # Frames go on change: how many depends on how far 6 s of a loaded machine take the spiral (70 were
-        # seen over UDP at load 15, ~110 quiet); a transport that does not stream sends none.
-        assert summary["pose_frames_sent"] > 30, (name, summary)
-        assert summary["pose_frames_applied"] >= 0.95 * summary["pose_frames_sent"], (name, summary)
-        assert summary["fault"] is None, (name, summary)
-        assert_holds_only_as_a_loaded_machine_makes_them(summary, name)
-        assert summary["dropped_duplicate_or_old"] == 0, (name, summary)
-        # It tracks and never jumps; how closely is the machine's (0.3-3 mm RMS on either at load 15, 8 and
-        # 11 mm at load 20-30) and the lock-step test's.
-        assert "tracking" not in summary["not_computed"], (name, summary)
-        assert summary["max_tip_step_mm"] < 2.0, (name, summary)
-        assert summary["lag_ms"] >= 1000 * 0.05, (name, summary)  # at least the servoj lookahead (0.05 s)
-        assert summary["uplink_bytes_per_s"] > 0 and summary["downlink_bytes_per_s"] > 0, (name, summary)
+    summary = demo_summary(tmp_path, "--transport", "zenoh")
+    assert summary["pose_frame_bytes"] == 46, summary  # the same sealed datagrams
+    # Frames go on change: how many depends on how far 6 s of a loaded machine take the spiral (70 were
+    # seen over UDP at load 15, ~110 quiet); a transport that does not stream sends none.
+    assert summary["pose_frames_sent"] > 30, summary
+    assert summary["pose_frames_applied"] >= 0.95 * summary["pose_frames_sent"], summary
+    assert summary["fault"] is None, summary
+    assert_holds_only_as_a_loaded_machine_makes_them(summary)
+    assert summary["dropped_duplicate_or_old"] == 0, summary
+    # It tracks and never jumps; how closely is the machine's (0.3-3 mm RMS over UDP or Zenoh at load 15,
+    # 8 and 11 mm at load 20-30) and the lock-step test's.
+    assert "tracking" not in summary["not_computed"], summary
+    assert summary["max_tip_step_mm"] < 2.0, summary
+    assert summary["lag_ms"] >= 1000 * 0.05, summary  # at least the servoj lookahead (0.05 s)
+    assert summary["uplink_bytes_per_s"] > 0 and summary["downlink_bytes_per_s"] > 0, summary
 
 
 def assert_holds_only_as_a_loaded_machine_makes_them(summary: dict, name: str = "") -> None:

@@ -222,19 +222,15 @@ class RtdeUR:
             self._grant = None
         if gripper is not None:
             gripper.close()
-        # ur_rtde's disconnect() waits for the controller's answer to its pause request: with the controller
-        # gone (the connection lost) it would wait for ever, so it is called only on a live connection.
         if control is not None:
             with contextlib.suppress(RuntimeError):
                 if control.isConnected() and control.isProgramRunning():  # else it stopped already
                     control.stopScript()
-            with contextlib.suppress(RuntimeError):
-                if control.isConnected():
-                    control.disconnect()
-        if receive is not None:
-            with contextlib.suppress(RuntimeError):
-                if receive.isConnected():
-                    receive.disconnect()
+        # The interfaces disconnect in their destructors (ur_rtde 1.6: each `disconnect()` ends with a 500 ms
+        # sleep, and a destructor after an explicit disconnect() sleeps again): dropping the last reference
+        # is the disconnect, once, on a live connection or a lost one alike (tested with the fake).
+        del control
+        del receive
         if dashboard is not None:
             with contextlib.suppress(RuntimeError):
                 dashboard.disconnect()
