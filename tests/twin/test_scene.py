@@ -37,6 +37,31 @@ def test_printed_path_has_the_configured_width():
         assert abs(np.median(runs) / 4000 - width) < 0.0006
 
 
+def _every_pixel_sheet(spiral: SpiralConfig, size_m, pixels_per_m: float) -> np.ndarray:
+    """The sheet with the ink of every pixel computed (printed_sheet_image computes only near the path)."""
+    x = (np.arange(round(size_m[0] * pixels_per_m)) + 0.5) / pixels_per_m - size_m[0] / 2
+    y = size_m[1] / 2 - (np.arange(round(size_m[1] * pixels_per_m)) + 0.5) / pixels_per_m
+    xx, yy = np.meshgrid(x, y)
+    d = distance_to_spiral(spiral, np.stack([xx, yy], axis=-1))
+    ink = np.clip((spiral.path_width_m / 2 - d) * pixels_per_m + 0.5, 0.0, 1.0)[..., None]
+    return (np.array([245, 244, 238.0]) * (1 - ink) + np.array([25, 30, 45.0]) * ink).astype(np.uint8)
+
+
+@pytest.mark.parametrize(
+    ("spiral", "size_m", "pixels_per_m"),
+    [
+        (SpiralConfig(), (0.297, 0.21), 3500.0),  # the default sheet
+        (SpiralConfig(turns=3, pitch_m=0.02, path_width_m=0.01), (0.297, 0.21), 900.0),
+        (SpiralConfig(turns=6, pitch_m=0.02, path_width_m=0.01), (0.2, 0.15), 700.0),  # larger than the sheet
+        (SpiralConfig(turns=1, pitch_m=0.003, path_width_m=0.001), (0.0301, 0.0297), 2000.0),  # odd pixels
+    ],
+)
+def test_the_sheet_is_the_same_as_with_every_pixel_computed(spiral, size_m, pixels_per_m):
+    assert np.array_equal(
+        printed_sheet_image(spiral, size_m, pixels_per_m), _every_pixel_sheet(spiral, size_m, pixels_per_m)
+    )
+
+
 def test_scene_config_from_dict_overrides_nested_fields_and_rejects_typos():
     config = from_dict(
         SceneConfig, {"sheet": {"spiral": {"path_width_m": 0.008}}, "table": {"height_m": 0.8}}

@@ -81,11 +81,24 @@ def printed_sheet_image(
     height_px = int(round(sheet_size_m[1] * pixels_per_m))
     x = (np.arange(width_px) + 0.5) / pixels_per_m - sheet_size_m[0] / 2
     y = sheet_size_m[1] / 2 - (np.arange(height_px) + 0.5) / pixels_per_m
-    xx, yy = np.meshgrid(x, y)
-    d = distance_to_spiral(spiral, np.stack([xx, yy], axis=-1))
-    half = spiral.path_width_m / 2
-    # Anti-aliased edge over one pixel.
-    ink = np.clip((half - d) * pixels_per_m + 0.5, 0.0, 1.0)[..., None]
     paper = np.array([245, 244, 238], dtype=float)
     ink_rgb = np.array([25, 30, 45], dtype=float)
-    return (paper * (1 - ink) + ink_rgb * ink).astype(np.uint8)
+    image = np.empty((height_px, width_px, 3), dtype=np.uint8)
+    image[:] = paper.astype(np.uint8)
+    # Ink only within reach of the path: a pixel farther than the outer radius + half the path + a pixel
+    # from the centre is at least that far from every point of the path (all within the outer radius), so
+    # its ink is 0 exactly; the rest (4 % of an A4 sheet) is computed (every process that builds a scene
+    # draws the sheet: 0.17 → 0.01 s).
+    reach = spiral.outer_radius_m + spiral.path_width_m / 2 + 1.0 / pixels_per_m
+    cols = np.flatnonzero(np.abs(x) <= reach)
+    rows = np.flatnonzero(np.abs(y) <= reach)
+    if cols.size and rows.size:
+        cols = slice(cols[0], cols[-1] + 1)
+        rows = slice(rows[0], rows[-1] + 1)
+        xx, yy = np.meshgrid(x[cols], y[rows])
+        d = distance_to_spiral(spiral, np.stack([xx, yy], axis=-1))
+        half = spiral.path_width_m / 2
+        # Anti-aliased edge over one pixel.
+        ink = np.clip((half - d) * pixels_per_m + 0.5, 0.0, 1.0)[..., None]
+        image[rows, cols] = (paper * (1 - ink) + ink_rgb * ink).astype(np.uint8)
+    return image
