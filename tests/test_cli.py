@@ -204,14 +204,11 @@ def test_a_recorded_stylus_stream_replays_through_the_lockstep_demo_to_the_same_
         (["--record-stylus", str(recording)], first),
         (["--device", f"replay:{recording}"], second),
     ):
-        result = subprocess.run(
-            [sys.executable, "-m", "dualtwin", "demo", "--lockstep", "--duration", "8", "--headless"]
-            + ["--json", str(out), *args],
-            capture_output=True,
-            text=True,
-            timeout=180,
+        # In this process: a lock-step demo starts none (a command of its own would import the stack again).
+        result = runner.invoke(
+            app, ["demo", "--lockstep", "--duration", "8", "--headless", "--json", str(out), *args]
         )
-        assert result.returncode == 0, result.stdout + result.stderr
+        assert result.exit_code == 0, result.output
     assert recording.read_text().startswith("# dualtwin stylus recording v2")
     recorded, replayed = json.loads(first.read_text()), json.loads(second.read_text())
     assert replayed["device"].startswith("replay:")

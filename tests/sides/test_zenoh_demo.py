@@ -11,12 +11,12 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 
 import pytest
+from typer.testing import CliRunner
 
+from dualtwin.cli import app
 from dualtwin.experiments.demo import DemoConfig, run_demo
 from dualtwin.link.keys import generate_key, observer_key
 from dualtwin.link.messages import PoseFrame, RobotState, decode, encode
@@ -33,15 +33,13 @@ pytestmark = pytest.mark.slow
 
 
 def demo_summary(tmp_path, *transport: str) -> dict:
+    """Run `dualtwin demo` for 6 s in this process (its sides' processes fork from this one's fork server,
+    its imports done: a command of its own cost 3.3 CPU-s more), and return its --json summary."""
     out = tmp_path / "summary.json"
-    result = subprocess.run(
-        [sys.executable, "-m", "dualtwin", "demo", "--duration", "6", "--headless", "--json", str(out)]
-        + list(transport),
-        capture_output=True,
-        text=True,
-        timeout=240,
+    result = CliRunner().invoke(
+        app, ["demo", "--duration", "6", "--headless", "--no-console", "--json", str(out), *transport]
     )
-    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.exit_code == 0, result.output
     return json.loads(out.read_text())
 
 
