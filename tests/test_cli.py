@@ -454,34 +454,23 @@ def test_a_remote_with_a_key_serves_the_operator_with_that_key_and_nobody_else(t
     )
     try:
         assert any("authenticated and encrypted with key" in b for b in before), before
-        operator = [
-            sys.executable,
-            "-m",
-            "dualtwin",
-            "operator",
-            "--remote",
-            f"127.0.0.1:{port}",
-            "--no-console",
-        ]
+        # The operators run in this process (a command of its own would import the stack again): the remote
+        # serving them is the command of its own.
+        operator = ["operator", "--remote", f"127.0.0.1:{port}", "--no-console"]
         # First an operator with another key: refused at the handshake, it moves nothing.
-        stranger = subprocess.run(
+        stranger = runner.invoke(
+            app,
             [*operator, "--key", str(other), "--duration", "2", "--json", str(tmp_path / "stranger.json")],
-            capture_output=True,
-            text=True,
-            timeout=120,
         )
-        assert stranger.returncode == 0, stranger.stdout + stranger.stderr
+        assert stranger.exit_code == 0, stranger.output
         refused = json.loads((tmp_path / "stranger.json").read_text())
         assert refused["link_security"]["handshakes_completed"] == 0
         assert refused["stats"]["robot_states_received"] == 0
         # Then the operator with the key: it drives.
-        driver = subprocess.run(
-            [*operator, "--key", str(key), "--duration", "3", "--json", str(tmp_path / "operator.json")],
-            capture_output=True,
-            text=True,
-            timeout=120,
+        driver = runner.invoke(
+            app, [*operator, "--key", str(key), "--duration", "3", "--json", str(tmp_path / "operator.json")]
         )
-        assert driver.returncode == 0, driver.stdout + driver.stderr
+        assert driver.exit_code == 0, driver.output
         remote.send_signal(__import__("signal").SIGTERM)
         remote.communicate(timeout=60)
     finally:
