@@ -19,16 +19,24 @@ from console_ui import drag_gizmo
 
 from _browser import CanvasBox, PageCamera, PageWatch, measure_frame_rate, wait_for_scene
 from _console_listener import ConsoleListener, moved_nodes
+from dualtwin.console.access import opening_timeout
 
 viser = pytest.importorskip("viser")
 
 DRAWN_TIMEOUT_S = 20.0  # for a page's first drawn frame in software WebGL on a loaded machine
 
 
+def _viser_server():
+    """A plain viser server on a free loopback port that drops a connection sending nothing after 3 s, as
+    the console's does (console/access.py): stopping it waits for no browser's spare connection (6 s)."""
+    with opening_timeout():
+        return viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+
+
 @pytest.fixture
 def box_scene():
     """A viser server on a free loopback port with a red box in a movable frame."""
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server = _viser_server()
     frame = server.scene.add_frame("/mover", position=(0.5, 0.2, 0.0), show_axes=False)
     server.scene.add_box("/mover/box", dimensions=(0.3, 0.3, 0.3), color=(200, 30, 30), position=(0, 0, 0.1))
     yield server, frame
@@ -121,7 +129,7 @@ def test_a_camera_report_projects_onto_the_page_whatever_the_pixel_ratio():
 @pytest.mark.parametrize("query", ["", "?fixedDpr=0.75"], ids=["pixel-ratio-1", "pixel-ratio-0.75"])
 def test_dragging_a_gizmo_arm_moves_it_along_that_axis(page, query):
     # (At ratio 1 viser's adaptive DPR may still lower it: only the pinned ratio's image size is checked.)
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server = _viser_server()
     try:
         gizmo = server.scene.add_transform_controls("/gizmo", scale=0.3, disable_rotations=True)
         watch = PageWatch(page)

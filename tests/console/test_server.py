@@ -117,3 +117,51 @@ def test_the_video_panel_shows_the_remote_cameras_jpeg(segments, video_panel):
     finally:
         with contextlib.redirect_stdout(io.StringIO()):
             server.close()
+
+
+def _connect(server) -> socket.socket:
+    return socket.create_connection(("127.0.0.1", server.port), timeout=30.0)
+
+
+def test_a_connection_that_sends_nothing_is_dropped_and_a_page_request_is_served(server):
+    # A browser's spare connection: open, and nothing sent. websockets would wait 10 s for its handshake and
+    # viser's stop() for that (6 s); the console's server drops it after OPENING_TIMEOUT_S by itself, so
+    # close() has nothing to wait for.
+    idle = _connect(server)
+    with idle:
+        assert idle.recv(1) == b""  # the server closed it (a stuck server: the 30 s socket timeout raises)
+    with _connect(server) as page:  # a request sent at once is answered as before
+        page.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        assert page.recv(12) == b"HTTP/1.1 200"
+
+
+def test_the_opening_timeout_fails_closed_when_no_server_starts_through_it():
+    from dualtwin.console.access import opening_timeout
+    from dualtwin.errors import DualTwinError
+
+    with (
+        pytest.raises(DualTwinError, match="could not bound its server's opening handshakes"),
+        opening_timeout(),
+    ):
+        pass
+
+
+def test_the_console_starts_its_server_with_the_opening_timeout(segments, monkeypatch):
+    import websockets.asyncio.server as ws_server
+
+    from dualtwin.console.access import OPENING_TIMEOUT_S
+
+    started_with = []
+    original = ws_server.serve
+
+    def spy(*args, **kwargs):
+        started_with.append(kwargs)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(ws_server, "serve", spy)
+    feed, inputs = segments
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = ConsoleServer(ConsoleOptions(port=0), SceneConfig(), feed, inputs, clock=SimulatedClock())
+        server.close()
+    (kwargs,) = started_with
+    assert kwargs["open_timeout"] == OPENING_TIMEOUT_S and kwargs["process_request"] is not None

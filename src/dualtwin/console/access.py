@@ -10,6 +10,12 @@ viser did not start its server through the wrapped `serve`, `token_gate` raises 
 The page carries the token in its URL (`?token=…`). viser's page opens its websocket on the page's URL
 without the query string, so the first page request that carries the token also sets an HttpOnly,
 SameSite=Strict cookie, which the browser then sends with the page's files and the websocket handshake.
+
+`opening_timeout` bounds, through the same `serve`, how long a connection may stay open without its first
+request. A browser keeps spare connections open that it may never use (Chromium opens them ahead of the
+page's requests); websockets waits 10 s for each one's handshake, and viser's `stop()` waits for its server
+until then (up to 1 + 5 s, measured: 6.0 s with one idle connection, 0.01 s with none), so a console
+closed with a browser on it took 6 s to stop, and `dualtwin demo` as long to end.
 """
 
 from __future__ import annotations
@@ -102,12 +108,52 @@ def token_gate(token: str | None) -> Iterator[None]:
         yield
 
 
+# How long a connection may stay open before its first request (its websocket handshake or a page file). A
+# browser sends it as soon as it has connected; 3 s leaves a loaded machine's console time to read it.
+OPENING_TIMEOUT_S = 3.0
+
+
+@contextlib.contextmanager
+def opening_timeout(timeout_s: float = OPENING_TIMEOUT_S) -> Iterator[None]:
+    """While the block starts a `ViserServer`, make its server drop a connection that has sent no request
+    within timeout_s (a browser's spare connection), so that stopping the server waits for none longer.
+
+    DualTwinError when the block started no server through `websockets.asyncio.server.serve`.
+    """
+
+    def bounded(kwargs: dict) -> None:
+        kwargs["open_timeout"] = timeout_s
+
+    with _wrapping_viser_serve(
+        bounded,
+        "the console could not bound its server's opening handshakes (this viser does not serve through "
+        "websockets.asyncio.server.serve): pin viser to the version in pyproject.toml",
+    ):
+        yield
+
+
 @contextlib.contextmanager
 def wrapping_viser_requests(wrap, failure: str) -> Iterator[None]:
     """While the block starts a `ViserServer`, give its server `wrap(process_request)` as its request hook.
 
-    The one place the console reaches into viser's server (the token gate and the page script). Raises
-    DualTwinError(failure) when the block started no server through `websockets.asyncio.server.serve`.
+    Raises DualTwinError(failure) when the block started no server through
+    `websockets.asyncio.server.serve`.
+    """
+
+    def hooked(kwargs: dict) -> None:
+        kwargs["process_request"] = wrap(kwargs.get("process_request"))
+
+    with _wrapping_viser_serve(hooked, failure):
+        yield
+
+
+@contextlib.contextmanager
+def _wrapping_viser_serve(change: Callable[[dict], None], failure: str) -> Iterator[None]:
+    """While the block starts a `ViserServer`, call change(kwargs) on the arguments its server starts with.
+
+    The one place the console reaches into viser's server (the token gate, the page script, the opening
+    timeout). Raises DualTwinError(failure) when the block started no server through
+    `websockets.asyncio.server.serve`.
     """
     import websockets.asyncio.server as ws_server
 
@@ -115,7 +161,7 @@ def wrapping_viser_requests(wrap, failure: str) -> Iterator[None]:
     wrapped_calls = []
 
     def serve(*args, **kwargs):
-        kwargs["process_request"] = wrap(kwargs.get("process_request"))
+        change(kwargs)
         wrapped_calls.append(True)
         return original(*args, **kwargs)
 

@@ -39,7 +39,9 @@ from dualtwin.runtime.cpu_share import DEFAULT_CPU_WEIGHT, lower_cgroup_weight, 
 from dualtwin.sides.console_feed import ConsoleChannels
 from dualtwin.twin.scene_config import SceneConfig
 
-STOP_TIMEOUT_S = 10.0  # viser's own stop waits up to 1 s; a loaded machine stretches it
+# viser's stop waits for its server's connections: a browser's spare one ends within access.py's
+# OPENING_TIMEOUT_S (3 s); a loaded machine stretches it.
+STOP_TIMEOUT_S = 10.0
 PROCESS_NAME = "the console process"
 
 logger = logging.getLogger(__name__)

@@ -21,7 +21,7 @@ import threading
 import cv2
 import numpy as np
 
-from dualtwin.console.access import token_gate
+from dualtwin.console.access import opening_timeout, token_gate
 from dualtwin.console.arbitration import ControlArbiter
 from dualtwin.console.controls import ConsoleControls
 from dualtwin.console.heartbeat import PageHeartbeat, ping_loop
@@ -82,7 +82,14 @@ class ConsoleServer:
         self._clock = clock
         # viser prints a table of its URLs to stdout whatever `verbose` says: the session prints ours.
         # The token check is the outer hook (installed first): a refused request never reaches the page.
-        with token_gate(options.token), page_script_hook(), contextlib.redirect_stdout(io.StringIO()):
+        # A connection that sends nothing is dropped after OPENING_TIMEOUT_S (access.py), so close() waits
+        # for no browser's spare one.
+        with (
+            token_gate(options.token),
+            page_script_hook(),
+            opening_timeout(),
+            contextlib.redirect_stdout(io.StringIO()),
+        ):
             self.viser = viser.ViserServer(
                 host=options.host, port=options.port, label="DualTwin", verbose=False
             )
