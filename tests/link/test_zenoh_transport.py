@@ -247,20 +247,26 @@ def test_an_observer_reads_the_stream_undisturbed_and_commands_nothing(endpoint)
     try:
         handshake_over([operator, observer], remote)
         established = remote.counters
+        # One pose, the observer's stray and one state at a time, each taken in before the next, as the
+        # link's rates pace them: our publications are congestion control DROP, and 60 sent at once filled
+        # a loaded machine's queue (the remote missed pose 19 of 20 in a fresh-clone run at load ~4).
+        poses, seen_by = [], {"operator": [], "observer": []}
         for seq in range(1, 21):
             operator.send(encode(PoseFrame(seq=seq, position_m=(0.001 * seq, 0.0, 0.1), deadman_held=True)))
             # The observer tries to command: a pose of its own, sealed under its session.
             observer.send(encode(PoseFrame(seq=1000 + seq, position_m=(0.5, 0.5, 0.5), deadman_held=True)))
+            poses.append(decode(receive(remote)).seq)
             remote.send(encode(robot_state(seq)))
-        poses = [decode(m).seq for m in iter(lambda: receive(remote, tries=10), None)]
+            for name, side in (("operator", operator), ("observer", observer)):
+                seen_by[name].append(decode(receive(side)).seq)
+        poses += [decode(m).seq for m in iter(lambda: receive(remote, tries=10), None)]
         assert poses == list(range(1, 21))  # the operator's, all of them; none of the observer's
         counters = remote.counters
         assert counters.observer_commands_dropped == 20
         assert counters.rekeys == established.rekeys and remote.connected  # the operator's session stayed
         assert remote.peer_address == operator.inner.local_address
-        seen_by = {}
         for name, side in (("operator", operator), ("observer", observer)):
-            seen_by[name] = [decode(m).seq for m in iter(lambda side=side: receive(side, tries=10), None)]
+            seen_by[name] += [decode(m).seq for m in iter(lambda side=side: receive(side, tries=10), None)]
         assert seen_by["operator"] == seen_by["observer"] == list(range(1, 21))
         assert observer.counters.opened == 20 and counters.observer_copies >= 20
         # The raw subscriber saw the remote's sealed datagrams only: none decodes as a plain message.
