@@ -15,7 +15,8 @@ SameSite=Strict cookie, which the browser then sends with the page's files and t
 request. A browser keeps spare connections open that it may never use (Chromium opens them ahead of the
 page's requests); websockets waits 10 s for each one's handshake, and viser's `stop()` waits for its server
 until then (up to 1 + 5 s, measured: 6.0 s with one idle connection, 0.01 s with none), so a console
-closed with a browser on it took 6 s to stop, and `dualtwin demo` as long to end.
+closed with a browser on it took 6 s to stop, and `dualtwin demo` with a page open took 3.6 s from its
+last progress line to its summary (1.0 s now).
 """
 
 from __future__ import annotations
