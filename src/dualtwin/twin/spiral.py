@@ -83,8 +83,7 @@ def printed_sheet_image(
     y = sheet_size_m[1] / 2 - (np.arange(height_px) + 0.5) / pixels_per_m
     paper = np.array([245, 244, 238], dtype=float)
     ink_rgb = np.array([25, 30, 45], dtype=float)
-    image = np.empty((height_px, width_px, 3), dtype=np.uint8)
-    image[:] = paper.astype(np.uint8)
+    image = np.full((height_px, width_px, 3), paper, dtype=np.uint8)
     # Ink only within reach of the path: a pixel farther than the outer radius + half the path + a pixel
     # from the centre is at least that far from every point of the path (all within the outer radius), so
     # its ink is 0 exactly; the rest (4 % of an A4 sheet) is computed (every process that builds a scene
