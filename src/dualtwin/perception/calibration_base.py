@@ -92,28 +92,39 @@ def _rotation_of(omega: np.ndarray) -> np.ndarray:
 
 def _surface(depth_m: np.ndarray, mask: np.ndarray, intrinsics, camera_pose: Pose):
     """Return the table-frame points (H×W×3) of a rendered depth and their camera-facing unit normals,
-    with the mask of pixels whose four neighbours are on the same surface."""
+    with the mask of pixels whose four neighbours are on the same surface.
+
+    Computed only over the mask's bounding box: a good pixel and its four neighbours are all in the mask,
+    so in the box. Elsewhere the points and normals are zero.
+    """
     height, width = depth_m.shape
-    v, u = np.mgrid[0:height, 0:width]
-    points = camera_pose.apply(deproject_pixels(intrinsics, u, v, depth_m).reshape(-1, 3)).reshape(
-        height, width, 3
-    )
-    du = points[1:-1, 2:] - points[1:-1, :-2]
-    dv = points[2:, 1:-1] - points[:-2, 1:-1]
+    points = np.zeros((height, width, 3))
     normals = np.zeros_like(points)
-    normals[1:-1, 1:-1] = np.cross(du, dv)
-    length = np.linalg.norm(normals, axis=2)
     good = np.zeros(mask.shape, bool)
-    inner = mask[1:-1, 1:-1] & mask[1:-1, 2:] & mask[1:-1, :-2] & mask[2:, 1:-1] & mask[:-2, 1:-1]
-    good[1:-1, 1:-1] = inner
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if not len(rows):
+        return points, normals, good
+    top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    window = (slice(top, bottom), slice(left, right))
+    v, u = np.mgrid[top:bottom, left:right]
+    crop = camera_pose.apply(deproject_pixels(intrinsics, u, v, depth_m[window]).reshape(-1, 3))
+    crop = points[window] = crop.reshape(bottom - top, right - left, 3)
+    du = crop[1:-1, 2:] - crop[1:-1, :-2]
+    dv = crop[2:, 1:-1] - crop[:-2, 1:-1]
+    crop_normals = normals[window]
+    crop_normals[1:-1, 1:-1] = np.cross(du, dv)
+    length = np.linalg.norm(crop_normals, axis=2)
+    m = mask[window]
+    crop_good = good[window]
+    crop_good[1:-1, 1:-1] = m[1:-1, 1:-1] & m[1:-1, 2:] & m[1:-1, :-2] & m[2:, 1:-1] & m[:-2, 1:-1]
     # A neighbour farther than a few pixels' worth of surface is across an edge, not on this surface.
     step = np.maximum(np.linalg.norm(du, axis=2), np.linalg.norm(dv, axis=2))
-    good[1:-1, 1:-1] &= step < 0.02
-    good &= length > 0
-    normals[good] /= length[good][:, None]
-    towards_camera = camera_pose.position - points
-    flip = np.einsum("ijk,ijk->ij", normals, towards_camera) < 0
-    normals[flip] *= -1
+    crop_good[1:-1, 1:-1] &= step < 0.02
+    crop_good &= length > 0
+    crop_normals[crop_good] /= length[crop_good][:, None]
+    towards_camera = camera_pose.position - crop
+    flip = np.einsum("ijk,ijk->ij", crop_normals, towards_camera) < 0
+    crop_normals[flip] *= -1
     return points, normals, good
 
 
