@@ -20,9 +20,10 @@ $(BIN)/dualtwin: pyproject.toml
 demo: $(BIN)/dualtwin
 	$(BIN)/dualtwin demo --drawing demo-drawing.png
 
-# The suite on two pytest-xdist workers, each test file on one of them (tests/conftest.py says why);
-# PYTEST_WORKERS=0 runs it in this one process.
-PYTEST_WORKERS ?= 2
+# The suite on three pytest-xdist workers, each test file on one of them (tests/conftest.py says why): on
+# two cores the third fills the time the others wait (docs/architecture.md, "How make test runs the
+# suite"); PYTEST_WORKERS=0 runs it in this one process.
+PYTEST_WORKERS ?= 3
 test: $(BIN)/dualtwin
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile

@@ -34,7 +34,7 @@ def pytest_collection_modifyitems(config, items):
 
 
 # Each unit's summed test time in one measured run (seconds; only the relative sizes matter): the longest
-# start first. Regenerate from `pytest -n 2 --dist loadfile --junitxml=FILE` when files grow or shrink.
+# start first. Regenerate from `pytest -n 3 --dist loadfile --junitxml=FILE` when files grow or shrink.
 UNIT_DURATIONS = Path(__file__).parent / "file_durations.json"
 
 
