@@ -107,8 +107,10 @@ def _surface(depth_m: np.ndarray, mask: np.ndarray, intrinsics, camera_pose: Pos
     top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
     window = (slice(top, bottom), slice(left, right))
     v, u = np.mgrid[top:bottom, left:right]
-    crop = camera_pose.apply(deproject_pixels(intrinsics, u, v, depth_m[window]).reshape(-1, 3))
-    crop = points[window] = crop.reshape(bottom - top, right - left, 3)
+    crop = points[window]  # views into the full arrays: what is written here is what is returned
+    crop[:] = camera_pose.apply(deproject_pixels(intrinsics, u, v, depth_m[window]).reshape(-1, 3)).reshape(
+        crop.shape
+    )
     du = crop[1:-1, 2:] - crop[1:-1, :-2]
     dv = crop[2:, 1:-1] - crop[:-2, 1:-1]
     crop_normals = normals[window]
