@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.twin import gl_context_pool
 from dualtwin.twin.render_kernels import metric_depth_flipped, segment_ids_flipped
 
 BACKENDS = ("egl", "osmesa")
@@ -158,14 +159,12 @@ class SceneRenderer:
             )
         self.model = model
         self.width, self.height = width, height
+        self._backend = backend
         try:
-            from mujoco import gl_context
-
-            self._gl = gl_context.GLContext(width, height)
-            self._gl.make_current()
+            self._gl = gl_context_pool.acquire(backend, width, height)
         except Exception as exc:  # the GL libraries raise many kinds of errors
             raise DeviceError(
-                f"no OpenGL context for MUJOCO_GL={backend}: {exc}. Install Mesa's EGL "
+                f"no OpenGL context for MUJOCO_GL={backend}: {str(exc).rstrip('.')}. Install Mesa's EGL "
                 "(apt-get install libegl1 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6 and "
                 "MUJOCO_GL=osmesa); `dualtwin doctor` checks both."
             ) from exc
@@ -178,6 +177,9 @@ class SceneRenderer:
             visual.offwidth, visual.offheight = width, height
             try:
                 self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            except BaseException:
+                self.close()
+                raise
             finally:
                 visual.offwidth, visual.offheight = saved
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
@@ -346,11 +348,14 @@ class SceneRenderer:
         return ids
 
     def close(self) -> None:
-        """Free the GL context."""
-        if getattr(self, "_gl", None) is not None:
-            self._context.free()
-            self._gl.free()
+        """Free this renderer's GL objects and give its GL context back for the next renderer."""
+        gl = getattr(self, "_gl", None)
+        if gl is not None:
             self._gl = None
+            context = getattr(self, "_context", None)
+            gl_context_pool.release(
+                gl, self._backend, self.width, self.height, context.free if context else lambda: None
+            )
 
     def __enter__(self) -> SceneRenderer:
         return self
