@@ -224,3 +224,15 @@ def test_perception_in_step_reads_both_cameras_of_a_two_camera_scene_and_fuses_t
     assert summary.perception_frames == rate_hz
     # The scene's three objects, each one fused cloud though both cameras see most of them.
     assert summary.foreign_objects_seen == 3
+
+
+def test_a_run_stopped_before_its_first_tick_reports_nothing_ran_without_dividing_by_zero():
+    import threading
+
+    stop = threading.Event()
+    stop.set()  # Ctrl-C as the demo starts
+    summary, ink = run_lockstep(DemoConfig(duration_s=1.0), stop=stop)
+    assert summary.duration_s == 0.0 and summary.pose_frames_sent == 0 and len(ink) == 0
+    rates = summary.uplink_bytes_per_s, summary.pose_frames_per_s, summary.video_frames_per_s
+    assert rates == (0.0, 0.0, 0.0)
+    assert "loop1_latency" in summary.not_computed

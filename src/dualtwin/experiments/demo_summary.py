@@ -139,6 +139,11 @@ class DemoSummary:
         return dataclasses.asdict(self)
 
 
+def _per_s(amount: float, seconds: float, digits: int) -> float:
+    """Return amount per second, rounded; 0.0 for a run that ended before its first tick (nothing went)."""
+    return round(amount / seconds, digits) if seconds > 0 else 0.0
+
+
 def _round(value: float, digits: int) -> float | None:
     """Return value rounded, or None where it is not a number (nothing was measured)."""
     return round(value, digits) if math.isfinite(value) else None
@@ -223,8 +228,8 @@ def summarise(
         pose_frame_bytes=POSE_FRAME_BYTES + (LINK_OVERHEAD_BYTES if op.link_security is not None else 0),
         pose_frames_sent=stats.pose_frames_sent,
         pose_frames_applied=rstats.pose_frames_applied,
-        uplink_bytes_per_s=round(uplink_bytes / op.duration_s, 1),
-        downlink_bytes_per_s=round(stats.bytes_received / op.duration_s, 1),
+        uplink_bytes_per_s=_per_s(uplink_bytes, op.duration_s, 1),
+        downlink_bytes_per_s=_per_s(stats.bytes_received, op.duration_s, 1),
         tracking_rms_mm=None if tracking is None else round(tracking.rms_m * 1000, 3),
         tracking_max_mm=None if tracking is None else round(tracking.max_m * 1000, 3),
         tracking_measured_rms_mm=None if measured is None else round(measured.rms_m * 1000, 3),
@@ -271,21 +276,21 @@ def summarise(
         drift_alerts=stats.drift_alerts,
         pose_stream_stops=stats.pose_stream_stops,
         video=config.remote.video is not None,
-        video_bytes_per_s=round(stats.video_bytes_received / op.duration_s, 1),
-        video_frames_per_s=round(stats.video_frames_received / op.duration_s, 2),
+        video_bytes_per_s=_per_s(stats.video_bytes_received, op.duration_s, 1),
+        video_frames_per_s=_per_s(stats.video_frames_received, op.duration_s, 2),
         video_frames_dropped=stats.video_frames_dropped,
         fixed_rate=config.operator.fixed_rate,
-        pose_frames_per_s=round(stats.pose_frames_sent / op.duration_s, 2),
+        pose_frames_per_s=_per_s(stats.pose_frames_sent, op.duration_s, 2),
         pose_frames_suppressed=stats.pose_frames_suppressed,
         pose_keepalives=stats.pose_keepalives,
         pose_keepalive_messages=stats.pose_keepalive_messages,
-        pose_keepalive_messages_per_s=round(stats.pose_keepalive_messages / op.duration_s, 2),
+        pose_keepalive_messages_per_s=_per_s(stats.pose_keepalive_messages, op.duration_s, 2),
         pose_keepalives_unmatched=rstats.pose_keepalives_unmatched,
         pose_sends_position=stats.pose_sends_position,
         pose_sends_axis=stats.pose_sends_axis,
         pose_sends_discrete=stats.pose_sends_discrete,
-        uplink_wire_bytes_per_s=round(
-            (uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams) / op.duration_s, 1
+        uplink_wire_bytes_per_s=_per_s(
+            uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams, op.duration_s, 1
         ),
         loop1_missed_ticks=stats.missed_ticks,
         known_objects_seen=p.known_objects_seen if p and p.known else None,
