@@ -1,7 +1,7 @@
 """Benchmark the registration (`dualtwin calibrate`) on seeded cells: its errors against the offsets set.
 
 Run: `.venv/bin/python benchmarks/calibration.py [--count N] [--held-out]` (the first N seeds, 6 by default;
-6.5–9.2 s a cell on the 2-vCPU AMD VM). Each
+4.9–7.7 s a cell on the 2-vCPU AMD VM). Each
 seed draws a physical world with a random base offset (each axis within ±5 mm, each angle within ±0.5°)
 and random pose errors of both scene cameras (±5 mm, ±0.5°), calibrates it, and compares. Seeds 0–5 are
 the ones the method was tuned on; `--held-out` runs seeds 100–105, kept out of the tuning. Prints a table
