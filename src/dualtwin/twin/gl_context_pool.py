@@ -1,7 +1,7 @@
 """GL contexts kept from closed renderers for the next renderer: a new context's first use costs ~0.25 s.
 
-Mesa's software rasteriser builds its per-context state (compiled shader variants, the pipeline) at a
-context's first MjrContext: measured on the 2-vCPU AMD EPYC VM, creating the EGL context took 2 ms,
+Mesa's software rasteriser pays most of a renderer's cost at a context's first MjrContext (its
+per-context set-up): measured on the 2-vCPU AMD EPYC VM, creating the EGL context took 2 ms,
 its first MjrContext 0.245–0.27 s, and a later MjrContext in the same context 0.012–0.022 s. A process
 that makes renderers one after another (the evaluations, calibration, the tests) pays that once per
 context it keeps, not once per renderer.
