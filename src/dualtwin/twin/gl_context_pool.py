@@ -20,7 +20,7 @@ import os
 import threading
 
 MAX_IDLE = 4  # a process rarely has more renderers open at once; each idle EGL context holds a few MB
-POOLED_BACKENDS = ("egl", "osmesa")
+POOLED_BACKENDS = ("egl", "osmesa")  # the MUJOCO_GL backends whose contexts it can release
 
 _lock = threading.Lock()
 _idle: list[tuple[tuple[str, int, int], object]] = []  # (key, GLContext), the most recently closed last
@@ -48,12 +48,12 @@ def acquire(backend: str, width: int, height: int):
     return context
 
 
-def release(context, backend: str, width: int, height: int, free_objects) -> bool:
+def release(context, backend: str, width: int, height: int, free_objects) -> None:
     """Give back a renderer's context: `free_objects()` frees its GL objects while it is current here.
 
-    Return whether the context went to the pool (else it was freed). A context current in another thread
-    (its renderer closed from a thread that did not render) cannot be made current here: its objects go
-    with it, freed.
+    The context goes to the pool, or is freed: a backend the pool does not know, or a context current in
+    another thread (its renderer closed from a thread that did not render), which cannot be made current
+    here and goes with its objects.
     """
     try:
         context.make_current()
@@ -61,11 +61,11 @@ def release(context, backend: str, width: int, height: int, free_objects) -> boo
         _make_none_current(backend)  # with no context current, freeing the objects' ids touches no other's
         free_objects()
         context.free()
-        return False
+        return
     free_objects()
     if backend not in POOLED_BACKENDS:
         context.free()
-        return False
+        return
     _make_none_current(backend)
     evicted = None
     with _lock:
@@ -74,7 +74,6 @@ def release(context, backend: str, width: int, height: int, free_objects) -> boo
             evicted = _idle.pop(0)[1]
     if evicted is not None:
         evicted.free()
-    return True
 
 
 def idle_count() -> int:

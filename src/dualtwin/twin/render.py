@@ -18,7 +18,6 @@ from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.twin import gl_context_pool
 from dualtwin.twin.render_kernels import metric_depth_flipped, segment_ids_flipped
 
-BACKENDS = ("egl", "osmesa")
 _BUFFER_SIZE_LOCK = threading.Lock()  # renderers may be made in several threads over one model
 SEGMENTATION_SCALES = (1, 2, 4)
 
