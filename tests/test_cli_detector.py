@@ -1,6 +1,6 @@
-"""`--detector FILE.onnx --classes FILE` and `--no-detector` on `remote` and `demo`: a bad file is one
-clear error naming it before any robot starts; a good one runs beside perception and its figures reach
-the summary's JSON."""
+"""`--detector FILE.onnx --classes FILE`, `--detector-rate-hz` and `--no-detector` on `remote` and `demo`: a
+bad file or rate is one clear error naming it before any robot starts; a good one runs beside perception
+and its figures reach the summary's JSON."""
 
 from __future__ import annotations
 
@@ -33,7 +33,15 @@ def test_the_detector_flags_are_explained():
             "--detector" in result.output
             and "--classes" in result.output
             and "--no-detector" in result.output
+            and "--detector-rate-hz" in result.output
         )
+
+
+def test_a_detector_rate_out_of_range_is_one_clear_error_before_the_robot_starts():
+    for command in (["remote", "--insecure", "--camera", "sim"], ["demo", "--perception"]):
+        result = runner.invoke(app, [*command, "--detector-rate-hz", "0.2"])
+        assert result.exit_code == 2 and "--detector-rate-hz" in result.output and "0.2" in result.output
+        assert "listening" not in result.output
 
 
 def test_a_bad_model_or_class_list_stops_the_remote_before_the_robot_starts(tmp_path):

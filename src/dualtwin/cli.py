@@ -884,6 +884,15 @@ NoDetector = Annotated[
         help="No known-tool detection: known tools the camera sees are then foreign objects to perception.",
     ),
 ]
+DetectorRate = Annotated[
+    float,
+    typer.Option(
+        "--detector-rate-hz",
+        help="At most this many known-tool detections a second, each on the newest perception frame, in a "
+        "thread of its own: perception's frames never wait for it. Between detections the foreign-object "
+        "path, at the full frame rate, covers a tool that is new or has moved. Range 1–60.",
+    ),
+]
 VideoFeedback = Annotated[
     bool,
     typer.Option(
@@ -932,16 +941,25 @@ def _perception_options(
     return PerceptionOptions(rate_hz=rate_hz, camera=first, extra_cameras=tuple(more), known=known)
 
 
-def _known_tools(detector: Path | None, classes: Path | None, no_detector: bool, perception_on: bool):
+def _known_tools(
+    detector: Path | None,
+    classes: Path | None,
+    no_detector: bool,
+    perception_on: bool,
+    rate_hz: float | None = None,
+):
     """The known-tool detector's options (None: off, or perception off); says once when the shipped
-    model is absent. It runs in the perception process, so without perception nothing is loaded."""
-    from dualtwin.perception.live_known import known_tool_options
+    model is absent. It runs in the perception process, so without perception nothing is loaded.
+    rate_hz: --detector-rate-hz (None: the default, DEFAULT_DETECTOR_RATE_HZ)."""
+    from dualtwin.perception.live_known import DEFAULT_DETECTOR_RATE_HZ, known_tool_options
+
+    rate_hz = DEFAULT_DETECTOR_RATE_HZ if rate_hz is None else rate_hz
 
     if no_detector and (detector is not None or classes is not None):
         known_tool_options(detector, classes, enabled=False)  # the error: one or the other
     if not perception_on:
         return None
-    options, line = known_tool_options(detector, classes, enabled=not no_detector)
+    options, line = known_tool_options(detector, classes, enabled=not no_detector, rate_hz=rate_hz)
     if line is not None:
         typer.echo(line)
     return options
@@ -1114,6 +1132,7 @@ def demo(
     detector: DetectorModel = None,
     classes: DetectorClasses = None,
     no_detector: NoDetector = False,
+    detector_rate_hz: DetectorRate = 5.0,
     video_feedback: VideoFeedback = False,
     pin: Annotated[
         bool,
@@ -1222,6 +1241,7 @@ def demo(
                 classes,
                 no_detector,
                 perception if perception is not None else _has_objects(scene_config),
+                detector_rate_hz,
             ),
             known_given=detector is not None,
         ),
@@ -1483,6 +1503,7 @@ def remote(
     detector: DetectorModel = None,
     classes: DetectorClasses = None,
     no_detector: NoDetector = False,
+    detector_rate_hz: DetectorRate = 5.0,
     video_feedback: VideoFeedback = False,
     geofence: GeofenceOption = None,
     key: KeyOption = None,
@@ -1567,13 +1588,13 @@ def remote(
     choice, _ = _camera_choice(camera)
     if real_robot is not None:
         looking = choice == "realsense"
-        known = _known_tools(detector, classes, no_detector, looking)
+        known = _known_tools(detector, classes, no_detector, looking, detector_rate_hz)
         perception = _real_cell_perception(
             camera, video_feedback, scene, scene_config, perception_rate_hz, known, detector is not None
         )
     else:
         looking = choice == "sim" or (choice == "auto" and _has_objects(scene_config))
-        known = _known_tools(detector, classes, no_detector, looking)
+        known = _known_tools(detector, classes, no_detector, looking, detector_rate_hz)
         perception = _camera_perception(
             camera, scene_config, perception_rate_hz, known=known, known_given=detector is not None
         )

@@ -2,8 +2,9 @@
 frame shows them: what a perfect detector would output for that frame, every frame.
 
 - ``box_in_image(frame, obj)`` -> ``(u0, v0, u1, v1)``: a scene tool's bounding box, projected.
-- ``detector_seeing(directory, frame, objects, score=0.97)`` -> ``KnownToolOptions`` of a model (and a
-  ``.txt`` class list, the catalogue's) that reports these tools at those boxes.
+- ``detector_seeing(directory, frame, objects, score=0.97, rate_hz=None)`` -> ``KnownToolOptions`` of a
+  model (and a ``.txt`` class list, the catalogue's) that reports these tools at those boxes, run on
+  every perception frame (or at most rate_hz times a second).
 """
 
 from __future__ import annotations
@@ -31,8 +32,11 @@ def box_in_image(frame, obj) -> np.ndarray:
     return np.concatenate([pixels.min(axis=0), pixels.max(axis=0)])
 
 
-def detector_seeing(directory: Path, frame, objects, score: float = 0.97) -> KnownToolOptions:
-    """Write a model reporting these scene tools where the frame shows them; return its options."""
+def detector_seeing(
+    directory: Path, frame, objects, score: float = 0.97, rate_hz: float | None = None
+) -> KnownToolOptions:
+    """Write a model reporting these scene tools where the frame shows them; return its options (run on
+    every perception frame unless rate_hz is given)."""
     scale = INPUT_PX / frame.intrinsics.width  # 640×480 letterboxed into 320: ×0.5, 40 px above and below
     pad_y = (INPUT_PX - frame.intrinsics.height * scale) / 2
     boxes = []
@@ -46,4 +50,4 @@ def detector_seeing(directory: Path, frame, objects, score: float = 0.97) -> Kno
     model = write_yolo_onnx(Path(directory) / "tools.onnx", output, names=CLASS_NAMES)
     classes = Path(directory) / "tools.txt"
     classes.write_text("\n".join(CLASS_NAMES) + "\n")
-    return KnownToolOptions(model_path=model, classes_path=classes)
+    return KnownToolOptions(model_path=model, classes_path=classes, rate_hz=rate_hz)

@@ -5,6 +5,9 @@ blind spots of the tracker's `could_see` come from DT2's view of the frame."""
 
 from __future__ import annotations
 
+import concurrent.futures
+import threading
+
 import numpy as np
 import pytest
 
@@ -61,6 +64,82 @@ def test_dt2_places_only_what_the_detector_reports_never_the_scene_files_known_t
         # The retractor is masked (DT2 shows it); the suction tip, which no detection placed, is foreign.
         assert not any(on_tool(obj, RETRACTOR) for obj in found)
         assert any(on_tool(obj, SUCTION) for obj in found)
+    finally:
+        pipeline.close()
+
+
+def counting_detections(pipeline, gate: threading.Event | None = None, error: Exception | None = None):
+    """Record each frame the pipeline's detector looks at (its now_s order); with `gate`, the first
+    detection waits for it (bounded); with `error`, every detection raises it."""
+    calls = []
+    observe = pipeline.known.detector.observe
+
+    def observed(frame, camera_pose=None):
+        calls.append(frame)
+        if error is not None:
+            raise error
+        if gate is not None and len(calls) == 1:
+            assert gate.wait(timeout=30), "the test never released the detection"
+        return observe(frame, camera_pose)
+
+    pipeline.known.detector.observe = observed
+    return calls
+
+
+def test_the_detector_runs_at_its_rate_on_the_frames_it_is_due(tmp_path, world_frame):
+    frame, joints = world_frame
+    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, [RETRACTOR], rate_hz=5.0))
+    pipeline = FramePipeline(options, SCENE)
+    try:
+        calls = counting_detections(pipeline)
+        ran = []
+        for k in range(17):  # 16 Hz frames (exact in binary), the detector at 5 Hz
+            pipeline.process(frame, joints.position_rad, joints.gripper, k * 0.0625)
+            if np.isfinite(pipeline.detector_s):
+                ran.append(k)
+        # Due at 0, 0.2, 0.4, ...: the first frame at or after each (a late run does not delay the next).
+        assert ran == [0, 4, 7, 10, 13, 16] and len(calls) == 6
+        assert [h.kind for h in pipeline.twin.tools.placed] == ["retractor"]
+    finally:
+        pipeline.close()
+
+
+def test_in_a_thread_the_frames_do_not_wait_for_the_detector_and_its_tools_come_after(tmp_path, world_frame):
+    frame, joints = world_frame
+    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, [RETRACTOR]))  # every frame
+    pipeline = FramePipeline(options, SCENE, known_in_thread=True)
+    gate = threading.Event()
+    try:
+        calls = counting_detections(pipeline, gate)
+        # The first detection is held: the frames go on without it, the retractor foreign meanwhile.
+        for k in range(3):
+            found, _ = pipeline.process(frame, joints.position_rad, joints.gripper, 0.1 * k)
+            assert any(on_tool(obj, RETRACTOR) for obj in found), k
+            assert pipeline.twin.tools.placed == [] and not np.isfinite(pipeline.detector_s)
+        assert len(calls) == 1  # one detection at a time: the busy thread took no other frame
+        gate.set()
+        concurrent.futures.wait([pipeline._known_job.result], timeout=30)
+        # The next frame places what it found (masked at once) and hands the thread this frame.
+        found, _ = pipeline.process(frame, joints.position_rad, joints.gripper, 0.3)
+        assert [h.kind for h in pipeline.twin.tools.placed] == ["retractor"]
+        assert not any(on_tool(obj, RETRACTOR) for obj in found)
+        assert [u.class_id for u in pipeline.take_object_updates()] == [tool_kind("retractor").class_id]
+        assert np.isfinite(pipeline.detector_s) and len(calls) == 2
+    finally:
+        gate.set()
+        pipeline.close()
+
+
+def test_a_detector_that_fails_in_its_thread_fails_the_next_frame(tmp_path, world_frame):
+    frame, joints = world_frame
+    options = PerceptionOptions(known=detector_seeing(tmp_path, frame, [RETRACTOR]))
+    pipeline = FramePipeline(options, SCENE, known_in_thread=True)
+    try:
+        counting_detections(pipeline, error=RuntimeError("the detector's model broke"))
+        pipeline.process(frame, joints.position_rad, joints.gripper, 0.0)
+        concurrent.futures.wait([pipeline._known_job.result], timeout=30)
+        with pytest.raises(RuntimeError, match="model broke"):
+            pipeline.process(frame, joints.position_rad, joints.gripper, 0.1)
     finally:
         pipeline.close()
 

@@ -142,8 +142,9 @@ class _LockstepPerception:
             self.pending_updates.extend(updates)
             report.object_updates += len(updates)
             report.known_objects_seen = self.pipeline.known_objects
-            report.detector_frames += 1
-            self._detector_s.append(self.pipeline.detector_s)
+            if math.isfinite(self.pipeline.detector_s):  # it ran on this frame (its rate_hz)
+                report.detector_frames += 1
+                self._detector_s.append(self.pipeline.detector_s)
         self._camera_s.append(camera_done - started)
         self._pipeline_s.append(done - camera_done)
         self._frame_s.append(done - started)

@@ -46,6 +46,9 @@ logger = logging.getLogger(__name__)
 
 # The box of a tool whose size the tracker does not know (a 2 cm cube about its reference point).
 _UNKNOWN_KIND_DIMENSIONS_M = np.array([0.02, 0.02, 0.02])
+# The detector's default rate in the live loop: a third of perception's default 15 fps. One detection
+# costs ~30 ms of a core (the shipped model, 320 px); on every frame it halved the live frame rate.
+DEFAULT_DETECTOR_RATE_HZ = 5.0
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
 
@@ -58,6 +61,10 @@ class KnownToolOptions:
     border_px: float = 8.0  # a tool's box this near the image border (or beyond) may be cut: not seen
     min_depth_m: float = 0.3  # nearer than this the D415 measures no depth (its minimum range, 640×480)
     occluded_fraction: float = 0.1  # the robot over more than this share of a tool's box hides it
+    # At most this many detections a second (None: every perception frame). The tracker's rules are in
+    # seconds (a 1 s keepalive, removal after 1 s unseen), so they hold at any rate from 1 Hz; between
+    # detections the discrepancy path, at the full frame rate, covers what is new or has moved.
+    rate_hz: float | None = DEFAULT_DETECTOR_RATE_HZ
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
@@ -69,6 +76,10 @@ class KnownToolOptions:
             raise ConfigError(f"min_depth_m must be in [0, 2] m, got {self.min_depth_m!r}")
         if not (np.isfinite(self.occluded_fraction) and 0 < self.occluded_fraction <= 1):
             raise ConfigError(f"occluded_fraction must be in (0, 1], got {self.occluded_fraction!r}")
+        if self.rate_hz is not None and not (np.isfinite(self.rate_hz) and 1 <= self.rate_hz <= 60):
+            raise ConfigError(
+                f"the detector's rate must be in [1, 60] Hz (--detector-rate-hz), got {self.rate_hz!r}"
+            )
 
     def load_detector(self):
         """Load the detector (onnxruntime); ConfigError naming the file and what is wrong with it."""
@@ -185,7 +196,23 @@ class LiveKnownTools:
 
         segmentation: DT2's render of this frame, synced to the robot that was measured with it.
         """
-        observations = self.detector.observe(frame, frame.camera_pose)
+        return self.apply(self.detect(frame), frame, segmentation, robot_geom_ids, now_s)
+
+    def detect(self, frame: RgbdFrame) -> list:
+        """The detector's tools in a frame, with their world poses (`ToolObservation`s); touches nothing
+        else, so it may run in a thread of its own while DT2 renders and compares."""
+        return self.detector.observe(frame, frame.camera_pose)
+
+    def apply(
+        self,
+        observations: list,
+        frame: RgbdFrame,
+        segmentation: np.ndarray | None,
+        robot_geom_ids: np.ndarray,
+        now_s: float,
+    ) -> tuple[list[ObjectUpdate], bool]:
+        """Track and place the tools `detect` found in `frame` (taken at now_s); return (the updates,
+        whether DT2's geometry changed). segmentation: DT2's render of that frame (`update`'s)."""
         visibility = ToolVisibility(self.options, frame, segmentation, robot_geom_ids)
         updates = []
         changed = False
@@ -207,11 +234,14 @@ class LiveKnownTools:
 
 
 def known_tool_options(
-    model_path: Path | None, classes_path: Path | None, enabled: bool = True
+    model_path: Path | None,
+    classes_path: Path | None,
+    enabled: bool = True,
+    rate_hz: float | None = DEFAULT_DETECTOR_RATE_HZ,
 ) -> tuple[KnownToolOptions | None, str | None]:
-    """Resolve the CLI's `--detector FILE.onnx --classes FILE` / `--no-detector` into options, and the line
-    to tell the user, if any; the detector is loaded once here, so a bad file is a ConfigError naming it
-    before any robot starts.
+    """Resolve the CLI's `--detector FILE.onnx --classes FILE --detector-rate-hz R` / `--no-detector` into
+    options, and the line to tell the user, if any; the detector is loaded once here, so a bad file is a
+    ConfigError naming it before any robot starts.
 
     No model given: the shipped one (src/dualtwin/assets/detector/), or, where it is absent, None and a
     line saying known-tool detection is off. `classes_path` alone goes with the shipped model.
@@ -233,5 +263,6 @@ def known_tool_options(
             options = KnownToolOptions(model_path=options.model_path, classes_path=classes_path)
     else:
         options = KnownToolOptions(model_path=model_path, classes_path=classes_path)
+    options = dataclasses.replace(options, rate_hz=rate_hz)
     options.load_detector()
     return options, None

@@ -37,10 +37,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import multiprocessing
 import os
 import queue as queue_module
 import signal
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -259,6 +261,7 @@ class FramePipeline:
         scene: SceneConfig,
         timer: Clock = REAL_CLOCK,
         parallel: bool = True,
+        known_in_thread: bool = False,
     ):
         from dualtwin.perception.camera_workers import CameraWorkers
         from dualtwin.perception.live_known import LiveKnownTools
@@ -285,7 +288,13 @@ class FramePipeline:
         self.camera_objects: dict[str, int] = {}  # each camera's own objects, last frame
         self._timer = timer
         self._object_updates: dict[int, object] = {}  # the newest per object id, until taken
-        self.detector_s = float("nan")  # the known-tool detector's cost on the last frame
+        self.detector_s = float("nan")  # the known-tool detector's cost on the last frame (NaN: none ran)
+        self._known_due_s = -math.inf  # when the known-tool detector may run next (its rate_hz)
+        # With known_in_thread, the detector's thread and the frame it works on (_KnownJob).
+        self._known_thread = (
+            ThreadPoolExecutor(1, "dualtwin-known") if self.known is not None and known_in_thread else None
+        )
+        self._known_job: _KnownJob | None = None
         self._prerender_s = 0.0  # the first camera's render ahead of this frame (prerender), if any
         self._renders: dict[str, int] = {}  # DT2's renders by camera
 
@@ -382,15 +391,67 @@ class FramePipeline:
         return view, self._timer.now() - started_s
 
     def _known_tools(self, frame, view, now_s: float):
-        """Run the known-tool detector on the frame; return DT2's view with the tools it placed."""
-        started_s = self._timer.now()
-        object_updates, changed = self.known.update(frame, view.segmentation, self.twin.robot_geom_ids, now_s)
-        self.detector_s = self._timer.now() - started_s
+        """Run the known-tool detector when it is due; return DT2's view with the tools it placed.
+
+        Due: at most `rate_hz` times a second on now_s's clock. In the caller's thread, on this frame:
+        detection, tracking and placement, so a tool found now is masked in this frame. With a thread of
+        its own (`known_in_thread`), the detection of an earlier frame, once finished, is tracked and
+        placed here, and this frame goes to the thread when it is due and the thread is free: a tool is
+        masked from the first frame after its detection, and the frames never wait for the detector.
+        """
+        self.detector_s = float("nan")
+        if self._known_thread is None:
+            if not self._known_due(now_s):
+                return view
+            started_s = self._timer.now()
+            object_updates, changed = self.known.update(
+                frame, view.segmentation, self.twin.robot_geom_ids, now_s
+            )
+            self.detector_s = self._timer.now() - started_s
+        else:
+            object_updates, changed = self._known_from_thread(frame, view, now_s)
         for update in object_updates:
             self._object_updates.pop(update.object_id, None)  # newest last, in the order they came
             self._object_updates[update.object_id] = update
         # DT2 shows a tool found or moved in this frame: compare against that.
         return self._twin_view(frame.intrinsics) if changed else view
+
+    def _known_due(self, now_s: float) -> bool:
+        """Whether the detector may run at now_s; if so, the next time it may (its rate over time)."""
+        rate_hz = self.known.options.rate_hz
+        if rate_hz is None:
+            return True
+        if now_s < self._known_due_s - 1e-9:
+            return False
+        period_s = 1.0 / rate_hz
+        # On time, the next is a period after this one was due; after a gap, a period from now.
+        behind = now_s - self._known_due_s > period_s
+        self._known_due_s = now_s + period_s if behind else self._known_due_s + period_s
+        return True
+
+    def _known_from_thread(self, frame, view, now_s: float) -> tuple[list, bool]:
+        """Place the thread's finished detection, if any; hand it this frame when due (see _known_tools)."""
+        object_updates, changed = [], False
+        job = self._known_job
+        if job is not None and job.result.done():
+            self._known_job = None
+            observations, detect_s = job.result.result()  # the detector's error, if any, raises here
+            started_s = self._timer.now()
+            object_updates, changed = self.known.apply(
+                observations, job.frame, job.segmentation, self.twin.robot_geom_ids, job.now_s
+            )
+            self.detector_s = detect_s + self._timer.now() - started_s
+        if self._known_job is None and self._known_due(now_s):
+            result = self._known_thread.submit(self._timed_detection, frame)
+            self._known_job = _KnownJob(result, frame, view.segmentation, now_s)
+        return object_updates, changed
+
+    def _timed_detection(self, frame) -> tuple[list, float]:
+        """The detector's thread's job: the frame's tools, and the thread's CPU time for them (its cost:
+        beside the frame's own work on one core, its wall time would count the other's share too)."""
+        started_s = time.thread_time()
+        observations = self.known.detect(frame)
+        return observations, time.thread_time() - started_s
 
     def _twin_view(self, intrinsics, camera: str | None = None, renderers=None):
         """DT2's render for a frame with these intrinsics: the last one while DT2 renders the same.
@@ -430,10 +491,24 @@ class FramePipeline:
         return self.known.tools_in_view if self.known is not None else 0
 
     def close(self) -> None:
-        """Release the DT2 copy and the cameras' threads (their GL contexts)."""
+        """Release the DT2 copy, the cameras' threads (their GL contexts) and the detector's thread."""
+        if self._known_thread is not None:
+            self._known_thread.shutdown(cancel_futures=True)  # waits for a detection under way
+            self._known_thread = None
         if self._workers is not None:
             self._workers.close()
         self.twin.close()
+
+
+@dataclass(frozen=True)
+class _KnownJob:
+    """A frame the known-tool detector's thread works on: its result, the frame, DT2's segmentation of it
+    (for the tracker's blind spots) and its time."""
+
+    result: Future
+    frame: object
+    segmentation: np.ndarray | None
+    now_s: float
 
 
 def run_perception_loop(
@@ -468,7 +543,8 @@ def run_perception_loop(
                 f"the robot-state record carries {record.sim_world_nq} world qpos entries, the mirror of the "
                 f"physical world has {world.model.nq}: both sides must build the same scene and variant"
             )
-    pipeline = FramePipeline(options, scene) if options.detect_foreign else None
+    # The known-tool detector in a thread of its own: the frames do not wait for it.
+    pipeline = FramePipeline(options, scene, known_in_thread=True) if options.detect_foreign else None
     # The video alone needs the first camera only.
     cameras = [
         SimulatedD415(world, c) if world is not None else RealSenseD415(c)
