@@ -58,6 +58,7 @@ from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.fusion import CloudFusion, FusionConfig
 from dualtwin.perception.live_known import KnownToolOptions
 from dualtwin.perception.obstacle_memory import ObstacleMemory
+from dualtwin.runtime.affinity import usable_cores
 from dualtwin.runtime.children import ChildFailure
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 from dualtwin.runtime.cpu_share import DEFAULT_CPU_WEIGHT, lower_cgroup_weight, renice_process
@@ -543,8 +544,12 @@ def run_perception_loop(
                 f"the robot-state record carries {record.sim_world_nq} world qpos entries, the mirror of the "
                 f"physical world has {world.model.nq}: both sides must build the same scene and variant"
             )
-    # The known-tool detector in a thread of its own: the frames do not wait for it.
-    pipeline = FramePipeline(options, scene, known_in_thread=True) if options.detect_foreign else None
+    # The known-tool detector in a thread of its own where this process has a second core to run it on:
+    # the frames then do not wait for it. On one core (the demo on a 2-core machine pins the remote side,
+    # this process with it, to one) the thread only adds a runnable thread beside the servo loop: measured
+    # there, the servo's missed ticks rose (1-3 % → 3-5 %) for no more frames.
+    in_thread = len(usable_cores()) > 1
+    pipeline = FramePipeline(options, scene, known_in_thread=in_thread) if options.detect_foreign else None
     # The video alone needs the first camera only.
     cameras = [
         SimulatedD415(world, c) if world is not None else RealSenseD415(c)
