@@ -1,7 +1,9 @@
-"""Known tools live: the YOLOv8 detector and its tracker beside the discrepancy path, on the same frame.
+"""Known tools live: the YOLOv8 detector and its tracker beside the discrepancy path, on its frames.
 
-Each frame the perception process (perception/live_loop.py `FramePipeline`) renders its copy of DT2,
-then, before the discrepancy check, `LiveKnownTools.update`:
+On each frame the detector is due (at most `KnownToolOptions.rate_hz` a second) the perception process
+(perception/live_loop.py `FramePipeline`) renders its copy of DT2, then, before the discrepancy check,
+`LiveKnownTools.update` (`detect`, then `apply`; with a second core, `detect` runs in a thread of its
+own and a later frame applies it):
 
 1. `KnownToolDetector.observe` finds the catalogue's tools in the camera frame, with their 3D poses
    (perception/known.py);

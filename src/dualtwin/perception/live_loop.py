@@ -11,9 +11,10 @@ the video's fps, each put on the queue in a message of its own as soon as it is
 encoded (before detection, which would delay it ~0.1 s); with `detect_foreign=False` the process only
 feeds the video (no DT2 copy, no detector): the camera's rendering then still never runs in the servo
 loop's process. With `known` (the known-tool detector, perception/live_known.py), the detector and its
-tracker run on the same frame before the discrepancy check, and the tools they report are placed in
-that DT2 copy, so they are masked like the robot; foreign objects are what is left. The scene file's
-`known` objects are never read here: tools come from the camera only.
+tracker run at the detector's rate, before the discrepancy check of the frame (in a thread of its own
+where the process has a second core: then a later frame places what it found), and the tools they
+report are placed in that DT2 copy, so they are masked like the robot; foreign objects are what is left.
+The scene file's `known` objects are never read here: tools come from the camera only.
 
 With `extra_cameras` (a scene's second D415, camera/scene_cameras.py) every camera is read each frame,
 DT2 renders each from its own pose, each extra camera's render and detector in a thread of its own
@@ -253,7 +254,8 @@ class FramePipeline:
     it ahead of a frame (the perception process does while its cameras render). With extra cameras, each
     extra camera's render and detector run in a thread of their own (perception/camera_workers.py) beside
     the first camera's, which runs in the caller's thread; `parallel=False` runs them one after the other
-    (the same results: tested).
+    (the same results: tested). The known-tool detector runs at its `rate_hz`; `known_in_thread` runs it in
+    a thread of its own, a later frame placing what it found (`_known_tools`).
     """
 
     def __init__(
