@@ -1,6 +1,7 @@
 """Known-tool detection beside the servo loop: the 500 Hz servo loop's missed ticks while a scripted
 operator teleoperates, with live perception on the known-tools scene, without and with the YOLOv8
-detector beside the discrepancy path (same frame, same process); and what an ObjectUpdate costs loop 1.
+detector beside the discrepancy path (the same process, at its default rate: 5 detections a second); and
+what an ObjectUpdate costs loop 1.
 
 The servo figures come from the demo itself (`run_demo`: both sides in their own processes, pinned, the
 device loop, the scripted operator tracing the spiral), alternating the two settings `RUNS` times each,
