@@ -888,9 +888,10 @@ DetectorRate = Annotated[
     float,
     typer.Option(
         "--detector-rate-hz",
-        help="At most this many known-tool detections a second, each on the newest perception frame, in a "
-        "thread of its own: perception's frames never wait for it. Between detections the foreign-object "
-        "path, at the full frame rate, covers a tool that is new or has moved. Range 1–60.",
+        help="At most this many known-tool detections a second, each on a perception frame (in a thread of "
+        "its own where the perception process has a second core: the frames then never wait for it). "
+        "Between detections the foreign-object path, at the full frame rate, covers a tool that is new or "
+        "has moved. Range 1–60.",
     ),
 ]
 VideoFeedback = Annotated[
