@@ -1257,7 +1257,9 @@ def demo(
         else ", perception off"
     )
     if config.perception is not None and config.perception.known is not None:
-        looking += f" with the known-tool detector {config.perception.known.model_path.name}"
+        known = config.perception.known
+        at = f" at ≤ {known.rate_hz:g} Hz" if known.rate_hz is not None else ""
+        looking += f" with the known-tool detector {known.model_path.name}{at}"
     where = (
         "lock-step: both sides, the device and the link in one process on simulated time"
         if lockstep
