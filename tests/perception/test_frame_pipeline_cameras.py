@@ -82,3 +82,37 @@ def test_the_same_camera_twice_is_refused():
     first, _ = simulated_d415_configs(SCENE)
     with pytest.raises(ConfigError, match="distinct scene cameras"):
         PerceptionOptions(camera=first, extra_cameras=(first,))
+
+
+def test_warmed_up_the_first_frame_makes_no_renderer_and_finds_what_a_cold_pipeline_does(
+    camera_frames, monkeypatch
+):
+    import dualtwin.twin.render as render
+
+    frames, joints = camera_frames
+    first, side = simulated_d415_configs(SCENE)
+    options = PerceptionOptions(camera=first, extra_cameras=(side,))
+    warm, cold = FramePipeline(options, SCENE), FramePipeline(options, SCENE)
+    made = []
+    original = render.SceneRenderer.__init__
+
+    def counted(self, *args, **kwargs):
+        made.append(args[1:3])  # (width, height)
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(render.SceneRenderer, "__init__", counted)
+    try:
+        warm.warm_up({name: frame.intrinsics for name, frame in frames.items()})
+        # Each camera's DT2 view (half size, the SSIM's) and its whole-size segmentation window.
+        assert sorted(made) == [(320, 240), (320, 240), (640, 480), (640, 480)]
+        del made[:]
+        found, _ = warm.process_frames(frames, joints.position_rad, joints.gripper, 0.0)
+        assert made == [] and warm.views_rendered == 2  # the frame's own renders, no new renderer
+        expected, _ = cold.process_frames(frames, joints.position_rad, joints.gripper, 0.0)
+        assert len(made) == 4  # the cold one makes them in its first frame
+        assert [o.object_id for o in found] == [o.object_id for o in expected]
+        for a, b in zip(found, expected, strict=True):
+            np.testing.assert_array_equal(a.points_m, b.points_m)
+    finally:
+        warm.close()
+        cold.close()

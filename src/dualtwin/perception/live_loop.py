@@ -301,6 +301,37 @@ class FramePipeline:
         self._prerender_s = 0.0  # the first camera's render ahead of this frame (prerender), if any
         self._renders: dict[str, int] = {}  # DT2's renders by camera
 
+    def warm_up(self, intrinsics: dict) -> None:
+        """Make DT2's renderers for every camera (camera name → its frames' `CameraIntrinsics`) before the
+        first frame, each in the thread that will render with it, so that the first frame costs what the
+        others do. A renderer's first GL context costs ~0.25 s (twin/gl_context_pool.py); made in the first
+        frame, two or three of them took ~0.5 s alone and over a second in the niced process beside the
+        servo loop, whose perception watchdog then held the robot (1 s without a frame). Nothing is kept:
+        the frames render afresh (`views_rendered` counts theirs only)."""
+        from dualtwin.perception.twin_view import match_frame_intrinsics
+
+        for name, k in intrinsics.items():
+            match_frame_intrinsics(self.twin, name, k)  # in this thread, before renders run side by side
+        jobs = []
+        for name, k in intrinsics.items():
+            if self._workers is not None and name != self._camera_name:
+                jobs.append(self._workers.submit(name, self._make_renderers, name, k))
+            else:
+                self._make_renderers(name, k)
+        for job in jobs:
+            job.result()
+
+    def _make_renderers(self, camera: str, intrinsics, renderers=None) -> None:
+        """Render DT2's view of `camera` once, a whole-size segmentation window too (its own renderer)."""
+        from types import SimpleNamespace
+
+        from dualtwin.perception.twin_view import render_twin_view
+
+        frame = SimpleNamespace(intrinsics=intrinsics)  # all a render needs of a frame
+        render_twin_view(self._detectors[camera], frame, self.twin, camera, renderers)
+        source = renderers if renderers is not None else self.twin
+        source.render_segmentation_window(camera, (0, 0, 1, 1), intrinsics.width, intrinsics.height)
+
     def prerender(self, intrinsics, joint_position_rad: np.ndarray, gripper: float) -> None:
         """Sync the DT2 copy to the robot and render its view of the first camera for a frame with these
         pinhole `intrinsics`, ahead of the frame: `process_frames` with the same joints then finds it
@@ -565,6 +596,8 @@ def run_perception_loop(
     reader = CameraThread(cameras, clock)
     try:
         reader.connect()
+        if pipeline is not None:  # DT2's renderers before "ready": the watchdog counts from there
+            pipeline.warm_up({c.config.camera: c.intrinsics for c in cameras})
         parent = multiprocessing.parent_process()
         results.put("ready", priority)
         loop = DeadlineLoop(options.frame_rate_hz, clock)
