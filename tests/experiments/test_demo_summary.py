@@ -242,3 +242,35 @@ def test_the_summary_reports_loop_1s_missed_ticks():
     op.stats.missed_ticks = 7
     assert summarise(DemoConfig(), op, rem).loop1_missed_ticks == 7
     assert summarise(DemoConfig(), op, rem).to_json()["loop1_missed_ticks"] == 7
+
+
+def test_the_summary_says_which_safety_rules_acted():
+    op, rem = _reports(6.0)
+    rem.stats.safety_interventions = 12
+    rem.stats.safety_by_rule = {"speed": 9, "joint_accel": 3}
+    summary = summarise(DemoConfig(), op, rem)
+    assert summary.to_json()["safety_interventions_by_rule"] == {"speed": 9, "joint_accel": 3}
+    line = next(line for line in format_summary(summary).splitlines() if "safety interventions" in line)
+    assert line.endswith("  12 (speed 9, joint accel 3)")
+    quiet = summarise(DemoConfig(), *_reports(6.0))
+    assert quiet.safety_interventions_by_rule == {}
+    assert next(
+        line for line in format_summary(quiet).splitlines() if "safety interventions" in line
+    ).endswith("  0")
+
+
+def test_a_loop_that_did_not_keep_real_time_is_a_warning_after_the_table():
+    op, rem = _reports(6.0)
+    op.stats.missed_ticks = 1500  # of 6,000 run: 20 % of the 7,500 scheduled
+    rem.missed_ratio = 0.08
+    summary = summarise(DemoConfig(), op, rem)
+    assert summary.loop1_missed_ratio == 0.2 and summary.to_json()["loop1_missed_ratio"] == 0.2
+    table = format_summary(summary).splitlines()
+    assert table[-2].startswith("warning: loop 1 missed 20.0 % of its ticks (1500): the operator's core")
+    assert table[-1].startswith("warning: the servo loop missed 8.0 % of its ticks: the remote's core")
+    assert "perception" not in table[-1]  # it was off: lowering its rate is no advice
+    assert any(line.split() == ["loop", "1", "ticks", "missed", "0.2"] for line in table)
+    op.stats.missed_ticks, rem.missed_ratio = 300, 0.05  # 4.8 % and 5 %: within what a busy machine does
+    assert not any(
+        line.startswith("warning") for line in format_summary(summarise(DemoConfig(), op, rem)).splitlines()
+    )

@@ -156,6 +156,7 @@ def test_a_real_process_demo_lags_at_least_as_much_as_the_lockstep_one(clean_lin
     moves its other figures (benchmarks/lockstep.py compares them on a quiet one)."""
     lockstep, _ = clean_link
     real, _ = run_demo(DemoConfig(duration_s=DURATION_S))
+    assert real.lag_ms is not None, f"the real demo's lag was not computed: {real.not_computed}"
     assert real.lag_ms >= lockstep.lag_ms - 2 * LAG_STEP_MS
 
 

@@ -360,6 +360,8 @@ def test_poses_far_outside_the_fence_at_10_m_s_leave_the_robot_inside_at_the_spe
     speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / SERVO_TICK_S
     assert speed.max() <= 0.25 * 1.05
     assert side.stats.safety_interventions > 100 and not side.faulted
+    by_rule = side.stats.safety_by_rule  # which rules acted, adding up to the total
+    assert {"fence", "accel"} <= set(by_rule) and sum(by_rule.values()) == side.stats.safety_interventions
     state = last_state(op)
     assert state.safety_limited and 100 < state.safety_interventions <= side.stats.safety_interventions
 

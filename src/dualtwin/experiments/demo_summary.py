@@ -84,6 +84,9 @@ class DemoSummary:
     clouds_received: int
     # The protective layer: what the remote's safety filter did, why it held, and whether a fault stopped it.
     safety_interventions: int = 0
+    safety_interventions_by_rule: dict[str, int] = field(
+        default_factory=dict
+    )  # rule → count, those that acted
     deadman_holds: int = 0
     perception_holds: int = 0
     fault: str | None = None  # the fatal fault that stopped the robot (remote or operator); None: none
@@ -116,6 +119,7 @@ class DemoSummary:
     # The uplink on the wire: its UDP payload and the 28 B of IP and UDP headers of each datagram.
     uplink_wire_bytes_per_s: float = 0.0
     loop1_missed_ticks: int = 0  # loop 1 ticks that missed their deadline (its DeadlineLoop.missed)
+    loop1_missed_ratio: float = 0.0  # of loop 1's scheduled ticks (run and missed), as servo_missed_ratio
     # The known-tool detector beside the discrepancy path (None / 0 when it is off): the tools in view in
     # its last frame, the ObjectUpdates the remote sent and the operator took in, and the frames per second
     # its cost per frame allows (1 / the median of detection, 3D and tracking), beside the servo loop.
@@ -269,6 +273,7 @@ def summarise(
         clouds_sent=p.clouds_applied if p else 0,
         clouds_received=stats.clouds_received,
         safety_interventions=rstats.safety_interventions,
+        safety_interventions_by_rule=dict(rstats.safety_by_rule),
         deadman_holds=rstats.deadman_holds,
         perception_holds=rstats.perception_holds,
         fault=rstats.fault or stats.fault or None,
@@ -293,6 +298,7 @@ def summarise(
             uplink_bytes + IP_UDP_HEADER_BYTES * uplink_datagrams, op.duration_s, 1
         ),
         loop1_missed_ticks=stats.missed_ticks,
+        loop1_missed_ratio=round(_ratio(stats.missed_ticks, stats.ticks + stats.missed_ticks), 5),
         known_objects_seen=p.known_objects_seen if p and p.known else None,
         object_updates_sent=rstats.object_updates_sent,
         object_updates_received=stats.object_updates_received,
@@ -327,6 +333,7 @@ SUMMARY_LABELS = [
     ("tracking_measured_rms_mm", "measured joints vs DT1 after the lag, RMS", "mm"),
     ("loop1_rate_hz", "loop 1 rate", "Hz"),
     ("loop1_p99_ms", "loop 1 stylus → DT1 command, p99", "ms"),
+    ("loop1_missed_ratio", "loop 1 ticks missed", ""),
     ("servo_rate_hz", "servo rate", "Hz"),
     ("servo_missed_ratio", "servo ticks missed", ""),
     ("pinned_cores", "cores the sides ran on", ""),
@@ -356,8 +363,37 @@ _KNOWN_KEYS = {"detector_fps", "known_objects_seen"}
 _VIDEO_KEYS = {"video_bytes_per_s", "video_frames_per_s", "video_frames_dropped"}  # shown when video is on
 
 
+# A loop that missed more of its ticks than this did not keep real time: the summary says so, and what it did.
+REAL_TIME_WARNING_RATIO = 0.05
+
+
+def _ratio(part: int, whole: int) -> float:
+    return part / whole if whole else 0.0
+
+
+def real_time_warnings(summary: DemoSummary) -> list[str]:
+    """Return a line for each loop that missed more than REAL_TIME_WARNING_RATIO of its ticks."""
+    lines = []
+    if summary.loop1_missed_ratio > REAL_TIME_WARNING_RATIO:
+        lines.append(
+            f"warning: loop 1 missed {100 * summary.loop1_missed_ratio:.1f} % of its ticks "
+            f"({summary.loop1_missed_ticks}): the operator's core was too busy for the haptic loop, so DT1 "
+            "and the stylus's force were stepped less often than the hand moved; close other programs or "
+            "use a faster machine"
+        )
+    if summary.servo_missed_ratio > REAL_TIME_WARNING_RATIO:
+        perception = ", lower --perception-rate-hz" if summary.perception else ""
+        lines.append(
+            f"warning: the servo loop missed {100 * summary.servo_missed_ratio:.1f} % of its ticks: the "
+            "remote's core was too busy, and the robot got fewer targets than its controller expects; close "
+            f"other programs{perception} or use a faster machine"
+        )
+    return lines
+
+
 def format_summary(summary: DemoSummary) -> str:
-    """Return the summary as an aligned table, then one line per figure it could not compute, and why."""
+    """Return the summary as an aligned table, then one line per figure it could not compute, and why, and
+    one per loop that did not keep real time (`real_time_warnings`)."""
     width = max(len(label) for _, label, _ in SUMMARY_LABELS)
     lines = ["Summary"]
     for key, label, unit in SUMMARY_LABELS:
@@ -374,10 +410,16 @@ def format_summary(summary: DemoSummary) -> str:
             text, unit = ("off" if off else "none" if key == "fault" else "n/a"), ""
         elif isinstance(value, dict):  # pinned_cores: side → cores
             text = ", ".join(f"{side} {','.join(map(str, cores))}" for side, cores in value.items())
+        elif key == "safety_interventions" and summary.safety_interventions_by_rule:  # which rules acted
+            rules = ", ".join(
+                f"{rule} {count}" for rule, count in summary.safety_interventions_by_rule.items()
+            )
+            text = f"{value} ({rules.replace('_', ' ')})"
         else:
             text = f"{value:.4g}" if isinstance(value, float) else str(value)
         lines.append(f"  {label:<{width}}  {text} {unit}".rstrip())
     lines.extend(
         f"{what.replace('_', ' ')}: not computed — {why}" for what, why in summary.not_computed.items()
     )
+    lines.extend(real_time_warnings(summary))
     return "\n".join(lines)

@@ -141,6 +141,10 @@ class SafetyCounts:
         if bits & BIT_HOLD:
             self.holds += 1
 
+    def by_rule(self) -> dict[str, int]:
+        """The rules that acted, each with its count, in RULES' order (a hold is counted by its rules)."""
+        return {name: count for name, _ in _RULE_BITS if (count := getattr(self, name))}
+
     def to_json(self) -> dict[str, int]:
         """The counts by rule, with `total`."""
         return {**{f.name: getattr(self, f.name) for f in fields(self)}, "total": self.total}

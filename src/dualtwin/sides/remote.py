@@ -245,6 +245,7 @@ class RemoteStats:
     hold_reason: str = "link"  # why the robot is held now ("" while it follows): HoldReason's name, lower
     fault: str = ""  # the fatal fault that stopped the robot ("" when none)
     safety_interventions: int = 0  # commands the safety filter clipped or refused
+    safety_by_rule: dict = field(default_factory=dict)  # rule name → its interventions, the rules that acted
     # The loop while teleoperating, from the first applied pose on (not while the other side starts up):
     teleop_ticks: int = 0
     teleop_missed_ticks: int = 0
@@ -1040,7 +1041,9 @@ class RemoteSide:
     def _note_safety(self, rules) -> None:
         if rules:
             self._safety_rules |= int(rules)
-            self.stats.safety_interventions = self.safety.counts.total
+            counts = self.safety.counts
+            self.stats.safety_interventions = counts.total
+            self.stats.safety_by_rule = counts.by_rule()
 
     def safety_limits(self) -> SafetyLimits:
         """The limits this side enforces, as the operator side is sent them."""
