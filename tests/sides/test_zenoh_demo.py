@@ -121,8 +121,10 @@ def test_an_observer_reads_a_zenoh_demo_and_commands_nothing():
     finally:
         observer.stop.set()
         observer.join(timeout=10.0)
-    # It read the stream: the robot's states, sealed for it, as the remote sends them (100 Hz).
-    assert len(observer.states) > 100, observer.counters
+    # It read the stream: the robot's states, sealed for it, as the remote sends them (100 Hz). How many
+    # of the ~600 arrive is the machine's: 440 quiet; 49 in a suite on a VM at half the usual speed, whose
+    # starved observer heard nothing for 0.3 s twelve times and handshook again each time (rekeys=12).
+    assert len(observer.states) > 20, observer.counters
     assert any(state.applied_pose_seq > 0 for state in observer.states)
     # It commanded nothing: every pose it sent was dropped, and the operator's were applied as ever.
     assert observer.commands_sent > 100
