@@ -158,8 +158,10 @@ def test_a_one_second_demo_reports_what_it_has_and_its_children_log_to_the_log_f
     )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Traceback" not in result.stdout + result.stderr
-    assert "tracking: not computed — the run was shorter than the 2 s settling time" in result.stdout
-    assert "robot behind DT1 (best-aligned lag)           n/a" in result.stdout
+    assert "tracking: not computed — the run was shorter than the 2 s settling time" in result.stdout, (
+        result.stdout
+    )
+    assert "robot behind DT1 (best-aligned lag)           n/a" in result.stdout, result.stdout
     summary = json.loads(out.read_text())
     assert summary["lag_ms"] is None and summary["tracking_rms_mm"] is None
     assert summary["pose_frames_applied"] > 0 and "tracking" in summary["not_computed"]
