@@ -144,11 +144,22 @@ def _calibrated_scene(scene_config, physical, calibrate: bool, calibration: Path
 
 
 @app.command()
-def doctor() -> None:
+def doctor(
+    real_time: Annotated[
+        bool,
+        typer.Option(
+            "--real-time",
+            help="Also run a 6-second demo (both sides' processes, no hardware) and say whether this machine "
+            "keeps loop 1 at 1 kHz and the servo loop at 500 Hz: at most 5 % of each loop's ticks missed.",
+        ),
+    ] = False,
+) -> None:
     """Report what this machine can do: rendering backend and each hardware extra, with what to do."""
     from dualtwin.doctor import format_report, run_checks
 
-    checks = run_checks()
+    if real_time:
+        typer.echo("running a 6 s demo to time the loops (about 15 s)…")
+    checks = run_checks(real_time=real_time)
     typer.echo(format_report(checks))
     if any(c.required and not c.ok for c in checks):
         raise typer.Exit(1)

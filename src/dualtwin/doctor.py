@@ -132,12 +132,47 @@ def check_onnxruntime() -> Check:
     )
 
 
-def run_checks() -> list[Check]:
-    """Return every check, rendering first."""
+REAL_TIME_DEMO_S = (
+    6.0  # the real-time check's demo: long enough that its first second's start-up weighs little
+)
+
+
+def check_real_time(run_demo=None, duration_s: float = REAL_TIME_DEMO_S) -> Check:
+    """Whether this machine keeps the demo's loops in real time: a default demo of duration_s, both sides'
+    processes as `dualtwin demo` runs them, judged as its summary judges a run (REAL_TIME_WARNING_RATIO of
+    each loop's ticks missed at most). `run_demo` (experiments/demo.py's by default) runs it."""
+    from dualtwin.experiments.demo import DemoConfig
+    from dualtwin.experiments.demo_summary import REAL_TIME_WARNING_RATIO
+
+    if run_demo is None:
+        from dualtwin.experiments.demo import run_demo
+    name = "real time (loop 1 1 kHz, servo 500 Hz)"
+    summary, _ = run_demo(DemoConfig(duration_s=duration_s))
+    loop1, servo = summary.loop1_missed_ratio, summary.servo_missed_ratio
+    p99 = f"{summary.loop1_p99_ms:.2f} ms" if summary.loop1_p99_ms is not None else "n/a"
+    detail = (
+        f"a {duration_s:g} s demo missed {100 * loop1:.1f} % of loop 1's ticks (stylus → DT1 p99 {p99}) "
+        f"and {100 * servo:.1f} % of the servo loop's"
+    )
+    late = [
+        f"{what} missed over {100 * REAL_TIME_WARNING_RATIO:g} % of its ticks ({effect})"
+        for what, ratio, effect in (
+            ("loop 1", loop1, "a missed tick steps DT1 and the stylus's force late"),
+            ("the servo loop", servo, "a missed tick leaves the robot without a new target"),
+        )
+        if ratio > REAL_TIME_WARNING_RATIO
+    ]
+    if not late:
+        return Check(name, True, detail)
+    return Check(name, False, detail, "; ".join(late) + ": close other programs or use a faster machine")
+
+
+def run_checks(real_time: bool = False) -> list[Check]:
+    """Return every check, rendering first; with real_time, the real-time check last (a demo's seconds)."""
     checks = [check_gl_backend("egl"), check_gl_backend("osmesa")]
     if not any(c.ok for c in checks):
         checks[0] = Check(checks[0].name, False, checks[0].detail, checks[0].fix, required=True)
-    return checks + [
+    checks += [
         check_openhaptics(),
         check_realsense(),
         check_module("ur_rtde (real UR robot)", "rtde_control", "ur"),
@@ -146,6 +181,9 @@ def run_checks() -> list[Check]:
         check_onnxruntime(),
         check_module("ultralytics (detector training)", "ultralytics", "train"),
     ]
+    if real_time and any(c.ok for c in checks if c.name.startswith("rendering")):
+        checks.append(check_real_time())
+    return checks
 
 
 def format_report(checks: list[Check]) -> str:
