@@ -132,9 +132,8 @@ def check_onnxruntime() -> Check:
     )
 
 
-REAL_TIME_DEMO_S = (
-    6.0  # the real-time check's demo: long enough that its first second's start-up weighs little
-)
+# The real-time check's demo: long enough that its first second's start-up weighs little.
+REAL_TIME_DEMO_S = 6.0
 
 
 def check_real_time(run_demo=None, duration_s: float = REAL_TIME_DEMO_S) -> Check:

@@ -84,9 +84,8 @@ class DemoSummary:
     clouds_received: int
     # The protective layer: what the remote's safety filter did, why it held, and whether a fault stopped it.
     safety_interventions: int = 0
-    safety_interventions_by_rule: dict[str, int] = field(
-        default_factory=dict
-    )  # rule → count, those that acted
+    # The rules that acted, each with its count (SafetyCounts.by_rule).
+    safety_interventions_by_rule: dict[str, int] = field(default_factory=dict)
     deadman_holds: int = 0
     perception_holds: int = 0
     fault: str | None = None  # the fatal fault that stopped the robot (remote or operator); None: none
