@@ -138,10 +138,10 @@ REAL_TIME_DEMO_S = 6.0
 
 def check_real_time(run_demo=None, duration_s: float = REAL_TIME_DEMO_S) -> Check:
     """Whether this machine keeps the demo's loops in real time: a default demo of duration_s, both sides'
-    processes as `dualtwin demo` runs them, judged as its summary judges a run (REAL_TIME_WARNING_RATIO of
+    processes as `dualtwin demo` runs them, judged as its summary judges a run (REAL_TIME_MISSED_RATIO of
     each loop's ticks missed at most). `run_demo` (experiments/demo.py's by default) runs it."""
     from dualtwin.experiments.demo import DemoConfig
-    from dualtwin.experiments.demo_summary import REAL_TIME_WARNING_RATIO
+    from dualtwin.runtime.deadline import REAL_TIME_MISSED_RATIO
 
     if run_demo is None:
         from dualtwin.experiments.demo import run_demo
@@ -154,12 +154,12 @@ def check_real_time(run_demo=None, duration_s: float = REAL_TIME_DEMO_S) -> Chec
         f"and {100 * servo:.1f} % of the servo loop's"
     )
     late = [
-        f"{what} missed over {100 * REAL_TIME_WARNING_RATIO:g} % of its ticks ({effect})"
+        f"{what} missed over {100 * REAL_TIME_MISSED_RATIO:g} % of its ticks ({effect})"
         for what, ratio, effect in (
             ("loop 1", loop1, "a missed tick steps DT1 and the stylus's force late"),
             ("the servo loop", servo, "a missed tick leaves the robot without a new target"),
         )
-        if ratio > REAL_TIME_WARNING_RATIO
+        if ratio > REAL_TIME_MISSED_RATIO
     ]
     if not late:
         return Check(name, True, detail)

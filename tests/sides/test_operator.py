@@ -349,3 +349,28 @@ def test_a_keepalive_goes_small_only_once_a_robot_state_acknowledged_the_last_fu
         assert isinstance(again, PoseFrame)
         assert side.stats.pose_keepalive_messages == 1 and side.stats.pose_frames_sent == len(sent) + 3
         side.close()
+
+
+def test_the_progress_line_says_when_loop_1_missed_over_5_percent_of_its_ticks_since_the_last_line(rig):
+    from dualtwin.runtime.clock import SimulatedClock
+    from dualtwin.runtime.deadline import DeadlineLoop
+
+    side = make_side(rig)
+    assert "LATE" not in side.progress_line(0.0)  # on simulated time (no run()) nothing is late
+    clock = SimulatedClock()
+    loop = side._deadline_loop = DeadlineLoop(1000.0, clock)
+    loop.wait()
+    clock.advance(0.2)  # the start: run()'s first tick comes after no_gc_pauses's collection
+    loop.wait()
+    assert loop.missed == 199 and "LATE" not in side.progress_line(0.2)  # the first line is not flagged
+    for _ in range(95):  # then 95 ticks on time and one 6 ms late: 5 of 100 missed, not over 5 %
+        loop.wait()
+    clock.advance(0.006)
+    loop.wait()
+    assert loop.missed == 204 and "LATE" not in side.progress_line(1.0)
+    for _ in range(9):  # since that line: 10 ticks, the last 21 ms late (20 deadlines missed)
+        loop.wait()
+    clock.advance(0.021)
+    loop.wait()
+    assert "LOOP 1 LATE: 67 % of its ticks missed since the last line" in side.progress_line(2.0)
+    assert "LATE" not in side.progress_line(3.0)  # nothing ran since: nothing missed

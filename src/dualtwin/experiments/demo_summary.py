@@ -20,6 +20,7 @@ from dualtwin.errors import ConfigError
 from dualtwin.experiments.tracking import TrackingResult, best_lag_tracking
 from dualtwin.link.messages import LINK_OVERHEAD_BYTES, POSE_FRAME_BYTES
 from dualtwin.perception.cloud_updates import cloud_centroids
+from dualtwin.runtime.deadline import REAL_TIME_MISSED_RATIO
 from dualtwin.sides.reports import OperatorReport, RemoteReport
 
 if TYPE_CHECKING:
@@ -362,25 +363,21 @@ _KNOWN_KEYS = {"detector_fps", "known_objects_seen"}
 _VIDEO_KEYS = {"video_bytes_per_s", "video_frames_per_s", "video_frames_dropped"}  # shown when video is on
 
 
-# A loop that missed more of its ticks than this did not keep real time: the summary says so, and what it did.
-REAL_TIME_WARNING_RATIO = 0.05
-
-
 def _ratio(part: int, whole: int) -> float:
     return part / whole if whole else 0.0
 
 
 def real_time_warnings(summary: DemoSummary) -> list[str]:
-    """Return a line for each loop that missed more than REAL_TIME_WARNING_RATIO of its ticks."""
+    """Return a line for each loop that missed more than REAL_TIME_MISSED_RATIO of its ticks."""
     lines = []
-    if summary.loop1_missed_ratio > REAL_TIME_WARNING_RATIO:
+    if summary.loop1_missed_ratio > REAL_TIME_MISSED_RATIO:
         lines.append(
             f"warning: loop 1 missed {100 * summary.loop1_missed_ratio:.1f} % of its ticks "
             f"({summary.loop1_missed_ticks}): the operator's core was too busy for the haptic loop, so DT1 "
             "and the stylus's force were stepped less often than the hand moved; close other programs or "
             "use a faster machine"
         )
-    if summary.servo_missed_ratio > REAL_TIME_WARNING_RATIO:
+    if summary.servo_missed_ratio > REAL_TIME_MISSED_RATIO:
         perception = ", lower --perception-rate-hz" if summary.perception else ""
         lines.append(
             f"warning: the servo loop missed {100 * summary.servo_missed_ratio:.1f} % of its ticks: the "

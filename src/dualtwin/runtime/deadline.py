@@ -7,6 +7,10 @@ import math
 from dualtwin.errors import ConfigError
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
 
+# A loop that misses more of its deadlines than this does not keep real time: the demo's summary warns,
+# the operator's progress line says so, `dualtwin doctor --real-time` fails the machine.
+REAL_TIME_MISSED_RATIO = 0.05
+
 
 class DeadlineLoop:
     """Ticks at rate_hz on absolute deadlines (no drift); a tick more than a period late skips ahead.
@@ -58,6 +62,11 @@ class DeadlineLoop:
         now = self._now()
         due = origin_s + math.ceil((now - origin_s) / self.period_s) * self.period_s
         self._next_s = due - self.period_s  # wait() adds a period
+
+    def missed_ratio_since(self, ticks: int, missed: int) -> float:
+        """Missed deadlines per scheduled tick since the loop had run `ticks` and missed `missed`."""
+        ran, late = self.ticks - ticks, self.missed - missed
+        return late / (ran + late) if ran + late else 0.0
 
     @property
     def missed_ratio(self) -> float:

@@ -83,7 +83,7 @@ from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyConfig
 from dualtwin.perception.foreign import voxel_downsample
 from dualtwin.perception.tool_placement import ToolPlacement
 from dualtwin.runtime.clock import REAL_CLOCK, Clock
-from dualtwin.runtime.deadline import DeadlineLoop
+from dualtwin.runtime.deadline import REAL_TIME_MISSED_RATIO, DeadlineLoop
 from dualtwin.runtime.gc_pauses import no_gc_pauses
 from dualtwin.sides.dt1_rules import (
     DT1_ACCEL_SHARE,
@@ -334,6 +334,7 @@ class OperatorSide:
         self._stream_stopped = False
         self._tool_home: Pose | None = None  # DT1's tool pose the stylus was anchored to (calibrate)
         self._deadline_loop: DeadlineLoop | None = None  # run()'s, for its live missed-tick count
+        self._ticks_at_line = self._missed_at_line = 0  # its counts at the last progress line
         # The browser console's end in loop 1 (sides/console_link.py), or None: then none of it runs.
         self.console: ConsoleLink | None = None
         self.recording: SideRecorder | None = None  # --record (sides/recording.py): a row per tick
@@ -975,7 +976,8 @@ class OperatorSide:
             clock.sleep(SAMPLE_POLL_S)
 
     def progress_line(self, elapsed_s: float) -> str:
-        """One status line: what the operator side sees right now."""
+        """One status line: what the operator side sees right now (and loop 1's missed ticks since the
+        last line, where they were over REAL_TIME_MISSED_RATIO)."""
         s = self.stats
         tip = self.twin.data.site_xpos[self._tip_site]
         holding = f"  REMOTE HOLDING ({s.remote_hold_reason}): re-engaging" if s.remote_holding else ""
@@ -993,6 +995,15 @@ class OperatorSide:
             holding += f"  ROBOT OFF DT1 by {s.drift_compensated_mm:.1f} mm"
         if s.safety_interventions:
             holding += f"  safety {s.safety_interventions}"
+        loop = self._deadline_loop  # run()'s: none on simulated time, where no tick is late
+        if loop is not None:
+            # Not on the first line: its window holds the loop's start (no_gc_pauses's collection, some
+            # 80-200 ms, before the first tick), not its pace.
+            first = self._ticks_at_line == 0
+            late = loop.missed_ratio_since(self._ticks_at_line, self._missed_at_line)
+            self._ticks_at_line, self._missed_at_line = loop.ticks, loop.missed
+            if late > REAL_TIME_MISSED_RATIO and not first:
+                holding += f"  LOOP 1 LATE: {100 * late:.0f} % of its ticks missed since the last line"
         drift = f"{s.drift_mm:5.2f} mm" if np.isfinite(s.drift_mm) else "   —    "
         return (
             f"t={elapsed_s:5.1f} s  DT1 tip=({tip[0]:+.3f}, {tip[1]:+.3f}, {tip[2]:+.4f}) m  "
