@@ -997,8 +997,8 @@ class OperatorSide:
             holding += f"  safety {s.safety_interventions}"
         loop = self._deadline_loop  # run()'s: none on simulated time, where no tick is late
         if loop is not None:
-            # Not on the first line: its window holds the loop's start (here the first tick came ~0.2 s
-            # after run() began, likely no_gc_pauses's collection after the phase lock), not its pace.
+            # Not on the first line: its window holds the loop's start, not its pace (here the first tick
+            # came ~0.2 s after run() began; on a fresh install, without numba's caches, seconds later).
             first = self._ticks_at_line == 0
             late = loop.missed_ratio_since(self._ticks_at_line, self._missed_at_line)
             self._ticks_at_line, self._missed_at_line = loop.ticks, loop.missed
