@@ -7,6 +7,7 @@ import pytest
 
 from dualtwin.experiments.demo import DemoConfig
 from dualtwin.experiments.demo_summary import SETTLE_S, SUMMARY_LABELS, format_summary, summarise
+from dualtwin.motion.safety import SafetyCounts
 from dualtwin.perception.live_process import PerceptionReport
 from dualtwin.sides.operator import OperatorStats
 from dualtwin.sides.remote import RemoteStats
@@ -247,7 +248,7 @@ def test_the_summary_reports_loop_1s_missed_ticks():
 def test_the_summary_says_which_safety_rules_acted():
     op, rem = _reports(6.0)
     rem.stats.safety_interventions = 12
-    rem.stats.safety_by_rule = {"speed": 9, "joint_accel": 3}
+    rem.stats.safety_counts = SafetyCounts(speed=9, joint_accel=3)
     summary = summarise(DemoConfig(), op, rem)
     assert summary.to_json()["safety_interventions_by_rule"] == {"speed": 9, "joint_accel": 3}
     line = next(line for line in format_summary(summary).splitlines() if "safety interventions" in line)

@@ -71,5 +71,4 @@ class DeadlineLoop:
     @property
     def missed_ratio(self) -> float:
         """Missed deadlines per scheduled tick."""
-        total = self.ticks + self.missed
-        return self.missed / total if total else 0.0
+        return self.missed_ratio_since(0, 0)

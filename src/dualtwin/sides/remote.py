@@ -84,7 +84,7 @@ from dualtwin.link.transport import Transport
 from dualtwin.motion.distance_field import CloudDistanceField
 from dualtwin.motion.distance_field_builder import DistanceFieldBuilder, builds_in_background
 from dualtwin.motion.rmpflow import RmpFlow
-from dualtwin.motion.safety import SafetyFilter
+from dualtwin.motion.safety import SafetyCounts, SafetyFilter
 from dualtwin.motion.safety_config import FenceBox, SafetyConfig
 from dualtwin.perception.cloud_updates import points_beyond
 from dualtwin.perception.tool_placement import ToolPlacement
@@ -245,7 +245,8 @@ class RemoteStats:
     hold_reason: str = "link"  # why the robot is held now ("" while it follows): HoldReason's name, lower
     fault: str = ""  # the fatal fault that stopped the robot ("" when none)
     safety_interventions: int = 0  # commands the safety filter clipped or refused
-    safety_by_rule: dict = field(default_factory=dict)  # rule name → its interventions, the rules that acted
+    # The safety filter's own counts by rule (RemoteSide shares its filter's object: nothing per tick).
+    safety_counts: SafetyCounts = field(default_factory=SafetyCounts)
     # The loop while teleoperating, from the first applied pose on (not while the other side starts up):
     teleop_ticks: int = 0
     teleop_missed_ticks: int = 0
@@ -267,6 +268,11 @@ class RemoteStats:
     video_bytes_sent: int = 0
     video_frames_too_large: int = 0  # over MAX_VIDEO_FRAME_BYTES: not sent
     object_updates_sent: int = 0  # the known tools' ObjectUpdates sent to the operator
+
+    @property
+    def safety_by_rule(self) -> dict[str, int]:
+        """The safety rules that acted, each with its count of interventions."""
+        return self.safety_counts.by_rule()
 
 
 class RemoteSide:
@@ -295,6 +301,7 @@ class RemoteSide:
         self._answering = False  # robot states go back from the first pose judged by the clock offset
         self._dt_s = 1.0 / config.servo_rate_hz
         self.safety = SafetyFilter(config.safety, self.twin.model, self._dt_s)
+        self.stats.safety_counts = self.safety.counts
         self.safety.check_home(config.scene.home_joints_rad)  # ConfigError: a fence that leaves out home
         c = config.safety
         self._shaper = (
@@ -1041,9 +1048,7 @@ class RemoteSide:
     def _note_safety(self, rules) -> None:
         if rules:
             self._safety_rules |= int(rules)
-            counts = self.safety.counts
-            self.stats.safety_interventions = counts.total
-            self.stats.safety_by_rule = counts.by_rule()
+            self.stats.safety_interventions = self.safety.counts.total
 
     def safety_limits(self) -> SafetyLimits:
         """The limits this side enforces, as the operator side is sent them."""
