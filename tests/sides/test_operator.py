@@ -374,3 +374,35 @@ def test_the_progress_line_says_when_loop_1_missed_over_5_percent_of_its_ticks_s
     loop.wait()
     assert "LOOP 1 LATE: 67 % of its ticks missed since the last line" in side.progress_line(2.0)
     assert "LATE" not in side.progress_line(3.0)  # nothing ran since: nothing missed
+
+
+def test_loop_1_runs_its_whole_duration_on_the_device_grid_after_the_collection_before_it(rig, monkeypatch):
+    """no_gc_pauses collects first (0.1–0.16 s with DT1 built, here; seconds on a loaded machine): the run's
+    duration and its schedule start after it, so none of its ticks are missed or lost to it."""
+    import gc
+
+    from dualtwin.runtime.clock import SimulatedClock
+
+    channel, transport = rig
+    clock = SimulatedClock(5.0)
+    channel.write_state(HapticState(np.zeros(3), LEVEL, 0, clock.now()))
+    side = OperatorSide(OperatorConfig(), transport, channel, clock=clock)
+    side.calibrate()
+    # The device loop's grid at loop 1's rate, as it publishes it: loop 1 phase-locks to it.
+    channel._publish_loop(
+        ticks=1,
+        missed=0,
+        stale=0,
+        clamped=0,
+        lateness_s=0.0,
+        rate_hz=1000.0,
+        applied_force_n=np.zeros(3),
+        running=True,
+        failed=False,
+        schedule_origin_s=clock.now(),
+    )
+    monkeypatch.setattr(gc, "collect", lambda *args: clock.advance(0.3))  # a slow collection
+    stats = side.run(0.2)
+    assert stats.ticks == 201  # at 0, 1, …, 200 ms past the grid's offset: the last began before the end
+    assert stats.missed_ticks == 0
+    assert stats.loop_s == pytest.approx(0.2, abs=1e-3)

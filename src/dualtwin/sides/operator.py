@@ -221,6 +221,7 @@ class OperatorStats:
     remote_hold_reason: str = ""  # why the remote holds, as it says ("" while it follows)
     remote_fault: bool = False  # the remote reported a fatal fault (it stopped the robot)
     safety_interventions: int = 0  # the remote's safety filter interventions, as it reports them
+    loop_s: float = 0.0  # how long run() ran loop 1: from its start, after the collection before it
     fault: str = ""  # the fault loop 1 sent the remote ("" when none)
     heartbeats_sent: int = 0
     heartbeats_received: int = 0
@@ -943,16 +944,19 @@ class OperatorSide:
         loop = self._deadline_loop = DeadlineLoop(self.config.loop_rate_hz, clock)
         device = self.channel.read_loop_stats()
         wait_for_sample_s = 0.0  # off the device's grid (another rate): take the newest sample as it is
-        if (
-            device is not None
-            and device.rate_hz == self.config.loop_rate_hz
-            and math.isfinite(device.schedule_origin_s)
-        ):
-            loop.phase_lock(device.schedule_origin_s + SAMPLE_READ_OFFSET_S)
-            wait_for_sample_s = SAMPLE_WAIT_S
-        end = clock.now() + duration_s
+        # The run and its schedule start after no_gc_pauses's collection, which took 0.1–0.16 s here
+        # (seconds more on a loaded machine): else its ticks are missed and its time is the run's.
         with no_gc_pauses():
-            next_report = clock.now()
+            if (
+                device is not None
+                and device.rate_hz == self.config.loop_rate_hz
+                and math.isfinite(device.schedule_origin_s)
+            ):
+                loop.phase_lock(device.schedule_origin_s + SAMPLE_READ_OFFSET_S)
+                wait_for_sample_s = SAMPLE_WAIT_S
+            start = clock.now()
+            end = start + duration_s
+            next_report = start
             while clock.now() < end and not (stop is not None and stop.is_set()):
                 loop.wait()
                 if wait_for_sample_s:
@@ -965,6 +969,7 @@ class OperatorSide:
                 if progress is not None and clock.now() >= next_report:
                     progress(self.progress_line(duration_s - (end - clock.now())))
                     next_report += progress_every_s
+            self.stats.loop_s = clock.now() - start
         self.stats.missed_ticks = loop.missed
         return self.stats
 
@@ -997,8 +1002,7 @@ class OperatorSide:
             holding += f"  safety {s.safety_interventions}"
         loop = self._deadline_loop  # run()'s: none on simulated time, where no tick is late
         if loop is not None:
-            # Not on the first line: its window holds the loop's start, not its pace (here the first tick
-            # came ~0.2 s after run() began; on a fresh install, without numba's caches, seconds later).
+            # Not on the first line: its window is the loop's first tick, not its pace.
             first = self._ticks_at_line == 0
             late = loop.missed_ratio_since(self._ticks_at_line, self._missed_at_line)
             self._ticks_at_line, self._missed_at_line = loop.ticks, loop.missed

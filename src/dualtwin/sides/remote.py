@@ -1108,13 +1108,13 @@ class RemoteSide:
         """Run the servo loop on the side's clock for duration_s (or until stop.is_set())."""
         clock = self.clock
         loop = DeadlineLoop(self.config.servo_rate_hz, clock)
-        end = clock.now() + duration_s
         start = None  # (the clock's time, ticks, missed) at the first applied pose
         # A lock-step simulated robot advances only when it is served; a real one's time goes on while
         # this loop is late. So when ticks were skipped, the simulation lets that time pass (the last
         # target held, as servoj does), and the simulated world keeps to the wall clock under load.
         catch_up = getattr(self.robot, "advance", None)
         with no_gc_pauses():
+            end = clock.now() + duration_s  # after its collection (as loop 1's, sides/operator.py)
             while clock.now() < end and not (stop is not None and stop.is_set()) and not self.faulted:
                 missed = loop.missed
                 loop.wait()

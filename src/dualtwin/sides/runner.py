@@ -263,16 +263,14 @@ def _run_operator_side(
 ) -> OperatorReport:
     """Calibrate on the first stylus sample, run loop 1 for duration_s, save any recording; the report."""
     side.calibrate()
-    t0 = side.clock.now()
     try:
         side.run(duration_s, progress=progress, stop=stop)
     finally:
         if loop_done is not None:
             loop_done()
-    elapsed = side.clock.now() - t0
     if side.recorder is not None:
         side.recorder.save()
-    return operator_report(side, transport, elapsed)
+    return operator_report(side, transport, side.stats.loop_s)
 
 
 def run_remote(
