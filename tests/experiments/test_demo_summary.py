@@ -270,7 +270,9 @@ def test_a_loop_that_did_not_keep_real_time_is_a_warning_after_the_table():
     assert table[-2].startswith("warning: loop 1 missed 20.0 % of its ticks (1500): the operator's core")
     assert table[-1].startswith("warning: the servo loop missed 8.0 % of its ticks: the remote's core")
     assert "perception" not in table[-1]  # it was off: lowering its rate is no advice
-    assert any(line.split() == ["loop", "1", "ticks", "missed", "0.2"] for line in table)
+    # The table gives the ratios in percent (the JSON keeps them as ratios, as scripts read them).
+    assert any(line.split() == ["loop", "1", "ticks", "missed", "20", "%"] for line in table)
+    assert any(line.split() == ["servo", "ticks", "missed", "8", "%"] for line in table)
     op.stats.missed_ticks, rem.missed_ratio = 300, 0.05  # 4.8 % and 5 %: within what a busy machine does
     assert not any(
         line.startswith("warning") for line in format_summary(summarise(DemoConfig(), op, rem)).splitlines()

@@ -333,9 +333,9 @@ SUMMARY_LABELS = [
     ("tracking_measured_rms_mm", "measured joints vs DT1 after the lag, RMS", "mm"),
     ("loop1_rate_hz", "loop 1 rate", "Hz"),
     ("loop1_p99_ms", "loop 1 stylus → DT1 command, p99", "ms"),
-    ("loop1_missed_ratio", "loop 1 ticks missed", ""),
+    ("loop1_missed_ratio", "loop 1 ticks missed", "%"),
     ("servo_rate_hz", "servo rate", "Hz"),
-    ("servo_missed_ratio", "servo ticks missed", ""),
+    ("servo_missed_ratio", "servo ticks missed", "%"),
     ("pinned_cores", "cores the sides ran on", ""),
     ("watchdog_holds", "watchdog holds", ""),
     ("deadman_holds", "deadman holds", ""),
@@ -387,6 +387,13 @@ def real_time_warnings(summary: DemoSummary) -> list[str]:
     return lines
 
 
+def format_figure(value, unit: str) -> str:
+    """A table's figure: a float to 4 significant digits, a ratio whose unit is "%" in percent."""
+    if unit == "%":
+        value = 100 * value
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
 def format_summary(summary: DemoSummary) -> str:
     """Return the summary as an aligned table, then one line per figure it could not compute, and why, and
     one per loop that did not keep real time (`real_time_warnings`)."""
@@ -412,7 +419,7 @@ def format_summary(summary: DemoSummary) -> str:
             )
             text = f"{value} ({rules.replace('_', ' ')})"
         else:
-            text = f"{value:.4g}" if isinstance(value, float) else str(value)
+            text = format_figure(value, unit)
         lines.append(f"  {label:<{width}}  {text} {unit}".rstrip())
     lines.extend(
         f"{what.replace('_', ' ')}: not computed — {why}" for what, why in summary.not_computed.items()

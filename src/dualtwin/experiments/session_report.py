@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dualtwin.experiments.demo_summary import IP_UDP_HEADER_BYTES, leader_tracking
+from dualtwin.experiments.demo_summary import IP_UDP_HEADER_BYTES, format_figure, leader_tracking
 from dualtwin.link.messages import LINK_OVERHEAD_BYTES, POSE_FRAME_BYTES
 from dualtwin.record import schemas
 from dualtwin.record.reader import Recording
@@ -368,7 +368,7 @@ REPORT_LABELS = (
     ("downlink_bytes_per_s", "downlink (remote → operator)", "B/s"),
     ("pose_frames_sent", "pose frames sent", ""),
     ("loop1_missed_ticks", "loop 1 ticks missed", ""),
-    ("servo_missed_ratio", "servo ticks missed", ""),
+    ("servo_missed_ratio", "servo ticks missed", "%"),
     ("watchdog_holds", "watchdog holds", ""),
     ("safety_interventions", "safety interventions", ""),
     ("fault", "fatal fault", ""),
@@ -383,7 +383,7 @@ def format_session_report(report: SessionReport) -> str:
     lines = [f"Session {report.path} ({', '.join(report.sides) or 'no side'})"]
     for key, label, unit in REPORT_LABELS:
         value = report.figures.get(key)
-        text = "n/a" if value is None else f"{value:.4g}" if isinstance(value, float) else str(value)
+        text = "n/a" if value is None else format_figure(value, unit)
         lines.append(f"  {label:<{width}}  {text} {unit if value is not None else ''}".rstrip())
     lines.extend(f"{k.replace('_', ' ')}: not computed — {why}" for k, why in report.not_computed.items())
     if report.missing:
