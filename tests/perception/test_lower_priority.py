@@ -23,7 +23,10 @@ def _in_a_child(niceness: int, idle: bool):
     try:
         return out.get(timeout=60)
     finally:
-        child.join(timeout=60)
+        # Killed, not awaited: a SCHED_IDLE child gets next to no CPU beside two busy processes, and its
+        # interpreter's exit took ~60 s there (the test 72 s beside two `yes`, 11.5 s killed).
+        child.kill()
+        child.join(timeout=10)
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="scheduling policies need Linux")
