@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import mujoco
@@ -13,6 +14,7 @@ from hypothesis import strategies as st
 
 from dualtwin.motion.safety import Fence, Rule, SafetyFilter
 from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyActions, SafetyConfig
+from dualtwin.motion.safety_kernels import fence_excess
 from dualtwin.spatial import quat_from_axis_angle, quat_to_matrix
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
@@ -104,21 +106,21 @@ def test_projection_onto_the_box_is_the_clip_and_inside(p):
 
 @PROPERTY
 @given(points, polytopes, st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1)), max_size=20))
-def test_projection_onto_box_and_polytope_is_inside_and_idempotent(p, polytope, samples):
+def test_projection_onto_box_and_polytope_is_inside_idempotent_and_nearest(p, polytope, samples):
     fence = Fence(SafetyConfig(polytopes=(polytope,)))
     x = fence.project(p)
-    assert fence.contains(x, 1e-9)  # the safety property: always inside
+    planes = np.column_stack([fence.normals, fence.offsets])
+    assert fence_excess(x, planes) <= 0.0  # the safety property: inside by the filter's own test
     assert np.allclose(fence.project(x), x, atol=1e-9)
+    # No point of the set is nearer to p (sampled inside the set by rejection from the box).
+    for u in samples:
+        s = fence.lower + np.array(u) * (fence.upper - fence.lower)
+        if fence.contains(s):
+            assert np.linalg.norm(p - s) >= np.linalg.norm(p - x) - 1e-7
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: for a far point and a thin tilted polytope, Dykstra's bounded rounds stop short "
-    "and the bisection towards the interior lands 1 cm from the nearest point (inside, so still safe; "
-    "found by hypothesis in a fresh-clone CI run). When the projection is fixed, this passes: make it a "
-    "plain test again, and put the nearest-point check back into the property test above.",
-)
 def test_projection_onto_a_thin_tilted_polytope_is_the_nearest_point():
+    # Hypothesis's example against the Dykstra projection this replaced: it landed 1 cm from the nearest.
     polytope = rotated_polytope((1.0, -1.0, 0.0), 1.0, 0.09375, np.array((0.0, -0.03125, 0.03125)))
     fence = Fence(SafetyConfig(polytopes=(polytope,)))
     p = np.array((-0.25, -0.5, 0.5))
@@ -126,6 +128,53 @@ def test_projection_onto_a_thin_tilted_polytope_is_the_nearest_point():
     s = fence.lower + np.array((0.375, 0.125, 0.625)) * (fence.upper - fence.lower)
     assert fence.contains(s) and fence.contains(x, 1e-9)
     assert np.linalg.norm(p - s) >= np.linalg.norm(p - x) - 1e-7
+
+
+def _nearest_by_enumeration(p: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> float:
+    """The distance from p to {x : N x ≤ d}, p outside: the nearest point is p's projection onto the
+    planes of one, two or three of the faces (those active there), so try every such set."""
+    best = math.inf
+    for size in (1, 2, 3):
+        for faces in itertools.combinations(range(len(normals)), size):
+            a, b = normals[list(faces)], offsets[list(faces)]
+            gram = a @ a.T
+            if abs(np.linalg.det(gram)) < 1e-12:
+                continue
+            x = p - a.T @ np.linalg.solve(gram, a @ p - b)
+            if np.all(normals @ x <= offsets + 1e-12):
+                best = min(best, float(np.linalg.norm(x - p)))
+    return best
+
+
+def test_projection_is_the_nearest_point_of_every_face_edge_and_vertex_candidate():
+    # Fences of one or two tilted polytopes, some of them thin slabs (where alternating projections
+    # converge slowest), and points near and far: the projection is the exact nearest point.
+    rng = np.random.default_rng(11)
+    checked = 0
+    for case in range(120):
+        polys = []
+        for _ in range(int(rng.integers(1, 3))):
+            axis = rng.uniform(-1.0, 1.0, 3)
+            axis[0] = abs(axis[0]) + 0.1
+            centre = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.05, 0.1)])
+            normals = CUBE_NORMALS @ quat_to_matrix(quat_from_axis_angle(axis, rng.uniform(0.0, math.pi))).T
+            half_m = np.full(6, rng.uniform(0.04, 0.12))
+            half_m[4:] *= rng.choice([1.0, 0.1, 0.02])  # the faces of its z axis: a slab where < 1
+            polys.append(
+                ConvexPolytope(normals=normals.tolist(), offsets=(normals @ centre + half_m).tolist())
+            )
+        fence = Fence(SafetyConfig(polytopes=tuple(polys)))
+        p = rng.uniform(-2.0, 2.0, 3) if case % 2 else rng.uniform(-0.6, 0.6, 3)
+        x = fence.project(p)
+        assert fence.convex_excess(x) <= 1e-15
+        if fence.convex_excess(p) <= 0.0:
+            assert np.array_equal(x, p)
+            continue
+        assert np.linalg.norm(x - p) == pytest.approx(
+            _nearest_by_enumeration(p, fence.normals, fence.offsets), abs=1e-12
+        )
+        checked += 1
+    assert checked >= 100  # most points lie outside such small fences
 
 
 @PROPERTY

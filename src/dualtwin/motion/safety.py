@@ -63,7 +63,6 @@ from dualtwin.twin.ur3 import JOINT_NAMES
 __all__ = ["Fence", "Rule", "SafeTarget", "SafetyCounts", "SafetyFilter"]
 
 SPHERE_SITE_PREFIX = "collision_sphere_"  # RMPflow's collision spheres (motion/rmpflow.py)
-_PROJECTION_ROUNDS = 200  # Dykstra rounds over the fence's half-spaces (the box alone needs one)
 _DOWN = np.array([0.0, 0.0, -1.0])
 
 
@@ -173,7 +172,7 @@ class Fence:
         self.polytope_planes = np.column_stack([self.normals[6:], self.offsets[6:]])  # P×4: n, d
         self.keep_lower = np.array([b.lower_m for b in config.keep_out]).reshape(-1, 3)
         self.keep_upper = np.array([b.upper_m for b in config.keep_out]).reshape(-1, 3)
-        # A point well inside the convex part: the fallback end of a bisection when Dykstra stops short.
+        # A point well inside the convex part: where the projection's active-set search starts.
         self.interior = halfspace_vertices(self.normals, self.offsets).mean(axis=0)
         # Compile the projection (or load it from numba's cache) now: the haptic wall calls it in loop 1.
         self._project_convex(self.upper + 1.0)
@@ -196,7 +195,7 @@ class Fence:
         return self.convex_excess(p) <= tol_m and self.in_keep_out(p, tol_m) < 0
 
     def _project_convex(self, p: np.ndarray) -> np.ndarray:
-        """The nearest point of box ∩ polytopes: a clip for the box alone, Dykstra's projections otherwise."""
+        """The nearest point of box ∩ polytopes: a clip for the box alone, an active-set search otherwise."""
         out = np.empty(3)
         project_convex(p, self.lower, self.upper, self.polytope_planes, self.interior, out)
         return out
@@ -204,9 +203,8 @@ class Fence:
     def project(self, p) -> np.ndarray:
         """The nearest point inside box ∩ polytopes and outside the keep-out boxes.
 
-        Exact for the box alone; for polytopes, Dykstra's alternating projections (bounded rounds, then a
-        bisection towards an interior point, so the answer is always inside, but not always the nearest:
-        a far point and a thin tilted polytope landed 1 cm off it, tests/motion/test_safety.py's xfail).
+        Exact: a clip for the box alone; with polytopes, the primal active-set method over every
+        half-space (motion/safety_kernels.py `project_convex`), whose iterates all lie inside.
         Out of a keep-out box, each face is tried (moved onto, then projected into the convex part) and
         the nearest valid point wins; where keep-out boxes and the fence leave no such point nearby, the
         answer may lie in a keep-out box, which `contains` then rejects: callers check it.

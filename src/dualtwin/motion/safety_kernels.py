@@ -280,15 +280,48 @@ N_PARAMS = 14
 # Rows of the `state` array: the previous filtered target.
 S_POS, S_AXIS, S_VEL, S_GRIPPER, S_TIME = 0, 3, 6, 9, 10  # time NaN: none yet (the servo period is used)
 N_STATE = 11
-_DYKSTRA_ROUNDS = 200
+_ACTIVE_SET_ITERATIONS = 100  # a handful suffice: each adds or drops one face (at most 3 are active in 3-D)
+
+
+@njit(cache=True, nogil=True)
+def _solve_small(g, rhs, size, out) -> bool:
+    """Solve g·out = rhs for the leading size×size block (size ≤ 3; g and rhs destroyed): Gaussian
+    elimination with partial pivoting; False where g is singular."""
+    for c in range(size):
+        pivot = c
+        for r in range(c + 1, size):
+            if abs(g[r, c]) > abs(g[pivot, c]):
+                pivot = r
+        if abs(g[pivot, c]) < 1e-14:
+            return False
+        if pivot != c:
+            for j in range(size):
+                g[c, j], g[pivot, j] = g[pivot, j], g[c, j]
+            rhs[c], rhs[pivot] = rhs[pivot], rhs[c]
+        for r in range(c + 1, size):
+            f = g[r, c] / g[c, c]
+            for j in range(c, size):
+                g[r, j] -= f * g[c, j]
+            rhs[r] -= f * rhs[c]
+    for c in range(size - 1, -1, -1):
+        acc = rhs[c]
+        for j in range(c + 1, size):
+            acc -= g[c, j] * out[j]
+        out[c] = acc / g[c, c]
+    return True
 
 
 @njit(cache=True, nogil=True)
 def project_convex(p, lower, upper, poly, interior, out) -> None:
     """Write the nearest point of the box ∩ {n·x ≤ d for each row (n, d) of poly} to p into out.
 
-    A clip for the box alone; else Dykstra's projections (the box and each half-space in turn), and where
-    they stop short of 1e-12, the boundary point on the segment from `interior` (strictly inside).
+    A clip for the box alone (or where the clip lies in every polytope: then it is the intersection's
+    nearest point too). Otherwise the primal active-set method for min ½‖x − p‖² over the half-spaces
+    (Nocedal & Wright, Numerical Optimization, 2nd ed., algorithm 16.3), from `interior` (a point inside):
+    each iterate stays inside; it moves towards p's projection onto the faces held active, stopping at the
+    first face it meets (added), or drops the face whose multiplier says p pulls away from it; it ends at
+    the exact nearest point (the KKT conditions), a vertex, edge or face point of the set. An iteration
+    limit (degenerate cycling, never seen) leaves the last iterate: inside, though maybe not nearest.
     """
     for i in range(3):
         out[i] = min(max(p[i], lower[i]), upper[i])
@@ -297,53 +330,92 @@ def project_convex(p, lower, upper, poly, interior, out) -> None:
         if poly[k, 0] * out[0] + poly[k, 1] * out[1] + poly[k, 2] * out[2] > poly[k, 3]:
             inside = False
             break
-    if inside:  # the box's nearest point lies in the polytopes too: it is the intersection's nearest
+    if inside:
         return
-    sets = poly.shape[0] + 1
-    corrections = np.zeros((sets, 3))
-    x = p.copy()
-    y = np.empty(3)
-    for _ in range(_DYKSTRA_ROUNDS):
-        for k in range(sets):
-            for i in range(3):
-                y[i] = x[i] + corrections[k, i]
-            if k == 0:
-                for i in range(3):
-                    x[i] = min(max(y[i], lower[i]), upper[i])
-            else:
-                r = poly[k - 1]
-                excess = r[0] * y[0] + r[1] * y[1] + r[2] * y[2] - r[3]
-                for i in range(3):
-                    x[i] = y[i] - excess * r[i] if excess > 0.0 else y[i]
-            for i in range(3):
-                corrections[k, i] = y[i] - x[i]
-        worst = 0.0
-        for i in range(3):
-            worst = max(worst, lower[i] - x[i], x[i] - upper[i])
-        for k in range(poly.shape[0]):
-            worst = max(worst, poly[k, 0] * x[0] + poly[k, 1] * x[1] + poly[k, 2] * x[2] - poly[k, 3])
-        if worst <= 1e-12:
-            out[:] = x
-            return
-    low, high = 0.0, 1.0  # nearly parallel faces: bisect the segment from the interior point
-    point = np.empty(3)
-    for _ in range(60):
-        mid = 0.5 * (low + high)
-        for i in range(3):
-            point[i] = interior[i] + mid * (x[i] - interior[i])
-        ok = True
-        for i in range(3):
-            if point[i] < lower[i] or point[i] > upper[i]:
-                ok = False
-        for k in range(poly.shape[0]):
-            if poly[k, 0] * point[0] + poly[k, 1] * point[1] + poly[k, 2] * point[2] > poly[k, 3]:
-                ok = False
-        if ok:
-            low = mid
-        else:
-            high = mid
+    faces = 6 + poly.shape[0]
+    # Every half-space as a row (n, d), n·x ≤ d: the box's upper faces, its lower ones, then poly's.
+    planes = np.zeros((faces, 4))
     for i in range(3):
-        out[i] = interior[i] + low * (x[i] - interior[i])
+        planes[i, i], planes[i, 3] = 1.0, upper[i]
+        planes[3 + i, i], planes[3 + i, 3] = -1.0, -lower[i]
+    planes[6:] = poly
+    scratch = np.empty(30)  # x, d, λ, rhs, the active faces' normals (row by row) and their Gram matrix
+    x, d, lam, rhs = scratch[0:3], scratch[3:6], scratch[6:9], scratch[9:12]
+    normals = scratch[12:21].reshape(3, 3)
+    g = scratch[21:30].reshape(3, 3)
+    x[:] = interior
+    active = np.full(3, -1, dtype=np.int64)  # the faces held active (linearly independent: ≤ 3 in 3-D)
+    n_active = 0
+    scale = 1.0 + abs(p[0] - x[0]) + abs(p[1] - x[1]) + abs(p[2] - x[2])
+    for _ in range(_ACTIVE_SET_ITERATIONS):
+        # The step to p's projection onto the active faces' planes through x: d = (p − x) − Aᵀλ with
+        # A·Aᵀ·λ = A·(p − x); λ are the faces' multipliers (≥ 0 for all at the nearest point).
+        for i in range(3):
+            d[i] = p[i] - x[i]
+        if n_active:
+            for a in range(n_active):
+                rhs[a] = normals[a, 0] * d[0] + normals[a, 1] * d[1] + normals[a, 2] * d[2]
+                for b in range(n_active):
+                    g[a, b] = (
+                        normals[a, 0] * normals[b, 0]
+                        + normals[a, 1] * normals[b, 1]
+                        + normals[a, 2] * normals[b, 2]
+                    )
+            if not _solve_small(g, rhs, n_active, lam):
+                break  # faces within ~1e-7 rad of parallel: x stays where it is, inside (not seen)
+            for a in range(n_active):
+                for i in range(3):
+                    d[i] -= lam[a] * normals[a, i]
+        if n_active == 3 or abs(d[0]) + abs(d[1]) + abs(d[2]) <= 1e-12 * scale:  # at the planes' point
+            weakest, weakest_lam = -1, 0.0
+            for a in range(n_active):
+                if lam[a] < weakest_lam:
+                    weakest, weakest_lam = a, lam[a]
+            if weakest < 0:
+                break  # every multiplier ≥ 0: x is the nearest point
+            n_active -= 1  # p pulls x off this face: drop it
+            for a in range(weakest, n_active):
+                active[a] = active[a + 1]
+                for i in range(3):
+                    normals[a, i] = normals[a + 1, i]
+            continue
+        # Move along d as far as the inactive faces allow (the first face met blocks, and becomes active).
+        step, blocking = 1.0, -1
+        for k in range(faces):
+            held = False
+            for a in range(n_active):
+                if active[a] == k:
+                    held = True
+            if held:
+                continue
+            n = planes[k]
+            rate = n[0] * d[0] + n[1] * d[1] + n[2] * d[2]
+            if rate <= 0.0:
+                continue
+            slack = max(n[3] - (n[0] * x[0] + n[1] * x[1] + n[2] * x[2]), 0.0)
+            if slack < step * rate:
+                step, blocking = slack / rate, k
+        for i in range(3):
+            x[i] += step * d[i]
+        if blocking < 0:
+            continue  # reached p's projection onto the active planes: the multipliers decide next
+        active[n_active] = blocking
+        for i in range(3):
+            normals[n_active, i] = planes[blocking, i]
+        n_active += 1
+    # On a face, rounding may leave x an ulp outside it (fence_excess ~1e-17 > 0): the least step towards
+    # the interior that puts it inside by the callers' own test (`_excess(p, planes) > 0.0`).
+    t = 0.0
+    for _ in range(64):
+        for i in range(3):
+            out[i] = x[i] + t * (interior[i] - x[i])
+        worst = -np.inf
+        for k in range(faces):
+            r = planes[k]
+            worst = max(worst, r[0] * out[0] + r[1] * out[1] + r[2] * out[2] - r[3])
+        if worst <= 0.0:
+            return
+        t = 2.0**-52 if t == 0.0 else min(2.0 * t, 1.0)
 
 
 @njit(cache=True, nogil=True)
