@@ -187,6 +187,15 @@ def test_projection_leaves_the_keep_out_box_and_stays_in_the_fence(p):
     assert np.allclose(fence.project(x), x)
 
 
+def test_the_nearest_way_out_of_overlapping_keep_out_boxes_may_cross_the_other_box():
+    # A wall (b) across the +x face of a block (a): out through a's +x face lands in b, and b's far face
+    # (25 mm away) is nearer than a's side faces (50 mm), the first way out a search of a's faces finds.
+    a = FenceBox(lower_m=(-0.05, -0.05, 0.0), upper_m=(0.05, 0.05, 0.12))
+    b = FenceBox(lower_m=(0.04, -0.2, 0.0), upper_m=(0.06, 0.2, 0.12))
+    fence = Fence(SafetyConfig(keep_out=(a, b)))
+    assert np.allclose(fence.project([0.035, 0.0, 0.06]), [0.06, 0.0, 0.06])
+
+
 def test_a_point_in_a_keep_out_box_goes_to_its_nearest_face():
     box = FenceBox(lower_m=(-0.03, -0.03, -0.01), upper_m=(0.03, 0.02, 0.04))
     fence = Fence(SafetyConfig(keep_out=(box,)))

@@ -206,8 +206,10 @@ class Fence:
         Exact: a clip for the box alone; with polytopes, the primal active-set method over every
         half-space (motion/safety_kernels.py `project_convex`), whose iterates all lie inside.
         Out of a keep-out box, each face is tried (moved onto, then projected into the convex part) and
-        the nearest valid point wins; where keep-out boxes and the fence leave no such point nearby, the
-        answer may lie in a keep-out box, which `contains` then rejects: callers check it.
+        the nearest valid point wins; a tried point inside another box is searched on from (three levels)
+        while it is nearer than the best valid one: the way out past an overlap may be the nearest. Where
+        keep-out boxes and the fence leave no such point nearby, the answer may lie in a keep-out box,
+        which `contains` then rejects: callers check it.
         """
         p = np.asarray(p, dtype=float)
         x = self._project_convex(p)
@@ -232,9 +234,12 @@ class Fence:
                                 best, best_dist = candidate, dist
                         else:
                             next_frontier.append(candidate)
-            if best_dist < math.inf or not next_frontier:
+            # Past an overlap may lie a nearer way out than the valid points found so far: go on from the
+            # points in a box that are nearer than the best (the nearest first, at most 36 a level).
+            next_frontier.sort(key=lambda c: float(np.linalg.norm(c - p)))
+            frontier = [c for c in next_frontier[:36] if float(np.linalg.norm(c - p)) < best_dist]
+            if not frontier:
                 break
-            frontier = next_frontier[:36]
         return best
 
     def limited_goal(
