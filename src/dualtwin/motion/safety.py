@@ -54,7 +54,7 @@ from dualtwin.motion.safety_kernels import (
     filter_step,
     forward_kinematics,
     limited_goal,
-    project_convex,
+    project_fence,
     rate_limited_goal,
 )
 from dualtwin.small_vectors import VEC
@@ -172,10 +172,11 @@ class Fence:
         self.polytope_planes = np.column_stack([self.normals[6:], self.offsets[6:]])  # P×4: n, d
         self.keep_lower = np.array([b.lower_m for b in config.keep_out]).reshape(-1, 3)
         self.keep_upper = np.array([b.upper_m for b in config.keep_out]).reshape(-1, 3)
+        self.keep = np.column_stack([self.keep_lower, self.keep_upper]).reshape(-1, 6)  # K×6: lower, upper
         # A point well inside the convex part: where the projection's active-set search starts.
         self.interior = halfspace_vertices(self.normals, self.offsets).mean(axis=0)
         # Compile the projection (or load it from numba's cache) now: the haptic wall calls it in loop 1.
-        self._project_convex(self.upper + 1.0)
+        self.project(self.upper + 1.0)
 
     def convex_excess(self, p: np.ndarray) -> float:
         """Metres outside box ∩ polytopes (≤ 0 inside)."""
@@ -194,12 +195,6 @@ class Fence:
         p = np.asarray(p, dtype=float)
         return self.convex_excess(p) <= tol_m and self.in_keep_out(p, tol_m) < 0
 
-    def _project_convex(self, p: np.ndarray) -> np.ndarray:
-        """The nearest point of box ∩ polytopes: a clip for the box alone, an active-set search otherwise."""
-        out = np.empty(3)
-        project_convex(p, self.lower, self.upper, self.polytope_planes, self.interior, out)
-        return out
-
     def project(self, p) -> np.ndarray:
         """The nearest point inside box ∩ polytopes and outside the keep-out boxes.
 
@@ -211,36 +206,10 @@ class Fence:
         keep-out boxes and the fence leave no such point nearby, the answer may lie in a keep-out box,
         which `contains` then rejects: callers check it.
         """
-        p = np.asarray(p, dtype=float)
-        x = self._project_convex(p)
-        if self.in_keep_out(x) < 0:
-            return x
-        best, best_dist = x, math.inf
-        frontier = [x]
-        for _ in range(3):  # a face of one box may lie in another: a few levels reach past overlaps
-            next_frontier = []
-            for start in frontier:
-                box = self.in_keep_out(start)
-                if box < 0:
-                    continue
-                for axis in range(3):
-                    for bound in (self.keep_lower[box, axis], self.keep_upper[box, axis]):
-                        candidate = start.copy()
-                        candidate[axis] = bound
-                        candidate = self._project_convex(candidate)
-                        if self.in_keep_out(candidate) < 0:
-                            dist = float(np.linalg.norm(candidate - p))
-                            if dist < best_dist:
-                                best, best_dist = candidate, dist
-                        else:
-                            next_frontier.append(candidate)
-            # Past an overlap may lie a nearer way out than the valid points found so far: go on from the
-            # points in a box that are nearer than the best (the nearest first, at most 36 a level).
-            next_frontier.sort(key=lambda c: float(np.linalg.norm(c - p)))
-            frontier = [c for c in next_frontier[:36] if float(np.linalg.norm(c - p)) < best_dist]
-            if not frontier:
-                break
-        return best
+        out = np.empty(3)
+        project_fence(np.asarray(p, dtype=float), self.lower, self.upper, self.polytope_planes, self.interior,
+                      self.keep, out)  # fmt: skip
+        return out
 
     def limited_goal(
         self,
@@ -350,7 +319,7 @@ class SafetyFilter:
         self._limits = np.column_stack([lower, upper, c.joint_speed_limit_rad_s, c.joint_accel_limit_rad_s2])
         normals, offsets = c.fence_halfspaces()
         self._planes = np.column_stack([normals, offsets + c.command_fence_margin_m])
-        self._keep = np.column_stack([self.fence.keep_lower, self.fence.keep_upper]).reshape(-1, 6)
+        self._keep = self.fence.keep
         # 1 = hold, per rule in RULES order; a non-finite command always holds.
         holds = [r == "non_finite" or getattr(c.actions, r) == "hold" for r in RULES]
         self._actions = np.array(holds, dtype=np.int64)

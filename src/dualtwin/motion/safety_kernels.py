@@ -418,6 +418,75 @@ def project_convex(p, lower, upper, poly, interior, out) -> None:
         t = 2.0**-52 if t == 0.0 else min(2.0 * t, 1.0)
 
 
+_KEEP_OUT_LEVELS = 3  # a face of one keep-out box may lie in another: this many levels reach past overlaps
+_KEEP_OUT_FRONTIER = 36  # points searched on from, per level (the nearest to p)
+
+
+@njit(cache=True, nogil=True)
+def project_fence(p, lower, upper, poly, interior, keep, out) -> None:
+    """Write the nearest point to p inside box ∩ polytopes and outside every keep-out box (K×6: lower,
+    upper; open boxes) into out: `project_convex` where that point is in no box; else each face of the box
+    it is in is tried (moved onto, then projected into the convex part) and the nearest point in no box
+    wins; a tried point inside another box is searched on from, level by level, while it is nearer than
+    the best found (the way out past an overlap may be the nearest). Where no level finds a point in no
+    box, out is the convex projection, in a box: the caller's test (`contains`) rejects it."""
+    project_convex(p, lower, upper, poly, interior, out)
+    if not _in_keep_out(out, keep):
+        return
+    cap = _KEEP_OUT_FRONTIER
+    frontier = np.empty((cap, 3))
+    frontier[0] = out
+    size = 1
+    tried = np.empty((6 * cap, 3))
+    tried_dist = np.empty(6 * cap)
+    best = out.copy()
+    best_dist = np.inf
+    candidate = np.empty(3)
+    moved = np.empty(3)
+    for _ in range(_KEEP_OUT_LEVELS):
+        n_tried = 0
+        for f in range(size):
+            box = -1
+            for b in range(keep.shape[0]):
+                k = keep[b]
+                start = frontier[f]
+                if k[0] < start[0] < k[3] and k[1] < start[1] < k[4] and k[2] < start[2] < k[5]:
+                    box = b
+                    break
+            if box < 0:
+                continue
+            for face in range(6):
+                for i in range(3):
+                    moved[i] = frontier[f, i]
+                axis = face // 2  # x lower, x upper, y lower, …: ties go to the first
+                moved[axis] = keep[box, axis + 3 * (face % 2)]
+                project_convex(moved, lower, upper, poly, interior, candidate)
+                dist = math.sqrt(
+                    (candidate[0] - p[0]) ** 2 + (candidate[1] - p[1]) ** 2 + (candidate[2] - p[2]) ** 2
+                )
+                if not _in_keep_out(candidate, keep):
+                    if dist < best_dist:
+                        best_dist = dist
+                        for i in range(3):
+                            best[i] = candidate[i]
+                elif dist < best_dist:
+                    tried[n_tried] = candidate
+                    tried_dist[n_tried] = dist
+                    n_tried += 1
+        # Search on from the nearest points in a box that are still nearer than the best way out.
+        order = np.argsort(tried_dist[:n_tried])
+        size = 0
+        for j in order[:cap]:
+            if tried_dist[j] < best_dist:
+                frontier[size] = tried[j]
+                size += 1
+        if size == 0:
+            break
+    if best_dist < np.inf:
+        for i in range(3):
+            out[i] = best[i]
+
+
 @njit(cache=True, nogil=True)
 def _symmetric_eigen(a, values, vectors) -> None:
     """Cyclic Jacobi: eigenvalues (ascending) and unit eigenvectors (columns) of symmetric a (destroyed)."""
