@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import print_table, write_results  # noqa: E402
 from dualtwin.motion.safety import Fence, SafetyFilter  # noqa: E402
-from dualtwin.motion.safety_config import ConvexPolytope, SafetyConfig  # noqa: E402
+from dualtwin.motion.safety_config import ConvexPolytope, FenceBox, SafetyConfig  # noqa: E402
 from dualtwin.motion.safety_kernels import forward_kinematics  # noqa: E402
 from dualtwin.twin.scene_config import SceneConfig  # noqa: E402
 from dualtwin.twin.twin import DigitalTwin  # noqa: E402
@@ -70,6 +70,14 @@ def main() -> None:
     normals = np.array([[1, 1, 0], [-1, 1, 0], [1, -1, 0], [-1, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=float)
     octagon = ConvexPolytope(normals=normals.tolist(), offsets=[0.12, 0.12, 0.12, 0.12, 0.14, 0.0])
     project_poly_us = per_call_us(Fence(SafetyConfig(polytopes=(octagon,))).project, points)
+    # Two keep-out boxes, a block and a wall across its +x face, and points in the block: the search for
+    # the nearest way out (through the wall or out a side), which DT1's goal runs in loop 1 there.
+    block = FenceBox(lower_m=(-0.05, -0.05, 0.0), upper_m=(0.05, 0.05, 0.12))
+    wall = FenceBox(lower_m=(0.04, -0.2, 0.0), upper_m=(0.06, 0.2, 0.12))
+    keep_out = Fence(SafetyConfig(keep_out=(block, wall)))
+    inside = [(p,) for p in rng.uniform((-0.05, -0.05, 0.0), (0.05, 0.05, 0.12), size=(CALLS // 4, 3))]
+    project_keep_out_us = per_call_us(keep_out.project, inside)
+    assert all(keep_out.contains(keep_out.project(p)) for (p,) in inside[:100])  # each a way out
 
     # The forward kinematics behind the check, two ways.
     base, chain, sites = safety._base, safety._chain, safety._sites
@@ -94,6 +102,8 @@ def main() -> None:
         "filter_target_jumps_us_median": float(np.median(filter_jump_us)),
         "project_box_us_median": float(np.median(project_box_us)),
         "project_polytope_us_median": float(np.median(project_poly_us)),
+        "project_keep_out_us_median": float(np.median(project_keep_out_us)),
+        "project_keep_out_us_p99": float(np.percentile(project_keep_out_us, 99)),
         "fk_numba_chain_us_median": float(np.median(fk_numba_us)),
         "fk_mj_kinematics_us_median": float(np.median(fk_mujoco_us)),
         "collision_spheres": len(safety.sphere_names),
@@ -111,6 +121,11 @@ def main() -> None:
             (
                 "Fence.project box / polytope",
                 f"{np.median(project_box_us):.1f} / {np.median(project_poly_us):.1f}",
+                "",
+            ),
+            (
+                "Fence.project out of 2 keep-out boxes, median / p99",
+                f"{np.median(project_keep_out_us):.1f} / {np.percentile(project_keep_out_us, 99):.1f}",
                 "",
             ),
             ("FK numba chain", f"{np.median(fk_numba_us):.2f}", ""),
