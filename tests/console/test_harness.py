@@ -23,7 +23,9 @@ from dualtwin.console.access import opening_timeout
 
 viser = pytest.importorskip("viser")
 
-DRAWN_TIMEOUT_S = 20.0  # for a page's first drawn frame in software WebGL on a loaded machine
+# For a page's first drawn frame in software WebGL on a loaded machine, a bound only a stuck page reaches:
+# on the 2-vCPU AMD VM the test took 16.7 s beside make test's two other workers, and over 20 s beside three.
+DRAWN_TIMEOUT_S = 60.0
 
 
 def _viser_server():
