@@ -200,11 +200,11 @@ class Fence:
 
         Exact: a clip for the box alone; with polytopes, the primal active-set method over every
         half-space (motion/safety_kernels.py `project_convex`), whose iterates all lie inside.
-        Out of a keep-out box, each face is tried (moved onto, then projected into the convex part) and
-        the nearest valid point wins; a tried point inside another box is searched on from (three levels)
-        while it is nearer than the best valid one: the way out past an overlap may be the nearest. Where
-        keep-out boxes and the fence leave no such point nearby, the answer may lie in a keep-out box,
-        which `contains` then rejects: callers check it.
+        Out of a keep-out box (`project_fence`, one kernel), each face is tried (moved onto, then projected
+        into the convex part) and the nearest valid point wins; a tried point inside another box is
+        searched on from (three levels) while it is nearer than the best valid one: the way out past an
+        overlap may be the nearest. Where keep-out boxes and the fence leave no such point nearby, the
+        answer may lie in a keep-out box, which `contains` then rejects: callers check it.
         """
         out = np.empty(3)
         project_fence(np.asarray(p, dtype=float), self.lower, self.upper, self.polytope_planes, self.interior,
