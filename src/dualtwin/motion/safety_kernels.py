@@ -271,7 +271,7 @@ def check_step(
 # More bits of safety_config.RULES the target filter sets.
 BIT_TILT, BIT_ACCEL, BIT_ANGULAR_SPEED, BIT_SINGULARITY = 1 << 2, 1 << 4, 1 << 5, 1 << 6
 BIT_FORCE, BIT_GRIPPER = 1 << 7, 1 << 8
-BIT_NEEDS_KEEP_OUT_PROJECTION = 1 << 21  # a target in a keep-out box that is to be clipped: Python projects
+BIT_NEEDS_KEEP_OUT_PROJECTION = 1 << 21  # a target in a keep-out box to be clipped: the caller projects it
 RULE_TILT, RULE_ACCEL, RULE_ANGULAR_SPEED, RULE_SINGULARITY, RULE_FORCE, RULE_GRIPPER = 2, 4, 5, 6, 7, 8
 # Rows of the `params` array of filter_step.
 (P_TIP_SPEED, P_ACCEL, P_FREE_SPEED, P_ANGULAR_SPEED, P_COS_CONE, P_SIN_CONE, P_LOWER_COND, P_STOP_COND,
