@@ -120,7 +120,7 @@ def test_projection_onto_box_and_polytope_is_inside_idempotent_and_nearest(p, po
 
 
 def test_projection_onto_a_thin_tilted_polytope_is_the_nearest_point():
-    # Hypothesis's example against the Dykstra projection this replaced: it landed 1 cm from the nearest.
+    # A far point and a thin tilted polytope (hypothesis's example): alternating projections stop 1 cm short.
     polytope = rotated_polytope((1.0, -1.0, 0.0), 1.0, 0.09375, np.array((0.0, -0.03125, 0.03125)))
     fence = Fence(SafetyConfig(polytopes=(polytope,)))
     p = np.array((-0.25, -0.5, 0.5))
