@@ -409,11 +409,7 @@ def project_convex(p, lower, upper, poly, interior, out) -> None:
     for _ in range(64):
         for i in range(3):
             out[i] = x[i] + t * (interior[i] - x[i])
-        worst = -np.inf
-        for k in range(faces):
-            r = planes[k]
-            worst = max(worst, r[0] * out[0] + r[1] * out[1] + r[2] * out[2] - r[3])
-        if worst <= 0.0:
+        if fence_excess(out, planes) <= 0.0:
             return
         t = 2.0**-52 if t == 0.0 else min(2.0 * t, 1.0)
 
@@ -446,13 +442,7 @@ def project_fence(p, lower, upper, poly, interior, keep, out) -> None:
     for _ in range(_KEEP_OUT_LEVELS):
         n_tried = 0
         for f in range(size):
-            box = -1
-            for b in range(keep.shape[0]):
-                k = keep[b]
-                start = frontier[f]
-                if k[0] < start[0] < k[3] and k[1] < start[1] < k[4] and k[2] < start[2] < k[5]:
-                    box = b
-                    break
+            box = _keep_out_box(frontier[f], keep)
             if box < 0:
                 continue
             for face in range(6):
@@ -578,14 +568,20 @@ def _excess(p, planes) -> float:
 
 @njit(cache=True, nogil=True)
 def _in_keep_out(p, keep) -> bool:
+    return _keep_out_box(p, keep) >= 0
+
+
+@njit(cache=True, nogil=True)
+def _keep_out_box(p, keep) -> int:
+    """The index of the first keep-out box (K×6: lower, upper) whose open interior holds p, or −1."""
     for b in range(keep.shape[0]):
         if (
             keep[b, 0] < p[0] < keep[b, 3]
             and keep[b, 1] < p[1] < keep[b, 4]
             and keep[b, 2] < p[2] < keep[b, 5]
         ):
-            return True
-    return False
+            return b
+    return -1
 
 
 @njit(cache=True, nogil=True)
