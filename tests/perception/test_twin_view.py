@@ -3,11 +3,15 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from dualtwin.camera.simulated import SimulatedD415
+from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.twin_view import (
     WINDOW_MARGIN_PX,
+    TwinViewRenderers,
+    WindowPassThread,
     detect_against_twin,
     own_geoms_window,
     place_known_objects,
@@ -91,3 +95,37 @@ def test_the_window_holds_every_own_geom_pixel_with_its_margin_and_the_view_matc
             )
             inside = (slice(y0, y1), slice(x0, x1))
             np.testing.assert_allclose(view.full_depth[inside], full.depth[inside], atol=1e-5)
+
+
+def test_the_window_pass_in_a_thread_of_its_own_gives_the_same_view_bit_for_bit():
+    tool = SceneObject(known=True, kind="forceps", pos_m=(0.1, 0.12, 0.002), euler_deg=(0, 0, 30))
+    scene = SceneConfig(objects=(tool,))
+    with DigitalTwin(scene, name="DT2") as dt2:
+        place_known_objects(dt2, scene)
+        home = dt2.data.qpos[:6].copy()
+        detector = DiscrepancyDetector()
+        frame = SimpleNamespace(intrinsics=dt2.render("d415", width=640, height=480, rgb=False).intrinsics)
+        window_thread = WindowPassThread(dt2)
+        try:
+            for offset_rad in (
+                [0, 0, 0, 0, 0, 0],
+                [0.4, -0.3, 0.3, 0.5, 0.2, 0.0],
+                [-0.5, 0.2, -0.4, 0, 0, 1],
+            ):
+                dt2.sync_joints(home + np.array(offset_rad), gripper=0.0)
+                threaded = render_twin_view(detector, frame, dt2, window_thread=window_thread)
+                alone = render_twin_view(detector, frame, dt2)
+                assert (threaded.segmentation >= 0).any()  # the window was drawn
+                for field in ("rgb", "depth", "segmentation", "full_depth"):
+                    np.testing.assert_array_equal(
+                        getattr(threaded, field), getattr(alone, field), err_msg=field
+                    )
+            with pytest.raises(ConfigError, match="window_thread"):  # not with a camera thread's renderers
+                render_twin_view(
+                    detector, frame, dt2, renderers=TwinViewRenderers(dt2), window_thread=window_thread
+                )
+        finally:
+            window_thread.close()
+            window_thread.close()  # twice is safe
+        with pytest.raises(DeviceError, match="after close"):
+            window_thread.submit("d415", (0, 0, 8, 8), 640, 480)

@@ -50,6 +50,7 @@ from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.fusion import CloudFusion, FusionConfig
 from dualtwin.perception.obstacle_memory import ObstacleMemory
 from dualtwin.perception.twin_view import (
+    WindowPassThread,
     detect_in_view,
     match_frame_intrinsics,
     place_known_objects,
@@ -73,7 +74,7 @@ class ForeignEvalConfig:
     robot_motion_rad: float = 0.15  # amplitude of the joint sweep the robot makes during the frames
     servo_s_per_frame: float = 1 / 30  # the robot moves this long between frames (a 30 fps camera)
     cameras: tuple[str, ...] | None = None  # scene D415s to use; None: all of them
-    parallel: bool = True  # with several cameras, each one's render and detector in a thread of its own
+    parallel: bool = True  # threads: each camera's render and detector; with one camera, DT2's window pass
 
     def __post_init__(self) -> None:
         if not 1 <= self.frames <= 100_000:
@@ -124,6 +125,8 @@ def run_foreign_eval(
     detectors = {name: DiscrepancyDetector(detector_config) for name in names}
     fusion = CloudFusion(fusion_config)
     workers = CameraWorkers(dt2, names, "foreign-eval") if config.parallel and len(names) > 1 else None
+    # One camera: DT2's window pass in a thread of its own, beside its small render (twin_view.py).
+    window_thread = WindowPassThread(dt2, "foreign-window") if config.parallel and workers is None else None
     foreign_geoms = {obj.geom_id: k for k, obj in enumerate(world.objects) if not obj.known}
     home = robot.read_joints().position_rad.copy()
     ious: dict[int, list[float]] = {k: [] for k in foreign_geoms.values()}
@@ -139,7 +142,9 @@ def run_foreign_eval(
 
     def camera_share(name, frame, renderers=None):
         started = time.perf_counter()
-        view = render_twin_view(detectors[name], frame, dt2, name, renderers)
+        view = render_twin_view(
+            detectors[name], frame, dt2, name, renderers, window_thread if renderers is None else None
+        )
         found = detect_in_view(detectors[name], frame, view, ignore)
         return found, time.perf_counter() - started
 
@@ -239,6 +244,8 @@ def run_foreign_eval(
             )
     if workers is not None:
         workers.close()
+    if window_thread is not None:
+        window_thread.close()
     for camera in cameras.values():
         camera.close()
     robot.close()

@@ -253,9 +253,11 @@ class FramePipeline:
     the robot still, no tool placed or moved), so a still robot costs no render, and `prerender` renders
     it ahead of a frame (the perception process does while its cameras render). With extra cameras, each
     extra camera's render and detector run in a thread of their own (perception/camera_workers.py) beside
-    the first camera's, which runs in the caller's thread; `parallel=False` runs them one after the other
-    (the same results: tested). The known-tool detector runs at its `rate_hz`; `known_in_thread` runs it in
-    a thread of its own, a later frame placing what it found (`_known_tools`).
+    the first camera's, which runs in the caller's thread, and the first camera's full-size window pass of
+    DT2 runs in a thread of its own beside its small render (perception/twin_view.py); `parallel=False`
+    runs them one after the other (the same results: tested). The known-tool detector runs at its
+    `rate_hz`; `known_in_thread` runs it in a thread of its own, a later frame placing what it found
+    (`_known_tools`).
     """
 
     def __init__(
@@ -269,6 +271,7 @@ class FramePipeline:
         from dualtwin.perception.camera_workers import CameraWorkers
         from dualtwin.perception.live_known import LiveKnownTools
         from dualtwin.perception.tool_placement import ToolPlacement
+        from dualtwin.perception.twin_view import WindowPassThread
         from dualtwin.twin.twin import DigitalTwin
 
         self.twin = DigitalTwin(scene, name="DT2 (perception)")
@@ -286,6 +289,8 @@ class FramePipeline:
         self._workers = (
             CameraWorkers(self.twin, extra_names, "dualtwin-detect") if extra_names and parallel else None
         )
+        # The first camera's DT2 window pass beside its small render (perception/twin_view.py).
+        self._window_thread = WindowPassThread(self.twin, "dualtwin-window") if parallel else None
         self._views: dict[str, tuple] = {}  # each camera's last DT2 render and its key
         self.camera_pipeline_s: dict[str, float] = {}  # each camera's render + detector, last frame
         self.camera_objects: dict[str, int] = {}  # each camera's own objects, last frame
@@ -328,9 +333,14 @@ class FramePipeline:
         from dualtwin.perception.twin_view import render_twin_view
 
         frame = SimpleNamespace(intrinsics=intrinsics)  # all a render needs of a frame
-        render_twin_view(self._detectors[camera], frame, self.twin, camera, renderers)
-        source = renderers if renderers is not None else self.twin
-        source.render_segmentation_window(camera, (0, 0, 1, 1), intrinsics.width, intrinsics.height)
+        window_thread = self._window_thread if renderers is None else None
+        render_twin_view(self._detectors[camera], frame, self.twin, camera, renderers, window_thread)
+        size = (intrinsics.width, intrinsics.height)
+        if window_thread is not None:
+            window_thread.submit(camera, (0, 0, 1, 1), *size).result()
+        else:
+            source = renderers if renderers is not None else self.twin
+            source.render_segmentation_window(camera, (0, 0, 1, 1), *size)
 
     def prerender(self, intrinsics, joint_position_rad: np.ndarray, gripper: float) -> None:
         """Sync the DT2 copy to the robot and render its view of the first camera for a frame with these
@@ -503,7 +513,8 @@ class FramePipeline:
         view, key = self._views.get(name, (None, None))
         if view is None or key is None or key[0] != intrinsics or not np.array_equal(key[1], inputs):
             frame = SimpleNamespace(intrinsics=intrinsics)  # all a render needs of the frame
-            view = render_twin_view(self._detectors[name], frame, self.twin, name, renderers)
+            window_thread = self._window_thread if renderers is None else None
+            view = render_twin_view(self._detectors[name], frame, self.twin, name, renderers, window_thread)
             self._views[name] = (view, (intrinsics, inputs))
             self._renders[name] = self._renders.get(name, 0) + 1  # each camera's own thread counts its own
         return view
@@ -531,6 +542,8 @@ class FramePipeline:
             self._known_thread = None
         if self._workers is not None:
             self._workers.close()
+        if self._window_thread is not None:
+            self._window_thread.close()
         self.twin.close()
 
 

@@ -18,12 +18,16 @@ One place for what the evaluation (`experiments/foreign_eval.py`) and the live p
 - with several cameras, each camera's render can run in a thread of its own beside the others'
   (`TwinViewRenderers`: its own GL contexts and its own copy of DT2's state). MuJoCo's renderer releases
   the GIL while it draws and reads back, so two cameras' renders and detectors overlap on two cores; the
-  images are those of DT2's own renderers, bit for bit (tested).
+  images are those of DT2's own renderers, bit for bit (tested);
+- for the same reason, the full-size window pass of DT2's own renderers can run in a thread of its own
+  (`WindowPassThread`) while the small colour render runs in the caller's: the two passes, one after the
+  other ~10 ms of each frame on the 2-core VM, overlap to ~7 ms; the images are the same, bit for bit.
 """
 
 from __future__ import annotations
 
 import threading
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import cv2
@@ -31,7 +35,7 @@ import mujoco
 import numpy as np
 
 from dualtwin.camera.source import RgbdFrame
-from dualtwin.errors import DeviceError
+from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.perception.foreign import DiscrepancyDetector, ForeignObject
 from dualtwin.spatial import quat_from_euler_xyz
 from dualtwin.twin.render import (
@@ -133,6 +137,42 @@ class TwinViewRenderers:
         self._renderers.clear()
 
 
+class WindowPassThread:
+    """DT2's full-size segmentation window pass (`render_segmentation_window`) in a thread of its own.
+
+    `render_twin_view` with it starts the window pass here, renders the small colour and depth in the
+    caller's thread meanwhile, then waits for the window. The pass renders with `TwinViewRenderers` of
+    this thread (its GL contexts made and freed here), synced to DT2 at `submit`: mjv_updateScene uses
+    its MjData's scratch stack, so two threads never share one. Use it from one caller thread, for DT2's
+    own renders (not for a camera's worker thread, whose renderers hold a state of their own).
+    """
+
+    def __init__(self, twin: DigitalTwin, thread_name: str = "dualtwin-window"):
+        self.twin = twin
+        self._renderers = TwinViewRenderers(twin)
+        self._executor: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name)
+        self._last: Future | None = None
+
+    def submit(self, camera: str, window_px: tuple[int, int, int, int], width: int, height: int) -> Future:
+        """Start the window pass of DT2 as it is now; the future's result is (segmentation, depth)."""
+        if self._executor is None:
+            raise DeviceError("WindowPassThread used after close()")
+        if self._last is not None:
+            wait([self._last])  # a pass its caller left (an error meanwhile) still reads the state copy
+        self._renderers.sync()
+        self._last = self._executor.submit(
+            self._renderers.render_segmentation_window, camera, window_px, width, height
+        )
+        return self._last
+
+    def close(self) -> None:
+        """Free the thread's GL contexts in that thread, then end it; safe to call twice."""
+        if self._executor is not None:
+            self._executor.submit(self._renderers.close).result()
+            self._executor.shutdown()
+            self._executor = None
+
+
 def match_frame_intrinsics(twin: DigitalTwin, camera: str, k: CameraIntrinsics) -> None:
     """Give the twin's `camera` the frame's pinhole intrinsics `k` when they differ from its own."""
     own = camera_intrinsics(twin.model, camera, k.width, k.height)
@@ -147,14 +187,19 @@ def render_twin_view(
     twin: DigitalTwin,
     camera: str = "d415",
     renderers: TwinViewRenderers | None = None,
+    window_thread: WindowPassThread | None = None,
 ):
     """Render the twin's `camera` as it is now (sync it first) for the detector: a `TwinView`.
 
     The twin's camera takes the frame's intrinsics first when they differ from its own (a RealSense
     reports its unit's own; a simulated D415's are the twin's already), so both images share one pinhole.
     With `renderers` (synced to the twin), the render is theirs (a thread of their own; the same images),
-    else the twin's own; call `match_frame_intrinsics` before renders run side by side.
+    else the twin's own; call `match_frame_intrinsics` before renders run side by side. With
+    `window_thread` (the twin's own renders only), the full-size window pass runs there, beside the small
+    render (the same images).
     """
+    if window_thread is not None and (renderers is not None or window_thread.twin is not twin):
+        raise ConfigError("render_twin_view: a window_thread is for the twin's own renders (no renderers)")
     k = frame.intrinsics
     match_frame_intrinsics(twin, camera, k)
     source = renderers if renderers is not None else twin
@@ -164,14 +209,22 @@ def render_twin_view(
     if factor == 1:
         full = source.render(camera, width=k.width, height=k.height, segmentation=True)
         return TwinView(full.rgb, full.depth, full.segmentation, None)
-    small = source.render(camera, width=k.width // factor, height=k.height // factor)
     window = own_geoms_window(twin, camera, k.width, k.height, data=source.data)
+    pending = (
+        window_thread.submit(camera, window, k.width, k.height)
+        if window is not None and window_thread is not None
+        else None
+    )
+    small = source.render(camera, width=k.width // factor, height=k.height // factor)
     segmentation = np.full((k.height, k.width), -1, np.int32)
     small_depth = np.where(small.depth > 0, small.depth, np.float32(detector.config.max_depth_m))
     depth = cv2.resize(small_depth, (k.width, k.height), interpolation=cv2.INTER_LINEAR)
     if window is not None:
         x0, y0, x1, y1 = window
-        seg, exact = source.render_segmentation_window(camera, window, k.width, k.height)
+        if pending is not None:
+            seg, exact = pending.result()
+        else:
+            seg, exact = source.render_segmentation_window(camera, window, k.width, k.height)
         segmentation[y0:y1, x0:x1] = seg
         depth[y0:y1, x0:x1] = exact
     return TwinView(small.rgb, small.depth, segmentation, depth)
