@@ -259,3 +259,35 @@ def test_the_self_mask_widens_by_the_error_it_measures_and_no_more(scene):
     assert exact.widening_px == 1 and exact.residual_px == 0.0
     assert 2 <= lagging.widening_px <= 8, lagging
     assert 0.001 <= lagging.residual_m <= 0.008, lagging
+
+
+@pytest.mark.parametrize("path", ["half-size twin", "full-size twin, downsampled", "no downsampling"])
+def test_the_colour_ssim_in_a_thread_of_its_own_gives_the_same_images_bit_for_bit(scene, path):
+    real_rgb, real_depth = _noisy(scene["real_lagging"], seed=3)
+    synth = scene["synth_half"] if path == "half-size twin" else scene["synth"]
+    config = DiscrepancyConfig(
+        camera_frame="mujoco", ssim_downsample_factor=1 if path == "no downsampling" else 2
+    )
+    kwargs = {
+        "intrinsics": scene["synth"].intrinsics,
+        "camera_pose": scene["pose_mujoco"],
+        "ignore_geom_ids": scene["robot_geoms"],
+    }
+    if path == "half-size twin":
+        kwargs["synth_full_depth_m"] = scene["synth"].depth
+    results = []
+    for parallel in (False, True):
+        detector = DiscrepancyDetector(config, parallel=parallel)
+        for _ in range(2):  # the second frame reuses the buffers (and the thread)
+            result = detector.detect_with_debug(
+                real_rgb, real_depth, synth.rgb, synth.depth, synth.segmentation, **kwargs
+            )
+        detector.close()
+        detector.close()  # twice is safe
+        results.append(result)
+    alone, threaded = results
+    for field in ("rgb_ssim", "depth_ssim", "fused_ssim", "candidate_mask", "ignored_mask", "mask"):
+        np.testing.assert_array_equal(getattr(threaded, field), getattr(alone, field), err_msg=field)
+    assert len(threaded.objects) == len(alone.objects) >= 1
+    for a, b in zip(alone.objects, threaded.objects, strict=True):
+        np.testing.assert_array_equal(a.points_m, b.points_m)

@@ -122,7 +122,12 @@ def run_foreign_eval(
     dt2 = DigitalTwin(scene, name="DT2")
     ignore = place_known_objects(dt2, scene)  # as a perfect known-object detector would report them
     detector_config = detector_config or DiscrepancyConfig()
-    detectors = {name: DiscrepancyDetector(detector_config) for name in names}
+    # One camera: its colour SSIM in a thread of its own too (perception/foreign.py); with several, each
+    # camera's detector runs in its own thread already.
+    detectors = {
+        name: DiscrepancyDetector(detector_config, parallel=config.parallel and len(names) == 1)
+        for name in names
+    }
     fusion = CloudFusion(fusion_config)
     workers = CameraWorkers(dt2, names, "foreign-eval") if config.parallel and len(names) > 1 else None
     # One camera: DT2's window pass in a thread of its own, beside its small render (twin_view.py).
@@ -246,6 +251,8 @@ def run_foreign_eval(
         workers.close()
     if window_thread is not None:
         window_thread.close()
+    for detector in detectors.values():
+        detector.close()
     for camera in cameras.values():
         camera.close()
     robot.close()

@@ -40,6 +40,7 @@ OpenCV / librealsense style (x right in the image, y down, z forward), as `camer
 from __future__ import annotations
 
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -283,11 +284,16 @@ class DiscrepancyDetector:
     """Finds foreign objects by comparing a real RGB-D frame with the twin's render (Algorithm 1).
 
     Keeps SSIM buffers for the last image size, so one detector per camera stream; not thread-safe.
+    With `parallel`, the colour SSIM of each frame runs in a thread of its own while this one does the
+    depth steps and the self-mask, which do not need it (OpenCV's filters and the numba kernels release
+    the GIL): ~4 of a frame's ~21 ms on the 2-core VM; the same results, bit for bit (tested). `close`
+    ends the thread.
     """
 
-    def __init__(self, config: DiscrepancyConfig | None = None):
+    def __init__(self, config: DiscrepancyConfig | None = None, *, parallel: bool = False):
         self.config = config or DiscrepancyConfig()
         c = self.config
+        self._colour_thread = ThreadPoolExecutor(1, "dualtwin-ssim") if parallel else None
         self._workspace: SsimWorkspace | None = None
         self._depth_workspace: SsimWorkspace | None = None
         self._erode_kernel = np.ones((c.erode_kernel_px, c.erode_kernel_px), np.uint8)
@@ -296,6 +302,12 @@ class DiscrepancyDetector:
         self.last_seen: SeenView | None = None  # the last frame's view, for hidden-obstacle memory
         self.last_residual: SilhouetteResidual | None = None  # the last frame's self-mask measure
         self.last_blind_spots: list[BlindSpot] = []  # the last frame's
+
+    def close(self) -> None:
+        """End the colour SSIM's thread (with `parallel`); safe to call twice."""
+        if self._colour_thread is not None:
+            self._colour_thread.shutdown()
+            self._colour_thread = None
 
     def _workspaces_for(self, height: int, width: int) -> tuple[SsimWorkspace, SsimWorkspace]:
         if self._workspace is None or self._workspace.shape != (height, width):
@@ -383,6 +395,14 @@ class DiscrepancyDetector:
         if synth_full_depth_m is not None and synth_full_depth_m.shape != (h, w):
             raise ConfigError(f"synth_full_depth_m must have shape {(h, w)}, got {synth_full_depth_m.shape}")
         camera_to_world = camera_to_world_matrix(camera_pose, c.camera_frame)
+        # 1. The colour SSIM needs the colour images alone: in its own thread (with `parallel`) while this
+        # one does the depth steps and the self-mask.
+        ssim_w, ssim_h = (sw, sh) if small_synth else _ssim_size(h, w, factor, c.ssim_win_size_px)
+        ws, depth_ws = self._workspaces_for(ssim_h, ssim_w)
+        colour_args = (real_rgb, synth_rgb, small_synth, factor, (h, w), ws)
+        colour = None
+        if self._colour_thread is not None:
+            colour = self._colour_thread.submit(self._colour_ssim, *colour_args)
         if small_synth:
             # "Nothing on the ray" becomes far before interpolating; interpolated, the twin's depth is
             # blurred at every silhouette: hence synth_full_depth_m.
@@ -417,28 +437,44 @@ class DiscrepancyDetector:
             grow_mask,
         )
 
-        # 1–2. SSIM of colour and depth, fused by minimum and thresholded.
-        ssim_inputs = (real_rgb, synth_rgb, real_depth, synth_depth)
+        # 1. The depth SSIM.
         if small_synth:
-            small = (sw, sh)
-            ssim_inputs = (
-                cv2.resize(real_rgb, small, interpolation=cv2.INTER_AREA),
-                synth_rgb,
-                cv2.resize(real_depth, small, interpolation=cv2.INTER_AREA),
-                synth_small_depth,
+            depth_ssim = self._depth_ssim(
+                depth_ws, cv2.resize(real_depth, (sw, sh), interpolation=cv2.INTER_AREA), synth_small_depth
             )
         elif factor > 1:
-            small = (max(w // factor, c.ssim_win_size_px), max(h // factor, c.ssim_win_size_px))
-            ssim_inputs = tuple(cv2.resize(im, small, interpolation=cv2.INTER_AREA) for im in ssim_inputs)
-        rgb_ssim, depth_ssim = self._ssim_maps(*ssim_inputs)
+            depth_ssim = self._depth_ssim(
+                depth_ws,
+                cv2.resize(real_depth, (ssim_w, ssim_h), interpolation=cv2.INTER_AREA),
+                cv2.resize(synth_depth, (ssim_w, ssim_h), interpolation=cv2.INTER_AREA),
+            )
+        else:
+            depth_ssim = self._depth_ssim(depth_ws, real_depth, synth_depth)
         if factor > 1:
-            rgb_ssim = cv2.resize(rgb_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
             depth_ssim = cv2.resize(depth_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
+
+        # 4. Known geoms (robot, recognised objects) of the twin, widened by the error measured now; ahead
+        # of the candidates, since it does not need the colour SSIM (which may still be running).
+        known_mask = _geom_mask(synth_segmentation, ignore_geom_ids, (h, w))
+        if known_mask.shape != (h, w):  # a smaller segmentation render: each id pixel covers f×f
+            known_mask = cv2.resize(known_mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(
+                bool
+            )
+        residual = None
+        if c.ignore_dilation_px is None:
+            residual = measure_silhouette_residual(
+                known_mask, synth_full_depth, real_depth_m, seed_mask, intrinsics.fx, c.self_mask
+            )
+            widening_px = residual.widening_px
+        else:
+            widening_px = c.ignore_dilation_px
+        ignored_mask = self._self_mask.widen(known_mask, widening_px)
 
         # 2. Candidates: low colour or depth SSIM, or (with seeds_are_candidates) a seed-sized depth gap:
         # SSIM compares local structure, so the flat inside of a face whose colour is close to the
         # table's in one channel keeps a high SSIM, while its depth is plainly nearer. The fused map
         # (the pixel-wise minimum) comes from the same pass.
+        rgb_ssim = colour.result() if colour is not None else self._colour_ssim(*colour_args)
         fused_ssim = np.empty((h, w), np.float32)
         candidate = np.empty((h, w), np.uint8)
         fuse_and_threshold(
@@ -458,22 +494,6 @@ class DiscrepancyDetector:
         if c.dilate_iterations:
             candidate = cv2.dilate(candidate, self._dilate_kernel, iterations=c.dilate_iterations)
         candidate_mask = candidate.view(bool)
-
-        # 4. Known geoms (robot, recognised objects) of the twin, widened by the error measured now.
-        known_mask = _geom_mask(synth_segmentation, ignore_geom_ids, (h, w))
-        if known_mask.shape != (h, w):  # a smaller segmentation render: each id pixel covers f×f
-            known_mask = cv2.resize(known_mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(
-                bool
-            )
-        residual = None
-        if c.ignore_dilation_px is None:
-            residual = measure_silhouette_residual(
-                known_mask, synth_full_depth, real_depth_m, seed_mask, intrinsics.fx, c.self_mask
-            )
-            widening_px = residual.widening_px
-        else:
-            widening_px = c.ignore_dilation_px
-        ignored_mask = self._self_mask.widen(known_mask, widening_px)
 
         allowed = candidate_mask & ~ignored_mask
         objects = self._components(
@@ -515,11 +535,16 @@ class DiscrepancyDetector:
             real_valid=real_valid,
         )
 
-    def _ssim_maps(
-        self, real_rgb: np.ndarray, synth_rgb: np.ndarray, real_depth: np.ndarray, synth_depth: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _colour_ssim(self, real_rgb, synth_rgb, small_synth: bool, factor: int, shape, ws) -> np.ndarray:
+        """Step 1's colour SSIM (the channels reduced by `rgb_reduce`) at the camera's size (h, w)."""
         c = self.config
-        ws, depth_ws = self._workspaces_for(*real_depth.shape)
+        h, w = shape
+        if small_synth:
+            real_rgb = cv2.resize(real_rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+        elif factor > 1:
+            small = _ssim_size(h, w, factor, c.ssim_win_size_px)
+            real_rgb = cv2.resize(real_rgb, small, interpolation=cv2.INTER_AREA)
+            synth_rgb = cv2.resize(synth_rgb, small, interpolation=cv2.INTER_AREA)
         rgb_ssim = ws.plane(real_rgb[..., 0], synth_rgb[..., 0], data_range=255.0)
         channel = np.empty_like(rgb_ssim)
         for k in (1, 2):
@@ -530,10 +555,19 @@ class DiscrepancyDetector:
                 rgb_ssim += channel
         if c.rgb_reduce == "mean":
             rgb_ssim /= np.float32(3)
+        if factor > 1:
+            rgb_ssim = cv2.resize(rgb_ssim, (w, h), interpolation=cv2.INTER_LINEAR)
+        return rgb_ssim
+
+    def _depth_ssim(
+        self, depth_ws: SsimWorkspace, real_depth: np.ndarray, synth_depth: np.ndarray
+    ) -> np.ndarray:
+        """Step 1's depth SSIM, at the size of the depth images given."""
         # float32 with the twin's mean depth as offset: 2× faster than float64, equal within 1e-4.
         offset = float(synth_depth.mean(dtype=np.float64))
-        depth_ssim = depth_ws.plane(real_depth, synth_depth, data_range=c.depth_data_range_m, offset=offset)
-        return rgb_ssim, depth_ssim
+        return depth_ws.plane(
+            real_depth, synth_depth, data_range=self.config.depth_data_range_m, offset=offset
+        )
 
     def _components(
         self,
@@ -651,6 +685,11 @@ class DiscrepancyDetector:
             bbox_px=(x + int(xs.min()), y + int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1),
             obstacle_points_m=obstacle,
         )
+
+
+def _ssim_size(h: int, w: int, factor: int, win_size_px: int) -> tuple[int, int]:
+    """The (width, height) SSIM runs at for h×w images: 1/factor, never below the window."""
+    return (max(w // factor, win_size_px), max(h // factor, win_size_px)) if factor > 1 else (w, h)
 
 
 _MAX_LOOKUP_ID = 1 << 20  # geom ids beyond: np.isin (a MuJoCo model has far fewer geoms)

@@ -254,10 +254,10 @@ class FramePipeline:
     it ahead of a frame (the perception process does while its cameras render). With extra cameras, each
     extra camera's render and detector run in a thread of their own (perception/camera_workers.py) beside
     the first camera's, which runs in the caller's thread, and the first camera's full-size window pass of
-    DT2 runs in a thread of its own beside its small render (perception/twin_view.py); `parallel=False`
-    runs them one after the other (the same results: tested). The known-tool detector runs at its
-    `rate_hz`; `known_in_thread` runs it in a thread of its own, a later frame placing what it found
-    (`_known_tools`).
+    DT2 runs in a thread of its own beside its small render (perception/twin_view.py), its colour SSIM in
+    another beside its depth steps (perception/foreign.py); `parallel=False` runs them one after the other
+    (the same results: tested). The known-tool detector runs at its `rate_hz`; `known_in_thread` runs it
+    in a thread of its own, a later frame placing what it found (`_known_tools`).
     """
 
     def __init__(
@@ -277,7 +277,7 @@ class FramePipeline:
         self.twin = DigitalTwin(scene, name="DT2 (perception)")
         self.tools = ToolPlacement(self.twin)
         self.known = LiveKnownTools(options.known, self.tools) if options.known is not None else None
-        self.detector = DiscrepancyDetector(options.detector)
+        self.detector = DiscrepancyDetector(options.detector, parallel=parallel)  # the first camera's
         self.updates = CloudUpdates(options.updates)
         self.memory = ObstacleMemory()  # obstacles stay while hidden, until a camera sees them gone
         self._camera_name = options.camera.camera
@@ -544,6 +544,7 @@ class FramePipeline:
             self._workers.close()
         if self._window_thread is not None:
             self._window_thread.close()
+        self.detector.close()
         self.twin.close()
 
 

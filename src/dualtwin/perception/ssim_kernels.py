@@ -42,7 +42,11 @@ def offset_products(a, b, offset, x_out, y_out, squares_out, cross_out):
             cross_out[row, col] = x * y
 
 
-@njit(types.void(_MEAN, _MEAN, _MEAN, _MEAN, _F, _F, _F, _F, _OUT), cache=True, nogil=True)
+# error_model="numpy": no Python zero-division check per pixel, which kept the loop from vectorising
+# (0.35 → 0.085 ms at 320×240, the same bits); the denominator is never zero, C1 and C2 being positive.
+@njit(
+    types.void(_MEAN, _MEAN, _MEAN, _MEAN, _F, _F, _F, _F, _OUT), cache=True, nogil=True, error_model="numpy"
+)
 def ssim_from_means(mu_x, mu_y, mean_squares, mean_cross, offset, c1, c2, cov_norm, out):
     """Write SSIM from the local means of x, y, x² + y² and x·y, the planes shifted by `offset`.
 
