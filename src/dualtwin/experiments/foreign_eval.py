@@ -17,9 +17,11 @@ IoU, centroid and false-positive figures pool the cameras), and their clouds are
 (perception/fusion.py). The fused clouds are scored against the objects' true surfaces
 (experiments/foreign_surface.py): the coverage of what either camera sees, and the points off the
 surface. `fps` then times all the cameras' frames of one moment to the fused clouds; `camera_fps` each
-camera's own share (DT2's render and its detector). Each camera's render and detector run in a thread of
-their own (perception/camera_workers.py: DT2's renderers of its own; the figures are those of the cameras
-one after the other, `parallel=False`, key by key: tested).
+camera's own share (DT2's render and its detector). The threads are FramePipeline's: every camera but the
+first renders and detects in a thread of its own (perception/camera_workers.py: DT2's renderers of its
+own), the first in this one, with DT2's window pass and its colour SSIM in threads of their own
+(perception/twin_view.py, foreign.py); the figures are those of one thread, `parallel=False`, key by key
+(tested).
 
 Also per frame: the self-mask's widening each camera measured (perception/self_mask.py: the error
 between DT2's silhouette and the camera, in px and mm), frames with a blind spot (something nearer than
@@ -122,16 +124,16 @@ def run_foreign_eval(
     dt2 = DigitalTwin(scene, name="DT2")
     ignore = place_known_objects(dt2, scene)  # as a perfect known-object detector would report them
     detector_config = detector_config or DiscrepancyConfig()
-    # One camera: its colour SSIM in a thread of its own too (perception/foreign.py); with several, each
-    # camera's detector runs in its own thread already.
+    # As FramePipeline runs them: the first camera in this thread, DT2's window pass and its colour SSIM
+    # in threads of their own beside it; every other camera in a thread of its own (camera_workers.py).
+    first, others = names[0], names[1:]
     detectors = {
-        name: DiscrepancyDetector(detector_config, parallel=config.parallel and len(names) == 1)
+        name: DiscrepancyDetector(detector_config, parallel=config.parallel and name == first)
         for name in names
     }
     fusion = CloudFusion(fusion_config)
-    workers = CameraWorkers(dt2, names, "foreign-eval") if config.parallel and len(names) > 1 else None
-    # One camera: DT2's window pass in a thread of its own, beside its small render (twin_view.py).
-    window_thread = WindowPassThread(dt2, "foreign-window") if config.parallel and workers is None else None
+    workers = CameraWorkers(dt2, others, "foreign-eval") if config.parallel and others else None
+    window_thread = WindowPassThread(dt2, "foreign-window") if config.parallel else None
     foreign_geoms = {obj.geom_id: k for k, obj in enumerate(world.objects) if not obj.known}
     home = robot.read_joints().position_rad.copy()
     ious: dict[int, list[float]] = {k: [] for k in foreign_geoms.values()}
@@ -166,11 +168,12 @@ def run_foreign_eval(
         if workers is None:
             shares = {name: camera_share(name, frame) for name, frame in frames.items()}
         else:
-            # Each camera's render and detector in its own thread, with DT2's renderers of its own.
+            # The other cameras' renders and detectors in their threads, with DT2's renderers of their own.
             for name, frame in frames.items():
                 match_frame_intrinsics(dt2, name, frame.intrinsics)
-            futures = {name: workers.submit(name, camera_share, name, f) for name, f in frames.items()}
-            shares = {name: f.result() for name, f in futures.items()}
+            futures = {name: workers.submit(name, camera_share, name, frames[name]) for name in others}
+            shares = {first: camera_share(first, frames[first])}
+            shares |= {name: f.result() for name, f in futures.items()}
         per_camera = {name: found for name, (found, _) in shares.items()}
         fused = fusion.fuse(per_camera) if len(names) > 1 else None
         pipeline_s.append(time.perf_counter() - t0)
