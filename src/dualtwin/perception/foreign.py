@@ -422,8 +422,8 @@ class DiscrepancyDetector:
         synth_depth = np.empty((h, w), np.float32)
         real_valid, seed_mask, grow_mask = (np.empty((h, w), bool) for _ in range(3))
         depth_gap_masks(
-            np.asarray(real_depth_m, np.float32),
-            np.asarray(synth_full_depth, np.float32),
+            np.ascontiguousarray(real_depth_m, np.float32),
+            np.ascontiguousarray(synth_full_depth, np.float32),
             np.float32(c.max_depth_m),
             np.float32(c.depth_noise_per_m),
             np.float32(c.seed_depth_gap_m),
@@ -478,8 +478,8 @@ class DiscrepancyDetector:
         fused_ssim = np.empty((h, w), np.float32)
         candidate = np.empty((h, w), np.uint8)
         fuse_and_threshold(
-            np.asarray(rgb_ssim, np.float32),
-            np.asarray(depth_ssim, np.float32),
+            np.ascontiguousarray(rgb_ssim, np.float32),
+            np.ascontiguousarray(depth_ssim, np.float32),
             np.float32(c.rgb_ssim_threshold),
             np.float32(c.depth_ssim_threshold),
             seed_mask,
