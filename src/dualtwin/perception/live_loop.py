@@ -255,9 +255,10 @@ class FramePipeline:
     extra camera's render and detector run in a thread of their own (perception/camera_workers.py) beside
     the first camera's, which runs in the caller's thread, and the first camera's full-size window pass of
     DT2 runs in a thread of its own beside its small render (perception/twin_view.py), its colour SSIM in
-    another beside its depth steps (perception/foreign.py); `parallel=False` runs them one after the other
-    (the same results: tested). The known-tool detector runs at its `rate_hz`; `known_in_thread` runs it
-    in a thread of its own, a later frame placing what it found (`_known_tools`).
+    another beside its depth steps (perception/foreign.py), unless `first_camera_threads` is False;
+    `parallel=False` runs them all one after the other (the same results: tested). The known-tool
+    detector runs at its `rate_hz`; `known_in_thread` runs it in a thread of its own, a later frame
+    placing what it found (`_known_tools`).
     """
 
     def __init__(
@@ -267,6 +268,7 @@ class FramePipeline:
         timer: Clock = REAL_CLOCK,
         parallel: bool = True,
         known_in_thread: bool = False,
+        first_camera_threads: bool = True,
     ):
         from dualtwin.perception.camera_workers import CameraWorkers
         from dualtwin.perception.live_known import LiveKnownTools
@@ -277,7 +279,8 @@ class FramePipeline:
         self.twin = DigitalTwin(scene, name="DT2 (perception)")
         self.tools = ToolPlacement(self.twin)
         self.known = LiveKnownTools(options.known, self.tools) if options.known is not None else None
-        self.detector = DiscrepancyDetector(options.detector, parallel=parallel)  # the first camera's
+        helpers = parallel and first_camera_threads  # the first camera's window pass and colour SSIM
+        self.detector = DiscrepancyDetector(options.detector, parallel=helpers)  # the first camera's
         self.updates = CloudUpdates(options.updates)
         self.memory = ObstacleMemory()  # obstacles stay while hidden, until a camera sees them gone
         self._camera_name = options.camera.camera
@@ -290,7 +293,7 @@ class FramePipeline:
             CameraWorkers(self.twin, extra_names, "dualtwin-detect") if extra_names and parallel else None
         )
         # The first camera's DT2 window pass beside its small render (perception/twin_view.py).
-        self._window_thread = WindowPassThread(self.twin, "dualtwin-window") if parallel else None
+        self._window_thread = WindowPassThread(self.twin, "dualtwin-window") if helpers else None
         self._views: dict[str, tuple] = {}  # each camera's last DT2 render and its key
         self.camera_pipeline_s: dict[str, float] = {}  # each camera's render + detector, last frame
         self.camera_objects: dict[str, int] = {}  # each camera's own objects, last frame
@@ -594,9 +597,16 @@ def run_perception_loop(
     # The known-tool detector in a thread of its own where this process has a second core to run it on:
     # the frames then do not wait for it. On one core (the demo on a 2-core machine pins the remote side,
     # this process with it, to one) the thread only adds a runnable thread beside the servo loop: measured
-    # there, the servo's missed ticks rose (1-3 % → 3-5 %) for no more frames.
-    in_thread = len(usable_cores()) > 1
-    pipeline = FramePipeline(options, scene, known_in_thread=in_thread) if options.detect_foreign else None
+    # there, the servo's missed ticks rose (1-3 % → 3-5 %) for no more frames. The same for the first
+    # camera's window pass and colour SSIM threads: there, four demo runs on foreign_objects at 30 Hz
+    # missed 1.2–2.6 % of the servo's ticks with them against 0.6–1.2 % without, for 3.5–3.8 fps
+    # against 3.0–3.4.
+    second_core = len(usable_cores()) > 1
+    pipeline = (
+        FramePipeline(options, scene, known_in_thread=second_core, first_camera_threads=second_core)
+        if options.detect_foreign
+        else None
+    )
     # The video alone needs the first camera only.
     cameras = [
         SimulatedD415(world, c) if world is not None else RealSenseD415(c)
