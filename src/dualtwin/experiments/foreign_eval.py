@@ -76,7 +76,7 @@ class ForeignEvalConfig:
     robot_motion_rad: float = 0.15  # amplitude of the joint sweep the robot makes during the frames
     servo_s_per_frame: float = 1 / 30  # the robot moves this long between frames (a 30 fps camera)
     cameras: tuple[str, ...] | None = None  # scene D415s to use; None: all of them
-    parallel: bool = True  # threads: each camera's render and detector; with one camera, DT2's window pass
+    parallel: bool = True  # threads: each other camera's render and detector, the first's helpers
 
     def __post_init__(self) -> None:
         if not 1 <= self.frames <= 100_000:

@@ -286,7 +286,7 @@ class DiscrepancyDetector:
     Keeps SSIM buffers for the last image size, so one detector per camera stream; not thread-safe.
     With `parallel`, the colour SSIM of each frame runs in a thread of its own while this one does the
     depth steps and the self-mask, which do not need it (OpenCV's filters and the numba kernels release
-    the GIL): ~4 of a frame's ~21 ms on the 2-core VM; the same results, bit for bit (tested). `close`
+    the GIL; docs/architecture.md, "The frame's cost"); the same results, bit for bit (tested). `close`
     ends the thread.
     """
 

@@ -280,7 +280,7 @@ class FramePipeline:
         self.tools = ToolPlacement(self.twin)
         self.known = LiveKnownTools(options.known, self.tools) if options.known is not None else None
         helpers = parallel and first_camera_threads  # the first camera's window pass and colour SSIM
-        self.detector = DiscrepancyDetector(options.detector, parallel=helpers)  # the first camera's
+        self.detector = DiscrepancyDetector(options.detector, parallel=helpers)  # the first camera's own
         self.updates = CloudUpdates(options.updates)
         self.memory = ObstacleMemory()  # obstacles stay while hidden, until a camera sees them gone
         self._camera_name = options.camera.camera
