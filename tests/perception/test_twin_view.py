@@ -7,11 +7,11 @@ import pytest
 
 from dualtwin.camera.simulated import SimulatedD415
 from dualtwin.errors import ConfigError, DeviceError
+from dualtwin.perception.camera_workers import WindowPassThread
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.twin_view import (
     WINDOW_MARGIN_PX,
     TwinViewRenderers,
-    WindowPassThread,
     detect_against_twin,
     own_geoms_window,
     place_known_objects,

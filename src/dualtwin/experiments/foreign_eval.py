@@ -47,12 +47,11 @@ from dualtwin.errors import ConfigError
 from dualtwin.experiments.foreign_surface import SurfaceTally, geom_surface_distance_m, score_fused_frame
 from dualtwin.link.chunks import split_point_cloud
 from dualtwin.link.messages import encode
-from dualtwin.perception.camera_workers import CameraWorkers
+from dualtwin.perception.camera_workers import CameraWorkers, WindowPassThread
 from dualtwin.perception.foreign import DiscrepancyConfig, DiscrepancyDetector
 from dualtwin.perception.fusion import CloudFusion, FusionConfig
 from dualtwin.perception.obstacle_memory import ObstacleMemory
 from dualtwin.perception.twin_view import (
-    WindowPassThread,
     detect_in_view,
     match_frame_intrinsics,
     place_known_objects,

@@ -13,9 +13,9 @@ thread that made it.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
-from dualtwin.errors import ConfigError
+from dualtwin.errors import ConfigError, DeviceError
 from dualtwin.perception.twin_view import TwinViewRenderers
 from dualtwin.twin.twin import DigitalTwin
 
@@ -30,6 +30,7 @@ class CameraWorkers:
         self.twin = twin
         self.renderers = {name: TwinViewRenderers(twin) for name in names}
         self._executors = {name: ThreadPoolExecutor(1, f"{thread_name}-{name}") for name in names}
+        self._last: dict[str, Future] = {}  # each camera's last job
 
     def submit(self, camera: str, job: Callable, *args) -> Future:
         """Run job(*args, renderers) in the camera's thread with its renderers, synced to DT2 as it is now.
@@ -40,8 +41,12 @@ class CameraWorkers:
         if camera not in self._executors:
             raise ConfigError(f"no worker for camera {camera!r}; these have {list(self._executors)}")
         renderers = self.renderers[camera]
+        last = self._last.get(camera)
+        if last is not None:
+            wait([last])  # a job its caller left (an error meanwhile) may still read the state copy
         renderers.sync()
-        return self._executors[camera].submit(job, *args, renderers)
+        self._last[camera] = self._executors[camera].submit(job, *args, renderers)
+        return self._last[camera]
 
     def close(self) -> None:
         """Free each thread's GL contexts in that thread, then end the threads; safe to call twice."""
@@ -49,3 +54,34 @@ class CameraWorkers:
             executor.submit(self.renderers[name].close).result()
             executor.shutdown()
         self._executors.clear()
+
+
+class WindowPassThread:
+    """DT2's full-size segmentation window pass (`render_segmentation_window`) in a thread of its own.
+
+    `render_twin_view` with it starts the window pass here, renders the small colour and depth in the
+    caller's thread meanwhile, then waits for the window (perception/twin_view.py). A `CameraWorkers` of
+    one worker: its renderers, made and freed in its thread, synced to DT2 at `submit`. Use it from one
+    caller thread, for DT2's own renders (not for a camera's worker thread, whose renderers hold a state
+    of their own).
+    """
+
+    def __init__(self, twin: DigitalTwin, thread_name: str = "dualtwin-window"):
+        self.twin = twin
+        self._workers: CameraWorkers | None = CameraWorkers(twin, ["window"], thread_name)
+
+    def submit(self, camera: str, window_px: tuple[int, int, int, int], width: int, height: int) -> Future:
+        """Start the window pass of DT2 as it is now; the future's result is (segmentation, depth)."""
+        if self._workers is None:
+            raise DeviceError("WindowPassThread used after close()")
+        return self._workers.submit("window", _window_pass, camera, window_px, width, height)
+
+    def close(self) -> None:
+        """Free the thread's GL contexts in that thread, then end it; safe to call twice."""
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None
+
+
+def _window_pass(camera: str, window_px, width: int, height: int, renderers: TwinViewRenderers):
+    return renderers.render_segmentation_window(camera, window_px, width, height)

@@ -270,10 +270,9 @@ class FramePipeline:
         known_in_thread: bool = False,
         first_camera_threads: bool = True,
     ):
-        from dualtwin.perception.camera_workers import CameraWorkers
+        from dualtwin.perception.camera_workers import CameraWorkers, WindowPassThread
         from dualtwin.perception.live_known import LiveKnownTools
         from dualtwin.perception.tool_placement import ToolPlacement
-        from dualtwin.perception.twin_view import WindowPassThread
         from dualtwin.twin.twin import DigitalTwin
 
         self.twin = DigitalTwin(scene, name="DT2 (perception)")

@@ -20,15 +20,16 @@ One place for what the evaluation (`experiments/foreign_eval.py`) and the live p
   the GIL while it draws and reads back, so two cameras' renders and detectors overlap on two cores; the
   images are those of DT2's own renderers, bit for bit (tested);
 - for the same reason, the full-size window pass of DT2's own renderers can run in a thread of its own
-  (`WindowPassThread`) while the small colour render runs in the caller's: the two passes, one after the
-  other ~10 ms of each frame on the 2-core VM, overlap to ~7 ms; the images are the same, bit for bit.
+  (perception/camera_workers.py `WindowPassThread`) while the small colour render runs in the caller's:
+  the two passes, one after the other ~10 ms of each frame on the 2-core VM, overlap to ~7 ms; the images
+  are the same, bit for bit.
 """
 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import mujoco
@@ -47,6 +48,9 @@ from dualtwin.twin.render import (
 )
 from dualtwin.twin.scene_config import SceneConfig
 from dualtwin.twin.twin import DigitalTwin
+
+if TYPE_CHECKING:
+    from dualtwin.perception.camera_workers import WindowPassThread
 
 # The full-size pass reaches this far beyond DT2's own geoms: the self-mask's search band (16 px) and the
 # interpolated depth's blur at a silhouette, with room to spare.
@@ -135,42 +139,6 @@ class TwinViewRenderers:
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
-
-
-class WindowPassThread:
-    """DT2's full-size segmentation window pass (`render_segmentation_window`) in a thread of its own.
-
-    `render_twin_view` with it starts the window pass here, renders the small colour and depth in the
-    caller's thread meanwhile, then waits for the window. The pass renders with `TwinViewRenderers` of
-    this thread (its GL contexts made and freed here), synced to DT2 at `submit`: mjv_updateScene uses
-    its MjData's scratch stack, so two threads never share one. Use it from one caller thread, for DT2's
-    own renders (not for a camera's worker thread, whose renderers hold a state of their own).
-    """
-
-    def __init__(self, twin: DigitalTwin, thread_name: str = "dualtwin-window"):
-        self.twin = twin
-        self._renderers = TwinViewRenderers(twin)
-        self._executor: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name)
-        self._last: Future | None = None
-
-    def submit(self, camera: str, window_px: tuple[int, int, int, int], width: int, height: int) -> Future:
-        """Start the window pass of DT2 as it is now; the future's result is (segmentation, depth)."""
-        if self._executor is None:
-            raise DeviceError("WindowPassThread used after close()")
-        if self._last is not None:
-            wait([self._last])  # a pass its caller left (an error meanwhile) still reads the state copy
-        self._renderers.sync()
-        self._last = self._executor.submit(
-            self._renderers.render_segmentation_window, camera, window_px, width, height
-        )
-        return self._last
-
-    def close(self) -> None:
-        """Free the thread's GL contexts in that thread, then end it; safe to call twice."""
-        if self._executor is not None:
-            self._executor.submit(self._renderers.close).result()
-            self._executor.shutdown()
-            self._executor = None
 
 
 def match_frame_intrinsics(twin: DigitalTwin, camera: str, k: CameraIntrinsics) -> None:
